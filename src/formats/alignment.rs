@@ -1,0 +1,145 @@
+//! Phoneme alignments: what Praat, Montreal Forced Aligner, HTK and Festival write.
+
+use crate::error::ParseError;
+
+/// Interval tier or point tier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TierKind {
+    /// Labelled intervals `[start, end)`.
+    Interval,
+    /// Labelled instants (`start == end`).
+    Point,
+}
+
+/// One labelled interval, or a point when `start == end` in a point tier.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    /// Start, seconds.
+    pub start: f64,
+    /// End, seconds.
+    pub end: f64,
+    /// Label (phone, word, mark).
+    pub label: String,
+}
+
+/// A named tier.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tier {
+    /// Tier name ("phones", "words", ...).
+    pub name: String,
+    /// Interval or point tier.
+    pub kind: TierKind,
+    /// Segments in time order.
+    pub entries: Vec<Segment>,
+}
+
+/// An alignment: several tiers over one time span.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Alignment {
+    /// Start of the span, seconds.
+    pub xmin: f64,
+    /// End of the span, seconds.
+    pub xmax: f64,
+    /// Tiers in file order.
+    pub tiers: Vec<Tier>,
+}
+
+impl Alignment {
+    /// The tier with this name.
+    pub fn tier(&self, name: &str) -> Option<&Tier> {
+        self.tiers.iter().find(|t| t.name == name)
+    }
+}
+
+/// The file kinds an alignment comes in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AlignmentFormat {
+    /// Praat TextGrid, long text format.
+    TextGridLong,
+    /// Praat TextGrid, short text format.
+    TextGridShort,
+    /// HTK label file.
+    HtkLab,
+    /// HTK master label file.
+    HtkMlf,
+}
+
+impl AlignmentFormat {
+    /// Name for `inspect`.
+    pub fn name(self) -> &'static str {
+        match self {
+            AlignmentFormat::TextGridLong => "textgrid-long",
+            AlignmentFormat::TextGridShort => "textgrid-short",
+            AlignmentFormat::HtkLab => "htk-lab",
+            AlignmentFormat::HtkMlf => "htk-mlf",
+        }
+    }
+}
+
+/// Decodes text from bytes: UTF-8 (with or without BOM) or UTF-16 LE/BE with BOM.
+pub fn decode_text(bytes: &[u8]) -> Result<String, ParseError> {
+    if let Some(rest) = bytes.strip_prefix(&[0xEF, 0xBB, 0xBF]) {
+        return String::from_utf8(rest.to_vec()).map_err(|e| {
+            ParseError::new(
+                format!("byte {}", e.utf8_error().valid_up_to() + 3),
+                "invalid UTF-8",
+            )
+        });
+    }
+    let utf16 = |rest: &[u8], be: bool| -> Result<String, ParseError> {
+        if rest.len() % 2 != 0 {
+            return Err(ParseError::new(
+                "end of file",
+                "UTF-16 text has an odd number of bytes",
+            ));
+        }
+        let units: Vec<u16> = rest
+            .chunks_exact(2)
+            .map(|c| {
+                if be {
+                    u16::from_be_bytes([c[0], c[1]])
+                } else {
+                    u16::from_le_bytes([c[0], c[1]])
+                }
+            })
+            .collect();
+        String::from_utf16(&units)
+            .map_err(|_| ParseError::new("", "invalid UTF-16 (unpaired surrogate)"))
+    };
+    if let Some(rest) = bytes.strip_prefix(&[0xFE, 0xFF]) {
+        return utf16(rest, true);
+    }
+    if let Some(rest) = bytes.strip_prefix(&[0xFF, 0xFE]) {
+        return utf16(rest, false);
+    }
+    String::from_utf8(bytes.to_vec()).map_err(|e| {
+        ParseError::new(
+            format!("byte {}", e.utf8_error().valid_up_to()),
+            "not UTF-8 (and no UTF-16 byte-order mark)",
+        )
+    })
+}
+
+/// Reads any supported alignment file: a TextGrid or an HTK label file. An MLF yields its first
+/// entry; use [`crate::formats::htk::parse_mlf`] for all of them.
+pub fn parse(bytes: &[u8]) -> Result<(AlignmentFormat, Alignment), ParseError> {
+    let text = decode_text(bytes)?;
+    let head = text.trim_start();
+    if head.starts_with("File type") {
+        crate::formats::textgrid::parse_str(&text)
+    } else if head.starts_with("#!MLF!#") {
+        let mut all = crate::formats::htk::parse_mlf_str(&text)?;
+        if all.is_empty() {
+            return Err(ParseError::new(
+                "",
+                "master label file holds no label entries",
+            ));
+        }
+        Ok((AlignmentFormat::HtkMlf, all.swap_remove(0).1))
+    } else {
+        Ok((
+            AlignmentFormat::HtkLab,
+            crate::formats::htk::parse_lab_str(&text)?,
+        ))
+    }
+}

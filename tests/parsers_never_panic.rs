@@ -1,0 +1,183 @@
+//! Every parser on hostile input: random bytes, truncations and bit flips of real files.
+//! Never a panic; an error always names what is wrong.
+
+mod common;
+
+use expressd::formats::{alignment, c3d, htk, textgrid, Take};
+use proptest::prelude::*;
+
+fn sample_c3d() -> Vec<u8> {
+    let labels = (0..12).map(|i| format!("LIP{i}")).collect();
+    let mut t = Take::new(labels, 120.0, 40);
+    for (i, v) in t.data.iter_mut().enumerate() {
+        *v = (i % 97) as f32 * 1.5;
+    }
+    c3d::write(&t)
+}
+
+fn real_files() -> Vec<Vec<u8>> {
+    let mut v = vec![sample_c3d()];
+    if let Some(root) = common::shared("") {
+        for f in [
+            "c3d/Eb015pi.c3d",
+            "c3d/Eb015vr.c3d",
+            "c3d/Eb015si.c3d",
+            "c3d/TESTBPI.c3d",
+            "c3d/Optotrak.c3d",
+        ] {
+            v.push(std::fs::read(root.join(f)).unwrap());
+        }
+    }
+    v
+}
+
+fn real_texts() -> Vec<Vec<u8>> {
+    let mut v = Vec::new();
+    if let Some(root) = common::shared("align") {
+        for e in std::fs::read_dir(root).unwrap() {
+            let p = e.unwrap().path();
+            if p.extension().is_some_and(|x| x != "json") {
+                v.push(std::fs::read(p).unwrap());
+            }
+        }
+    }
+    v.push(b"0 1000000 sil\n1000000 2500000 AA1\n".to_vec());
+    v
+}
+
+fn check_c3d(bytes: &[u8]) {
+    match c3d::read(bytes) {
+        Ok(c) => assert_eq!(c.take.data.len(), c.info.frames * c.info.labels.len() * 3),
+        Err(e) => assert!(!e.what.is_empty()),
+    }
+}
+
+fn check_text(bytes: &[u8]) {
+    if let Err(e) = alignment::parse(bytes) {
+        assert!(!e.what.is_empty());
+    }
+    if let Ok(s) = std::str::from_utf8(bytes) {
+        let _ = textgrid::parse_str(s);
+        let _ = htk::parse_mlf_str(s);
+        let _ = htk::parse_lab_str(s);
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+    #[test]
+    fn c3d_random_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..4096)) {
+        check_c3d(&bytes);
+    }
+
+    #[test]
+    fn c3d_random_header_on_real_body(head in proptest::collection::vec(any::<u8>(), 512), which in 0usize..6) {
+        let files = real_files();
+        let mut b = files[which % files.len()].clone();
+        b[..512].copy_from_slice(&head);
+        check_c3d(&b);
+    }
+
+    #[test]
+    fn c3d_truncated(which in 0usize..6, cut in 0.0f64..1.0) {
+        let files = real_files();
+        let b = &files[which % files.len()];
+        check_c3d(&b[..(b.len() as f64 * cut) as usize]);
+    }
+
+    #[test]
+    fn c3d_bit_flips(which in 0usize..6, flips in proptest::collection::vec((0.0f64..1.0, 0u8..8), 1..16)) {
+        let files = real_files();
+        let mut b = files[which % files.len()].clone();
+        // Most structure lives in the first blocks: aim half the flips there.
+        for (k, (pos, bit)) in flips.iter().enumerate() {
+            let span = if k % 2 == 0 { b.len().min(2048) } else { b.len() };
+            let i = ((span as f64 * pos) as usize).min(b.len() - 1);
+            b[i] ^= 1 << bit;
+        }
+        check_c3d(&b);
+    }
+
+    #[test]
+    fn text_random_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..2048)) {
+        check_text(&bytes);
+    }
+
+    #[test]
+    fn text_random_ascii(s in "[ -~\n\"<>\\[\\]!]{0,400}") {
+        check_text(s.as_bytes());
+        let mut with_head = b"File type = \"ooTextFile\"\nObject class = \"TextGrid\"\n".to_vec();
+        with_head.extend_from_slice(s.as_bytes());
+        check_text(&with_head);
+        let mut mlf = b"#!MLF!#\n".to_vec();
+        mlf.extend_from_slice(s.as_bytes());
+        check_text(&mlf);
+    }
+
+    #[test]
+    fn text_truncated_and_flipped(which in 0usize..8, cut in 0.0f64..1.0, flips in proptest::collection::vec((0.0f64..1.0, 0u8..8), 0..6)) {
+        let files = real_texts();
+        let mut b = files[which % files.len()].clone();
+        b.truncate((b.len() as f64 * cut) as usize);
+        let n = b.len();
+        if n > 0 {
+            for (pos, bit) in flips {
+                b[((n as f64 * pos) as usize).min(n - 1)] ^= 1 << bit;
+            }
+        }
+        check_text(&b);
+    }
+}
+
+#[test]
+fn c3d_errors_say_what_is_wrong() {
+    let e = c3d::read(&[0u8; 100]).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("shorter than the 512-byte C3D header"),
+        "{e}"
+    );
+    let mut b = sample_c3d();
+    b[0] = 0;
+    assert!(c3d::read(&b)
+        .unwrap_err()
+        .to_string()
+        .contains("parameter section pointer"));
+    let mut b = sample_c3d();
+    b[512 + 3] = 7;
+    assert!(c3d::read(&b)
+        .unwrap_err()
+        .to_string()
+        .contains("unknown processor type 7"));
+}
+
+#[test]
+fn truncated_c3d_reads_what_is_there_and_says_so() {
+    let b = sample_c3d();
+    let full = c3d::read(&b).unwrap();
+    let cut = &b[..full.info.data_start + full.info.frame_bytes() * 10 + 5];
+    let c = c3d::read(cut).unwrap();
+    assert_eq!(c.info.frames, 10);
+    assert_eq!(c.info.frames_declared, 40);
+    assert!(c.info.warnings[0].contains("declares 40 frames but holds 10"));
+}
+
+#[test]
+fn utf16_little_and_big_endian_textgrids_read_alike() {
+    let src = "File type = \"ooTextFile\"\nObject class = \"TextGrid\"\n0\n1\n<exists>\n1\n\"IntervalTier\"\n\"phones\"\n0\n1\n1\n0\n1\n\"ə\"\n";
+    let mut le = vec![0xFF, 0xFE];
+    let mut be = vec![0xFE, 0xFF];
+    for u in src.encode_utf16() {
+        le.extend_from_slice(&u.to_le_bytes());
+        be.extend_from_slice(&u.to_be_bytes());
+    }
+    let (_, a) = alignment::parse(&le).unwrap();
+    let (_, b) = alignment::parse(&be).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(a.tiers[0].entries[0].label, "ə");
+    assert!(alignment::parse(&le[..le.len() - 1])
+        .unwrap_err()
+        .to_string()
+        .contains("odd number of bytes"));
+}
