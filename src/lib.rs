@@ -12,8 +12,10 @@
 
 pub mod error;
 pub mod formats;
+pub mod geometry;
 pub mod inspect;
 pub mod performer;
+pub mod shapes;
 
 pub use error::{Error, ParseError, Result};
 

@@ -25,6 +25,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write a corpus from the synthetic performer: neutral, happy, angry and sad takes with ground truth.
+    Corpus {
+        /// Output folder.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Number of utterances (each spoken in every emotion).
+        #[arg(long, default_value_t = 20)]
+        utterances: usize,
+        /// Seed (the same seed writes the same corpus).
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// The main job on built-in defaults.
     Demo {
         /// How long to run, seconds.
@@ -51,6 +63,23 @@ fn run(cli: Cli) -> expressd::Result<()> {
             } else {
                 println!("{}: {}", file.display(), r.text);
             }
+            Ok(())
+        }
+        Cmd::Corpus { output, utterances, seed } => {
+            if utterances == 0 {
+                return Err(expressd::Error::Usage("--utterances must be at least 1".into()));
+            }
+            let t = std::time::Instant::now();
+            let s = expressd::performer::write_corpus(&output, utterances, seed, true)?;
+            let per: Vec<String> = s.seconds.iter().map(|(e, secs)| format!("{e} {secs:.1} s")).collect();
+            println!(
+                "wrote {} takes ({} frames at 120 Hz) to {}: {} (in {:.1} s)",
+                s.takes,
+                s.frames,
+                output.display(),
+                per.join(", "),
+                t.elapsed().as_secs_f64()
+            );
             Ok(())
         }
         Cmd::Demo { .. } => Err(expressd::Error::Other(
