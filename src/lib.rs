@@ -7,19 +7,67 @@
 //!   in-memory [`formats::Take`];
 //! - [`performer`]: a synthetic, nonlinear face that speaks and emotes, captured like a studio
 //!   actress, with ground truth;
+//! - [`analysis`]: the paper's section 4, corpus to PIEES [`model::Model`];
+//! - [`plot`]: the eigen-space as the paper's figures 5 and 6 show it;
+//! - [`stabilise`], [`geometry`], [`shapes`]: head stabilisation, rigid fits, ARKit names;
 //! - [`inspect`]: what `expressd inspect` prints.
 #![deny(missing_docs)]
 
+pub mod analysis;
 pub mod error;
 pub mod formats;
 pub mod geometry;
 pub mod inspect;
+pub mod model;
 pub mod performer;
+pub mod plot;
 pub mod shapes;
+pub mod stabilise;
 
 pub use error::{Error, ParseError, Result};
 
-/// Hook for file kinds that later stages add to `inspect` (model and rig files).
-fn extra_inspectors(_path: &std::path::Path, _bytes: &[u8]) -> Result<Option<inspect::Report>> {
-    Ok(None)
+/// `inspect` for the JSON files expressd writes (model and rig files).
+fn extra_inspectors(path: &std::path::Path, bytes: &[u8]) -> Result<Option<inspect::Report>> {
+    let head: Vec<u8> = bytes
+        .iter()
+        .copied()
+        .skip_while(|b| b.is_ascii_whitespace())
+        .take(1)
+        .collect();
+    if head != b"{" {
+        return Ok(None);
+    }
+    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| {
+        Error::input(
+            path,
+            format!("line {} column {}", e.line(), e.column()),
+            e.to_string(),
+        )
+    })?;
+    match v.get("format").and_then(|f| f.as_str()) {
+        Some(model::FORMAT) => {
+            let m = model::Model::from_slice(bytes).map_err(|e| e.in_file(path))?;
+            let emotions: serde_json::Map<String, serde_json::Value> = m
+                .emotions
+                .iter()
+                .map(|(e, t)| {
+                    (
+                        e.clone(),
+                        serde_json::json!({"takes": t.takes.len(), "frames": m.frames(e)}),
+                    )
+                })
+                .collect();
+            let json = serde_json::json!({
+                "kind": "model", "dims": m.dims, "markers": m.markers.len(), "ignored_markers": m.ignored_markers,
+                "rate_hz": m.rate_hz, "eigenvalues": m.eigenvalues, "total_variance": m.total_variance,
+                "variance_explained": m.variance_explained, "emotions": emotions,
+            });
+            Ok(Some(inspect::Report {
+                json,
+                text: m.summary(),
+                warnings: Vec::new(),
+            }))
+        }
+        _ => Ok(None),
+    }
 }

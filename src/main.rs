@@ -37,6 +37,35 @@ enum Cmd {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Build the phoneme-independent expression eigen-space (PIEES) from a corpus.
+    Analyze {
+        /// Corpus folder: neutral/ plus one folder per emotion.
+        corpus: PathBuf,
+        /// Model file to write.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Eigen-space dimensions.
+        #[arg(long, default_value_t = 3)]
+        dims: usize,
+        /// TextGrid tier with the phones.
+        #[arg(long, default_value = "phones")]
+        tier: String,
+        /// Markers to leave out (default: the eyelid markers, labels containing "LID").
+        #[arg(long, num_args = 1..)]
+        ignore: Option<Vec<String>>,
+        /// Markers rigid with the skull, for head stabilisation (default: the corpus rig's, or
+        /// labels naming temples, ears, nose bridge, upper forehead).
+        #[arg(long, num_args = 1..)]
+        stable: Option<Vec<String>>,
+    },
+    /// Draw each emotion's trajectories in the eigen-space (SVG).
+    Plot {
+        /// Model file.
+        model: PathBuf,
+        /// SVG file to write.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// The main job on built-in defaults.
     Demo {
         /// How long to run, seconds.
@@ -80,6 +109,49 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 per.join(", "),
                 t.elapsed().as_secs_f64()
             );
+            Ok(())
+        }
+        Cmd::Analyze { corpus, output, dims, tier, ignore, stable } => {
+            if dims == 0 {
+                return Err(expressd::Error::Usage("--dims must be at least 1".into()));
+            }
+            let opts = expressd::analysis::Options { dims, tier, ignore, stable, progress: true, ..Default::default() };
+            let t = std::time::Instant::now();
+            let a = expressd::analysis::analyze(&corpus, &opts)?;
+            a.model.save(&output)?;
+            let s = &a.summary;
+            for w in &s.warnings {
+                eprintln!("warning: {w}");
+            }
+            let takes: Vec<String> = s.takes.iter().map(|(e, n)| format!("{e} {n}")).collect();
+            let frames: Vec<String> = s.frames.iter().map(|(e, n)| format!("{e} {n}")).collect();
+            println!("takes: {}", takes.join(", "));
+            println!("PIEMS frames per emotion: {}", frames.join(", "));
+            println!(
+                "PIEES: {} dims over {} markers explain {:.1}% of the PIEMS variance (eigenvalues {} mm^2)",
+                a.model.dims,
+                a.model.markers.len(),
+                100.0 * a.model.variance_explained,
+                a.model.eigenvalues.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", ")
+            );
+            println!(
+                "EM-PCA: {} iterations{}; {} spikes removed, {} samples filled; {:.1} s (load {:.1}, warp {:.1}, EM-PCA {:.1})",
+                s.iterations,
+                if s.converged { "" } else { " (not converged)" },
+                s.spikes,
+                s.filled,
+                t.elapsed().as_secs_f64(),
+                s.seconds.0,
+                s.seconds.1,
+                s.seconds.2
+            );
+            println!("wrote {}", output.display());
+            Ok(())
+        }
+        Cmd::Plot { model, output } => {
+            let m = expressd::model::Model::load(&model)?;
+            expressd::plot::plot_model(&m, &output)?;
+            println!("wrote {}", output.display());
             Ok(())
         }
         Cmd::Demo { .. } => Err(expressd::Error::Other(

@@ -51,6 +51,15 @@ impl Alignment {
     }
 }
 
+/// Whether a label is silence or a short pause, as aligners write them (MFA leaves silence
+/// empty; HTK and Festival write `sil`, `sp`, `pau`).
+pub fn is_silence(label: &str) -> bool {
+    matches!(
+        label.trim().to_ascii_lowercase().as_str(),
+        "" | "sil" | "sp" | "spn" | "pau" | "<sil>" | "<p:>" | "#" | "h#"
+    )
+}
+
 /// The file kinds an alignment comes in.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum AlignmentFormat {

@@ -465,6 +465,18 @@ pub struct CorpusSummary {
 /// Writes a corpus (SPEC section 3): per emotion, C3D + TextGrid + `.weights.csv` per
 /// utterance, `.expression.csv` for the expressive ones, and `rig.json`.
 pub fn write_corpus(dir: &Path, n: usize, seed: u64, progress: bool) -> Result<CorpusSummary> {
+    write_corpus_with(dir, n, seed, progress, true)
+}
+
+/// [`write_corpus`], optionally without the per-frame ground truth CSVs (C3D, TextGrid and
+/// `rig.json` only; for benchmarks that only analyse).
+pub fn write_corpus_with(
+    dir: &Path,
+    n: usize,
+    seed: u64,
+    progress: bool,
+    ground_truth: bool,
+) -> Result<CorpusSummary> {
     let performer = Performer::new(seed);
     let utts = utterances(n, seed);
     for e in EMOTIONS {
@@ -505,13 +517,15 @@ pub fn write_corpus(dir: &Path, n: usize, seed: u64, progress: bool) -> Result<C
             let tg = stem.with_extension("TextGrid");
             std::fs::write(&tg, textgrid::write_long(&p.alignment()))
                 .map_err(|err| Error::write(&tg, err))?;
-            write_frames_csv(
-                &stem.with_extension("weights.csv"),
-                &shape_cols,
-                p.weights.len(),
-                |f, row| row.extend_from_slice(&p.weights[f]),
-            )?;
-            if ei > 0 {
+            if ground_truth {
+                write_frames_csv(
+                    &stem.with_extension("weights.csv"),
+                    &shape_cols,
+                    p.weights.len(),
+                    |f, row| row.extend_from_slice(&p.weights[f]),
+                )?;
+            }
+            if ei > 0 && ground_truth {
                 let truth = p.expression_truth(&performer.face, &neutral)?;
                 let m3 = MARKERS * 3;
                 write_frames_csv(

@@ -1,0 +1,191 @@
+//! The model file (SPEC section 4): the PIEES basis and each emotion's trajectories per take.
+
+use crate::error::{Error, ParseError, Result};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// `format` of a model file.
+pub const FORMAT: &str = "expressd-piees";
+
+/// One take's trajectory in the eigen-space (kept per take so synthesis never samples across a seam).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TakeCoords {
+    /// Utterance name.
+    pub utterance: String,
+    /// Coordinates per frame (`dims` each), at the model's rate.
+    pub coords: Vec<Vec<f64>>,
+}
+
+/// An emotion's takes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EmotionTakes {
+    /// Trajectories, one per take.
+    pub takes: Vec<TakeCoords>,
+}
+
+/// A phoneme-independent expression eigen-space.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Model {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Format version (1).
+    pub version: u32,
+    /// Frames per second of the trajectories.
+    pub rate_hz: f64,
+    /// Length unit ("mm").
+    pub units: String,
+    /// Markers in the order of the 3M vectors (x, y, z per marker).
+    pub markers: Vec<String>,
+    /// Markers left out (eyelids, markers never seen).
+    pub ignored_markers: Vec<String>,
+    /// Eigen-space dimensions.
+    pub dims: usize,
+    /// Mean PIEMS, 3M.
+    pub mean: Vec<f64>,
+    /// Orthonormal rows, eigenvalue descending, `dims x 3M`.
+    pub basis: Vec<Vec<f64>>,
+    /// Variance along each basis row (mm^2).
+    pub eigenvalues: Vec<f64>,
+    /// Total PIEMS variance (mm^2).
+    pub total_variance: f64,
+    /// Fraction of the total held by the basis.
+    pub variance_explained: f64,
+    /// Mean neutral pose in the stabilised face frame, 3M.
+    pub neutral_pose: Vec<f64>,
+    /// Markers used for head stabilisation.
+    #[serde(default)]
+    pub stable_markers: Vec<String>,
+    /// Per-emotion trajectories.
+    pub emotions: BTreeMap<String, EmotionTakes>,
+}
+
+impl Model {
+    /// Checks shapes and values; the error names the field at fault.
+    pub fn validate(&self) -> std::result::Result<(), ParseError> {
+        let bad = |place: &str, what: String| Err(ParseError::new(place, what));
+        if self.format != FORMAT {
+            return bad("format", format!("{:?} is not {FORMAT:?}", self.format));
+        }
+        if self.version != 1 {
+            return bad(
+                "version",
+                format!("version {} is not supported (1 is)", self.version),
+            );
+        }
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
+            return bad(
+                "rate_hz",
+                format!("{} is not a positive rate", self.rate_hz),
+            );
+        }
+        let n3 = self.markers.len() * 3;
+        if self.markers.is_empty() {
+            return bad("markers", "no markers".into());
+        }
+        if self.dims == 0 || self.basis.len() != self.dims || self.eigenvalues.len() != self.dims {
+            return bad(
+                "basis",
+                format!(
+                    "dims {} but {} basis rows and {} eigenvalues",
+                    self.dims,
+                    self.basis.len(),
+                    self.eigenvalues.len()
+                ),
+            );
+        }
+        for (name, v) in [("mean", &self.mean), ("neutral_pose", &self.neutral_pose)] {
+            if v.len() != n3 {
+                return bad(
+                    name,
+                    format!(
+                        "{} values for {} markers (want {n3})",
+                        v.len(),
+                        self.markers.len()
+                    ),
+                );
+            }
+            if v.iter().any(|x| !x.is_finite()) {
+                return bad(name, "holds a non-finite value".into());
+            }
+        }
+        for (i, row) in self.basis.iter().enumerate() {
+            if row.len() != n3 || row.iter().any(|x| !x.is_finite()) {
+                return bad(
+                    &format!("basis[{i}]"),
+                    format!("{} values (want {n3}, all finite)", row.len()),
+                );
+            }
+        }
+        if self.eigenvalues.iter().any(|x| !x.is_finite() || *x < 0.0) {
+            return bad("eigenvalues", "must be finite and non-negative".into());
+        }
+        for (e, t) in &self.emotions {
+            for (k, take) in t.takes.iter().enumerate() {
+                for (f, c) in take.coords.iter().enumerate() {
+                    if c.len() != self.dims || c.iter().any(|x| !x.is_finite()) {
+                        return bad(
+                            &format!("emotions.{e}.takes[{k}].coords[{f}]"),
+                            format!("want {} finite coordinates", self.dims),
+                        );
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Frames of trajectory for an emotion.
+    pub fn frames(&self, emotion: &str) -> usize {
+        self.emotions
+            .get(emotion)
+            .map_or(0, |e| e.takes.iter().map(|t| t.coords.len()).sum())
+    }
+
+    /// Reads and validates a model file.
+    pub fn load(path: &Path) -> Result<Model> {
+        let bytes = std::fs::read(path).map_err(|e| Error::read(path, e))?;
+        Self::from_slice(&bytes).map_err(|e| e.in_file(path))
+    }
+
+    /// Parses and validates model JSON.
+    pub fn from_slice(bytes: &[u8]) -> std::result::Result<Model, ParseError> {
+        let m: Model = serde_json::from_slice(bytes).map_err(|e| {
+            ParseError::new(
+                format!("line {} column {}", e.line(), e.column()),
+                e.to_string(),
+            )
+        })?;
+        m.validate()?;
+        Ok(m)
+    }
+
+    /// Writes the model as JSON.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let s = serde_json::to_string(self).map_err(|e| Error::Other(e.to_string()))?;
+        std::fs::write(path, s).map_err(|e| Error::write(path, e))
+    }
+
+    /// A few lines for `expressd inspect`.
+    pub fn summary(&self) -> String {
+        let mut s = format!(
+            "PIEES model: {} dims over {} markers ({} ignored), {} Hz\n  variance explained {:.1}% (eigenvalues {} mm^2 of {:.3} total)",
+            self.dims,
+            self.markers.len(),
+            self.ignored_markers.len(),
+            self.rate_hz,
+            100.0 * self.variance_explained,
+            self.eigenvalues.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
+            self.total_variance
+        );
+        for (e, t) in &self.emotions {
+            let frames = self.frames(e);
+            s.push_str(&format!(
+                "\n  {e}: {} takes, {frames} frames ({:.1} s)",
+                t.takes.len(),
+                frames as f64 / self.rate_hz
+            ));
+        }
+        s
+    }
+}
