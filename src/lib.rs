@@ -9,12 +9,14 @@
 //!   actress, with ground truth;
 //! - [`analysis`]: the paper's section 4, corpus to PIEES [`model::Model`];
 //! - [`plot`]: the eigen-space as the paper's figures 5 and 6 show it;
+//! - [`synthesis`]: the paper's sections 5 and 6, patch-based sampling and intensity;
 //! - [`stabilise`], [`geometry`], [`shapes`]: head stabilisation, rigid fits, ARKit names;
 //! - [`inspect`]: what `expressd inspect` prints.
 #![deny(missing_docs)]
 
 pub mod analysis;
 pub mod error;
+pub mod filter;
 pub mod formats;
 pub mod geometry;
 pub mod inspect;
@@ -23,6 +25,7 @@ pub mod performer;
 pub mod plot;
 pub mod shapes;
 pub mod stabilise;
+pub mod synthesis;
 
 pub use error::{Error, ParseError, Result};
 

@@ -30,8 +30,8 @@ enum Cmd {
         /// Output folder.
         #[arg(short, long)]
         output: PathBuf,
-        /// Number of utterances (each spoken in every emotion).
-        #[arg(long, default_value_t = 20)]
+        /// Number of utterances (each spoken in every emotion; about 2 minutes per emotion at 40).
+        #[arg(long, default_value_t = 40)]
         utterances: usize,
         /// Seed (the same seed writes the same corpus).
         #[arg(long, default_value_t = 1)]
@@ -63,6 +63,30 @@ enum Cmd {
         /// Model file.
         model: PathBuf,
         /// SVG file to write.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Add synthesized expression to a neutral take.
+    Synth {
+        /// Model file (from `expressd analyze`).
+        #[arg(long)]
+        model: PathBuf,
+        /// Neutral take (C3D).
+        #[arg(long)]
+        neutral: PathBuf,
+        /// Emotion to add (also the emotion of a curve file's `intensity` column).
+        #[arg(long)]
+        expression: String,
+        /// Intensity: a number 0..1, or a curve file (CSV, `time_s,intensity` or one column per emotion).
+        #[arg(long, default_value = "1")]
+        intensity: String,
+        /// Seed of the samplers.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output rate, Hz (default: the take's; lower rates are low-passed, then decimated).
+        #[arg(long)]
+        rate: Option<f64>,
+        /// Output C3D.
         #[arg(short, long)]
         output: PathBuf,
     },
@@ -152,6 +176,52 @@ fn run(cli: Cli) -> expressd::Result<()> {
             let m = expressd::model::Model::load(&model)?;
             expressd::plot::plot_model(&m, &output)?;
             println!("wrote {}", output.display());
+            Ok(())
+        }
+        Cmd::Synth { model, neutral, expression, intensity, seed, rate, output } => {
+            use expressd::synthesis::{synthesize, Intensity, SynthOptions};
+            let m = expressd::model::Model::load(&model)?;
+            let take = expressd::formats::read_c3d_file(&neutral)?.take;
+            if let Err(missing) = expressd::synthesis::offline::marker_map(&m, &take.labels) {
+                return Err(expressd::Error::input(
+                    &neutral,
+                    "POINT:LABELS",
+                    format!("lacks {} of the model's markers: {missing:?}", missing.len()),
+                ));
+            }
+            let curve = match intensity.trim().parse::<f64>() {
+                Ok(v) if (0.0..=1.0).contains(&v) => Intensity::constant(&expression, v),
+                Ok(v) => return Err(expressd::Error::Usage(format!("--intensity {v} is outside 0..1"))),
+                Err(_) => {
+                    let p = PathBuf::from(&intensity);
+                    let text = std::fs::read_to_string(&p).map_err(|e| expressd::Error::read(&p, e))?;
+                    Intensity::parse_csv(&text, &expression).map_err(|e| e.in_file(&p))?
+                }
+            };
+            for (e, _) in &curve.curves {
+                if !m.emotions.contains_key(e) {
+                    return Err(expressd::Error::Usage(format!(
+                        "{} has no emotion {e:?} (it has {:?})",
+                        model.display(),
+                        m.emotions.keys().collect::<Vec<_>>()
+                    )));
+                }
+            }
+            let r = synthesize(&m, &take, &curve, &SynthOptions { seed, rate_hz: rate, ..Default::default() })?;
+            expressd::formats::write_c3d_file(&output, &r.take)?;
+            for (e, s) in &r.stats {
+                println!(
+                    "{e}: {} frames, {} patches, no qualified candidate for {} ({:.1}%)",
+                    s.frames,
+                    s.patches,
+                    s.stuck,
+                    100.0 * s.stuck as f64 / s.patches.max(1) as f64
+                );
+            }
+            if r.unfitted > 0 {
+                eprintln!("warning: {} frames had too few stable markers to place the expression; left neutral", r.unfitted);
+            }
+            println!("wrote {} ({} frames at {} Hz)", output.display(), r.take.frames(), r.take.rate_hz);
             Ok(())
         }
         Cmd::Demo { .. } => Err(expressd::Error::Other(

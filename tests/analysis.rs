@@ -149,7 +149,7 @@ fn piems_match_the_ground_truth() {
                 .join(&p.emotion)
                 .join(format!("{}.expression.csv", p.utterance)),
         );
-        assert_eq!(rows.len(), p.frames);
+        assert!(rows.len() >= p.start + p.frames);
         let cols: Vec<usize> = m
             .markers
             .iter()
@@ -162,7 +162,7 @@ fn piems_match_the_ground_truth() {
                 })
             })
             .collect();
-        for (f, row) in rows.iter().enumerate() {
+        for (f, row) in rows[p.start..p.start + p.frames].iter().enumerate() {
             let piems = &p.piems[f * d..(f + 1) * d];
             if piems.iter().any(|v| !v.is_finite()) {
                 continue;

@@ -155,8 +155,8 @@ fn every_c3d_matches_expected() {
             );
             assert_eq!(
                 e["n_frames"].as_u64().unwrap(),
-                info.frames_declared as u64,
-                "{name} ezc3d frames"
+                info.frames as u64,
+                "{name} ezc3d frames read"
             );
             for (m, xyz) in e["frame0_points_xyz_first3"]
                 .as_array()

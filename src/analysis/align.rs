@@ -109,6 +109,14 @@ impl TimeMap {
         TimeMap { anchors: clean }
     }
 
+    /// Reference times where the map jumps over a pause of the other take (squeezed out).
+    pub fn squeezes(&self) -> impl Iterator<Item = f64> + '_ {
+        self.anchors
+            .windows(2)
+            .filter(|w| w[1].0 - w[0].0 <= 2.0 * PAUSE_SQUEEZE_S)
+            .map(|w| w[0].0)
+    }
+
     /// The other take's time for reference time `t` (held at the ends).
     pub fn map(&self, t: f64) -> f64 {
         let a = &self.anchors;

@@ -9,8 +9,10 @@
 //! 3. Match each expressive take's phones to its neutral take's by label (sequence alignment
 //!    that skips silences and tolerates small differences) and warp it, phone by phone, onto the
 //!    neutral take's frames.
-//! 4. PIEMS = warped expressive - neutral (eyelid markers ignored); EM-PCA over all of them
-//!    gives the basis; each take's PIEMS projected onto it is that take's trajectory.
+//! 4. PIEMS = warped expressive - neutral (eyelid markers ignored) over the spoken span of each
+//!    take (first phone to last phone: leading and trailing silences carry no phonemes to align);
+//!    EM-PCA over all of them gives the basis; each take's PIEMS projected onto it is that
+//!    take's trajectory.
 
 pub mod align;
 pub mod empca;
@@ -97,7 +99,9 @@ pub struct Pair {
     pub map: TimeMap,
     /// Phones matched, and the lengths of the two sequences.
     pub matched: (usize, usize, usize),
-    /// Frames (the neutral take's).
+    /// First neutral frame of the PIEMS (the first phone's; leading silence is left out).
+    pub start: usize,
+    /// PIEMS frames (neutral frames from `start`, up to the last phone's end).
     pub frames: usize,
     /// PIEMS, frames x model markers x 3, NaN = missing (only with `keep_piems`).
     pub piems: Vec<f32>,
@@ -434,13 +438,18 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
                 e.take.duration_s(),
             );
             let piems = subtract(&n.take, &e.take, &map, &model_idx);
-            *summary.frames.entry(emotion.clone()).or_default() += n.take.frames();
+            // Only the spoken span is phoneme-aligned: leading and trailing silences are left out.
+            let (start, end) = spoken_span(&n.phones, rate, n.take.frames());
+            let width = model_idx.len() * 3;
+            let piems = piems[start * width..end * width].to_vec();
+            *summary.frames.entry(emotion.clone()).or_default() += end - start;
             pairs.push(Pair {
                 emotion: emotion.clone(),
                 utterance: utt.clone(),
                 map,
                 matched: (matches.len(), n.phones.len(), e.phones.len()),
-                frames: n.take.frames(),
+                start,
+                frames: end - start,
                 piems: Vec::new(),
             });
             columns.push(piems);
@@ -619,6 +628,15 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     })
 }
 
+/// Neutral frames from the first phone's start to the last phone's end.
+fn spoken_span(phones: &[Phone], rate: f64, frames: usize) -> (usize, usize) {
+    let first = phones.first().map_or(0.0, |p| p.start);
+    let last = phones.last().map_or(0.0, |p| p.end);
+    let start = ((first * rate).floor() as usize).min(frames);
+    let end = ((last * rate).ceil() as usize).clamp(start, frames);
+    (start, end)
+}
+
 /// Puts a take's markers into `labels` order; `Err((missing, extra))` when the sets differ.
 fn reorder(take: Take, labels: &[String]) -> std::result::Result<Take, (Vec<String>, Vec<String>)> {
     let missing: Vec<String> = labels
@@ -691,8 +709,16 @@ fn load_rig_reference(path: &Path) -> Option<(Vec<String>, Vec<[f32; 3]>)> {
     Some((stable, by_label))
 }
 
+/// Frames either side of a squeezed-out pause over which PIEMS are bridged.
+const SQUEEZE_BRIDGE_FRAMES: usize = 4;
+
 /// PIEMS of one pair on the neutral take's frames: the expressive take sampled at the mapped
 /// instants (linear between frames) minus the neutral take; NaN where either is missing.
+///
+/// Where the expressive take pauses between two words the neutral take runs together, the warp
+/// skips the pause and the warped articulation jumps (the mouth had moved during the pause);
+/// that jump is speech, not expression, so the PIEMS are bridged linearly over a few frames
+/// either side of it.
 pub fn subtract(neutral: &Take, expr: &Take, map: &TimeMap, markers: &[usize]) -> Vec<f32> {
     let rate = neutral.rate_hz;
     let frames = neutral.frames();
@@ -719,6 +745,27 @@ pub fn subtract(neutral: &Take, expr: &Take, map: &TimeMap, markers: &[usize]) -
                     e0[i] + a * (e1[i] - e0[i])
                 };
                 o[3 * k + ax] = e - nf[i];
+            }
+        }
+    }
+    let width = markers.len() * 3;
+    for t in map.squeezes() {
+        let c = (t * rate).round() as usize;
+        let (a, b) = (
+            c.saturating_sub(SQUEEZE_BRIDGE_FRAMES),
+            (c + SQUEEZE_BRIDGE_FRAMES).min(frames.saturating_sub(1)),
+        );
+        if b <= a + 1 {
+            continue;
+        }
+        for i in 0..width {
+            let (va, vb) = (out[a * width + i], out[b * width + i]);
+            if !(va.is_finite() && vb.is_finite()) {
+                continue;
+            }
+            for f in a + 1..b {
+                let u = (f - a) as f32 / (b - a) as f32;
+                out[f * width + i] = va + u * (vb - va);
             }
         }
     }

@@ -1,0 +1,75 @@
+//! The real-time contract, proven: after start, a synthesis step allocates nothing.
+//! This test binary counts every allocation made on the thread that runs the steps.
+
+use expressd::synthesis::{Engine, PatchParams};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static COUNT: Cell<usize> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        COUNT.with(|c| c.set(c.get() + 1));
+        // SAFETY: forwarding the caller's layout to the system allocator unchanged.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: `p` came from `System.alloc` with this layout (see `alloc`).
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        COUNT.with(|c| c.set(c.get() + 1));
+        // SAFETY: `p` came from this allocator with layout `l`; forwarded unchanged.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static A: Counting = Counting;
+
+fn allocations() -> usize {
+    COUNT.with(|c| c.get())
+}
+
+#[test]
+fn engine_step_allocates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(dir.path(), 12, 5, false, false).unwrap();
+    let model = expressd::analysis::analyze(dir.path(), &Default::default())
+        .unwrap()
+        .model;
+    let emotions: Vec<String> = vec!["happy".into(), "angry".into(), "sad".into()];
+    let mut engine = Engine::new(&model, &emotions, PatchParams::default(), 7).unwrap();
+    let weights = [0.7f32, 0.2, 0.0];
+    let mut sink = 0.0f32;
+    // Warm up past several patches, then count.
+    for _ in 0..200 {
+        sink += engine.step(&weights)[0];
+    }
+    let before = allocations();
+    for k in 0..50_000 {
+        let w = [
+            (k % 100) as f32 / 100.0,
+            0.3,
+            if k % 2 == 0 { 0.5 } else { 0.0 },
+        ];
+        sink += engine.step(&w)[5];
+    }
+    let after = allocations();
+    // The counter itself works: one allocation is seen.
+    let probe = allocations();
+    let v = std::hint::black_box(vec![1u8; 64]);
+    assert!(allocations() > probe);
+    drop(v);
+    assert!(sink.is_finite());
+    assert_eq!(
+        after - before,
+        0,
+        "engine.step allocated {} times in 50,000 frames",
+        after - before
+    );
+}
