@@ -10,9 +10,12 @@
 //! - [`analysis`]: the paper's section 4, corpus to PIEES [`model::Model`];
 //! - [`plot`]: the eigen-space as the paper's figures 5 and 6 show it;
 //! - [`synthesis`]: the paper's sections 5 and 6, patch-based sampling and intensity;
+//! - [`rig`]: markers to blend-shape weights (ARKit's 52), the bounded solver and rig fitting;
 //! - [`stabilise`], [`geometry`], [`shapes`]: head stabilisation, rigid fits, ARKit names;
 //! - [`inspect`]: what `expressd inspect` prints.
 #![deny(missing_docs)]
+// Numeric kernels index several arrays in step; index loops read clearer there than zips.
+#![allow(clippy::needless_range_loop)]
 
 pub mod analysis;
 pub mod error;
@@ -23,6 +26,7 @@ pub mod inspect;
 pub mod model;
 pub mod performer;
 pub mod plot;
+pub mod rig;
 pub mod shapes;
 pub mod stabilise;
 pub mod synthesis;
@@ -68,6 +72,17 @@ fn extra_inspectors(path: &std::path::Path, bytes: &[u8]) -> Result<Option<inspe
             Ok(Some(inspect::Report {
                 json,
                 text: m.summary(),
+                warnings: Vec::new(),
+            }))
+        }
+        Some(rig::FORMAT) => {
+            let r = rig::Rig::from_slice(bytes).map_err(|e| e.in_file(path))?;
+            let json = serde_json::json!({
+                "kind": "rig", "markers": r.markers.len(), "shapes": r.shapes, "stable_markers": r.stable_markers,
+            });
+            Ok(Some(inspect::Report {
+                json,
+                text: r.summary(),
                 warnings: Vec::new(),
             }))
         }

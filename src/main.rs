@@ -89,6 +89,37 @@ enum Cmd {
         /// Output C3D.
         #[arg(short, long)]
         output: PathBuf,
+        /// Rig for `--weights`.
+        #[arg(long, requires = "weights")]
+        rig: Option<PathBuf>,
+        /// Also write the synthesized take's blend-shape weights (CSV).
+        #[arg(long, requires = "rig")]
+        weights: Option<PathBuf>,
+        /// Naming of the weight columns: arkit, unreal or raw.
+        #[arg(long, default_value = "arkit")]
+        naming: String,
+    },
+    /// Markers to blend-shape weights for a whole take.
+    Solve {
+        /// Rig file.
+        #[arg(long)]
+        rig: PathBuf,
+        /// The take (C3D).
+        take: PathBuf,
+        /// Weights CSV to write.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Naming of the columns: arkit, unreal or raw.
+        #[arg(long, default_value = "arkit")]
+        naming: String,
+        /// Rename table: lines `shape,name`.
+        #[arg(long)]
+        rename: Option<PathBuf>,
+    },
+    /// Rigs.
+    Rig {
+        #[command(subcommand)]
+        cmd: RigCmd,
     },
     /// The main job on built-in defaults.
     Demo {
@@ -102,6 +133,68 @@ enum Cmd {
         #[arg(long, default_value = "127.0.0.1:39539")]
         osc: String,
     },
+}
+
+#[derive(Subcommand)]
+enum RigCmd {
+    /// Learn a rig from takes recorded with known weights.
+    Fit {
+        /// Pairs TAKE.c3d:WEIGHTS.csv.
+        #[arg(required = true)]
+        pairs: Vec<String>,
+        /// Rig file to write.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Markers rigid with the skull (default: labels naming temples, ears, nose bridge, upper forehead).
+        #[arg(long, num_args = 1..)]
+        stable: Option<Vec<String>>,
+    },
+}
+
+fn naming(
+    preset: &str,
+    rename: Option<&PathBuf>,
+    shapes: &[String],
+) -> expressd::Result<Vec<String>> {
+    use expressd::rig::naming;
+    let p: naming::Preset = preset.parse().map_err(expressd::Error::Usage)?;
+    let renames = match rename {
+        Some(path) => {
+            let text = std::fs::read_to_string(path).map_err(|e| expressd::Error::read(path, e))?;
+            naming::parse_renames(&text, shapes).map_err(|e| e.in_file(path))?
+        }
+        None => Default::default(),
+    };
+    Ok(naming::output_names(shapes, p, &renames))
+}
+
+fn write_weights(
+    path: &std::path::Path,
+    names: &[String],
+    weights: &[Vec<f64>],
+    rate: f64,
+    first: u32,
+) -> expressd::Result<()> {
+    expressd::formats::csv::write_frames(path, names, weights.len(), rate, first, |f, row| {
+        row.extend_from_slice(&weights[f])
+    })
+}
+
+fn solve_file(
+    rig_path: &std::path::Path,
+    take_path: &std::path::Path,
+    take: &expressd::formats::Take,
+) -> expressd::Result<(expressd::rig::Rig, Vec<Vec<f64>>, usize)> {
+    let rig = expressd::rig::Rig::load(rig_path)?;
+    let (w, held) =
+        expressd::rig::solve::solve_take(&rig, take, Default::default()).map_err(|missing| {
+            expressd::Error::input(
+                take_path,
+                "POINT:LABELS",
+                format!("lacks {} of the rig's markers: {missing:?}", missing.len()),
+            )
+        })?;
+    Ok((rig, w, held))
 }
 
 fn run(cli: Cli) -> expressd::Result<()> {
@@ -178,7 +271,7 @@ fn run(cli: Cli) -> expressd::Result<()> {
             println!("wrote {}", output.display());
             Ok(())
         }
-        Cmd::Synth { model, neutral, expression, intensity, seed, rate, output } => {
+        Cmd::Synth { model, neutral, expression, intensity, seed, rate, output, rig, weights, naming: preset } => {
             use expressd::synthesis::{synthesize, Intensity, SynthOptions};
             let m = expressd::model::Model::load(&model)?;
             let take = expressd::formats::read_c3d_file(&neutral)?.take;
@@ -222,6 +315,60 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 eprintln!("warning: {} frames had too few stable markers to place the expression; left neutral", r.unfitted);
             }
             println!("wrote {} ({} frames at {} Hz)", output.display(), r.take.frames(), r.take.rate_hz);
+            if let (Some(rig_path), Some(wpath)) = (rig, weights) {
+                let (rig, w, held) = solve_file(&rig_path, &output, &r.take)?;
+                let names = naming(&preset, None, &rig.shapes)?;
+                write_weights(&wpath, &names, &w, r.take.rate_hz, r.take.first_frame)?;
+                if held > 0 {
+                    eprintln!("warning: {held} frames had too few stable markers; weights held from the frame before");
+                }
+                println!("wrote {} ({} shapes)", wpath.display(), names.len());
+            }
+            Ok(())
+        }
+        Cmd::Solve { rig, take, output, naming: preset, rename } => {
+            let t = expressd::formats::read_c3d_file(&take)?.take;
+            let (r, w, held) = solve_file(&rig, &take, &t)?;
+            let names = naming(&preset, rename.as_ref(), &r.shapes)?;
+            write_weights(&output, &names, &w, t.rate_hz, t.first_frame)?;
+            if held > 0 {
+                eprintln!("warning: {held} frames had too few stable markers; weights held from the frame before");
+            }
+            println!("wrote {} ({} frames x {} shapes)", output.display(), w.len(), names.len());
+            Ok(())
+        }
+        Cmd::Rig { cmd: RigCmd::Fit { pairs, output, stable } } => {
+            use expressd::rig::fit::{fit_rig, read_weights_csv, TrainingTake};
+            let mut takes = Vec::new();
+            for p in &pairs {
+                let (c3d, csv) = p.rsplit_once(':').ok_or_else(|| {
+                    expressd::Error::Usage(format!("{p:?}: give each take as TAKE.c3d:WEIGHTS.csv"))
+                })?;
+                let (c3d, csv) = (PathBuf::from(c3d), PathBuf::from(csv));
+                let take = expressd::formats::read_c3d_file(&c3d)?.take;
+                let text = std::fs::read_to_string(&csv).map_err(|e| expressd::Error::read(&csv, e))?;
+                let (shapes, weights) = read_weights_csv(&text).map_err(|e| e.in_file(&csv))?;
+                if weights.len() != take.frames() {
+                    return Err(expressd::Error::input(
+                        &csv,
+                        "",
+                        format!("{} rows, but {} has {} frames", weights.len(), c3d.display(), take.frames()),
+                    ));
+                }
+                takes.push(TrainingTake { take, shapes, weights });
+            }
+            let rep = fit_rig(&takes, stable.as_deref())?;
+            rep.rig.save(&output)?;
+            println!(
+                "fitted {} shapes over {} markers from {} frames: residual {:.3} mm rms (worst marker {} at {:.3} mm)",
+                rep.rig.shapes.len(),
+                rep.rig.markers.len(),
+                rep.frames,
+                rep.rms_mm,
+                rep.worst_marker.0,
+                rep.worst_marker.1
+            );
+            println!("wrote {}", output.display());
             Ok(())
         }
         Cmd::Demo { .. } => Err(expressd::Error::Other(

@@ -73,3 +73,32 @@ fn engine_step_allocates_nothing() {
         after - before
     );
 }
+
+#[test]
+fn solver_frame_allocates_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(dir.path(), 2, 9, false, false).unwrap();
+    let rig = expressd::rig::Rig::load(&dir.path().join("rig.json")).unwrap();
+    let take = expressd::formats::read_c3d_file(&dir.path().join("angry/utt002.c3d"))
+        .unwrap()
+        .take;
+    let mut s = expressd::rig::solve::Solver::new(&rig, &take.labels, Default::default()).unwrap();
+    for f in 0..10 {
+        s.solve_frame(take.frame(f));
+    }
+    let before = allocations();
+    let mut sink = 0.0;
+    for k in 0..20_000 {
+        // Occlusions come and go in the take, so the visible set changes too.
+        s.solve_frame(take.frame(k % take.frames()));
+        sink += s.weights()[17];
+    }
+    let after = allocations();
+    assert!(sink.is_finite());
+    assert_eq!(
+        after - before,
+        0,
+        "solve_frame allocated {} times in 20,000 frames",
+        after - before
+    );
+}

@@ -2,6 +2,7 @@
 
 pub mod alignment;
 pub mod c3d;
+pub mod csv;
 pub mod htk;
 pub mod take;
 pub mod textgrid;

@@ -21,7 +21,6 @@ use emotion::{style, ExpressionTrack, EMOTIONS};
 use face::{Face, Region, MARKERS};
 use rand::Rand;
 use speech::{Articulation, TimedPhone, Viseme, SIL};
-use std::fmt::Write as _;
 use std::path::Path;
 
 /// Capture rate, Hz (the paper's VICON system ran at 120 Hz).
@@ -424,31 +423,18 @@ fn time_phones(
     (phones, segs, end)
 }
 
-/// Writes a CSV of per-frame values: `frame,time_s,<columns>`, frames numbered from 1 as in C3D.
+/// Writes a CSV of per-frame values at the performer's rate (see [`crate::formats::csv`]).
 pub fn write_frames_csv(
     path: &Path,
     columns: &[String],
     rows: usize,
     values: impl Fn(usize, &mut Vec<f32>),
 ) -> Result<()> {
-    let mut s = String::with_capacity(rows * (columns.len() * 8 + 16));
-    s.push_str("frame,time_s");
-    for c in columns {
-        s.push(',');
-        s.push_str(c);
-    }
-    s.push('\n');
-    let mut row = Vec::with_capacity(columns.len());
-    for f in 0..rows {
-        row.clear();
-        values(f, &mut row);
-        let _ = write!(s, "{},{:.6}", f + 1, f as f64 / RATE_HZ);
-        for v in &row {
-            let _ = write!(s, ",{v:.4}");
-        }
-        s.push('\n');
-    }
-    std::fs::write(path, s).map_err(|e| Error::write(path, e))
+    crate::formats::csv::write_frames(path, columns, rows, RATE_HZ, 1, |f, row| {
+        let mut v = Vec::new();
+        values(f, &mut v);
+        row.extend(v.iter().map(|&x| x as f64));
+    })
 }
 
 /// What `expressd corpus` wrote.

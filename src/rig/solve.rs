@@ -1,0 +1,625 @@
+//! The per-frame solver (SPEC section 5):
+//!
+//! `min |B w - d|^2 + lambda |w|^2 + mu |w - w_prev|^2` subject to `0 <= w <= 1`,
+//!
+//! where `d` is the frame's marker displacement from the rig's neutral after head stabilisation
+//! on the rig's stable markers, and the rows of markers missing this frame are dropped.
+//!
+//! `lambda` is applied in proportion to how much of each shape's displacement the visible
+//! markers see (`lambda_i = lambda * |B_i visible|^2 / |B_i|^2`; with every marker visible this
+//! is exactly `lambda |w|^2`): a shape whose markers have all vanished is then held by the
+//! temporal term instead of being pulled to zero in a frame.
+//!
+//! Method: primal-dual active-set steps on the normal equations `H = B^T B + diag(lambda_i + mu)`,
+//! warm-started from the previous frame's bound sets (usually two or three solves a frame), with
+//! a bounded-variable least squares (Stark and Parker's BVLS) finish whenever those do not
+//! settle, so the answer always meets the KKT conditions. `B^T B` over visible rows
+//! is kept as the full product minus the missing rows (rank updates, not a new product), and
+//! the Cholesky factor of the free block is cached while neither the free set nor the visible
+//! set changes. Every buffer is allocated in [`Solver::new`]: solving a frame allocates nothing.
+
+use super::Rig;
+use crate::geometry::Rigid;
+use crate::stabilise::Stabiliser;
+
+/// Regularisation and iteration settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverParams {
+    /// Weight of `|w|^2`, mm^2: keeps shapes the markers barely see from taking up residuals.
+    pub lambda: f64,
+    /// Weight of `|w - w_prev|^2`, mm^2. Shapes whose markers all vanish hold their value.
+    pub mu: f64,
+    /// Active-set iterations per frame (each frees or fixes one variable).
+    pub max_iter: usize,
+}
+
+impl Default for SolverParams {
+    fn default() -> Self {
+        SolverParams {
+            // Chosen on performer takes: smaller lets weakly-seen shapes (tongueOut, eye looks)
+            // soak up what the linear rig cannot explain; larger shrinks the strong shapes.
+            lambda: 3.0,
+            mu: 1.0,
+            max_iter: 200,
+        }
+    }
+}
+
+/// Active-set iterations that may free several variables at once before switching to one at a time.
+const BLOCK_ITERATIONS: usize = 6;
+/// Primal-dual active-set steps tried before falling back to BVLS.
+const PDAS_ITERATIONS: usize = 8;
+
+const FREE: u8 = 0;
+const LOWER: u8 = 1;
+const UPPER: u8 = 2;
+
+/// What happened to a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameOutcome {
+    /// Solved.
+    Solved,
+    /// Too few stable markers to find the head: the previous weights are held.
+    Held,
+}
+
+/// A warm-started bounded least-squares solver for one rig and one take layout.
+#[derive(Debug, Clone)]
+pub struct Solver {
+    n: usize,
+    m: usize,
+    p: SolverParams,
+    /// B, row-major: row r (a marker coordinate) holds n shape entries.
+    b: Vec<f64>,
+    neutral: Vec<f64>,
+    /// Rig marker -> take marker index.
+    idx: Vec<usize>,
+    h_full: Vec<f64>,
+    h: Vec<f64>,
+    /// Per-shape `lambda_i + mu` on the diagonal.
+    diag: Vec<f64>,
+    visible: Vec<bool>,
+    visible_gen: u64,
+    stab: Stabiliser,
+    w: Vec<f64>,
+    state: Vec<u8>,
+    chol: Vec<f64>,
+    chol_free: Vec<usize>,
+    chol_gen: u64,
+    chol_valid: bool,
+    free: Vec<usize>,
+    g: Vec<f64>,
+    grad: Vec<f64>,
+    rhs: Vec<f64>,
+    sol: Vec<f64>,
+    d: Vec<f64>,
+    pose: Option<Rigid>,
+    iterations: usize,
+    refactors: u64,
+    pdas_converged: bool,
+    /// Internal position -> rig shape index.
+    order: Vec<usize>,
+    /// The weights in rig order.
+    w_rig: Vec<f64>,
+}
+
+impl Solver {
+    /// A solver for `rig` on takes whose marker labels are `labels`.
+    pub fn new(rig: &Rig, labels: &[String], p: SolverParams) -> Result<Self, Vec<String>> {
+        let idx = rig.marker_map(labels)?;
+        let n = rig.shapes.len();
+        let m = rig.markers.len();
+        let rows = 3 * m;
+        // Internally, shapes go strongest first: strong shapes stay free frame after frame, so
+        // the factor's leading rows survive changes among the weak ones (see `factor_free`).
+        let energy: Vec<f64> = rig
+            .basis
+            .iter()
+            .map(|c| c.iter().map(|v| v * v).sum())
+            .collect();
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| energy[b].total_cmp(&energy[a]));
+        let mut b = vec![0.0; rows * n];
+        for (k, &s) in order.iter().enumerate() {
+            for r in 0..rows {
+                b[r * n + k] = rig.basis[s][r];
+            }
+        }
+        let mut h_full = vec![0.0; n * n];
+        for r in 0..rows {
+            let row = &b[r * n..(r + 1) * n];
+            for i in 0..n {
+                if row[i] == 0.0 {
+                    continue;
+                }
+                for j in 0..n {
+                    h_full[i * n + j] += row[i] * row[j];
+                }
+            }
+        }
+        let mut st_idx = Vec::new();
+        let mut st_ref = Vec::new();
+        for l in &rig.stable_markers {
+            if let Some(k) = rig.markers.iter().position(|x| x == l) {
+                st_idx.push(idx[k]);
+                st_ref.push([
+                    rig.neutral[3 * k] as f32,
+                    rig.neutral[3 * k + 1] as f32,
+                    rig.neutral[3 * k + 2] as f32,
+                ]);
+            }
+        }
+        Ok(Solver {
+            n,
+            m,
+            p,
+            b,
+            neutral: rig.neutral.clone(),
+            idx,
+            h: h_full.clone(),
+            diag: vec![p.lambda + p.mu; n],
+            h_full,
+            visible: vec![true; m],
+            visible_gen: 0,
+            stab: Stabiliser::new(st_idx, st_ref),
+            w: vec![0.0; n],
+            state: vec![LOWER; n],
+            chol: vec![0.0; n * n],
+            chol_free: Vec::with_capacity(n),
+            chol_gen: u64::MAX,
+            chol_valid: false,
+            free: Vec::with_capacity(n),
+            g: vec![0.0; n],
+            grad: vec![0.0; n],
+            rhs: vec![0.0; n],
+            sol: vec![0.0; n],
+            d: vec![0.0; rows],
+            pose: None,
+            iterations: 0,
+            refactors: 0,
+            pdas_converged: false,
+            order,
+            w_rig: vec![0.0; n],
+        })
+    }
+
+    /// The current weights (rig shape order).
+    pub fn weights(&self) -> &[f64] {
+        &self.w_rig
+    }
+
+    /// The head pose found for the last frame (face frame -> world), if any.
+    pub fn pose(&self) -> Option<Rigid> {
+        self.pose
+    }
+
+    /// Active-set iterations used by the last frame.
+    pub fn iterations(&self) -> usize {
+        self.iterations
+    }
+
+    /// Cholesky factorisations so far (the cache's misses).
+    pub fn refactors(&self) -> u64 {
+        self.refactors
+    }
+
+    /// Forgets the previous frame (the next frame starts from zero weights).
+    pub fn reset(&mut self) {
+        self.w.fill(0.0);
+        self.w_rig.fill(0.0);
+        self.state.fill(LOWER);
+    }
+
+    /// Solves one frame of the take (world frame, mm, NaN = missing). Allocates nothing.
+    pub fn solve_frame(&mut self, frame: &[f32]) -> FrameOutcome {
+        let Some(to_face) = self.stab.fit(frame) else {
+            self.pose = None;
+            self.iterations = 0;
+            return FrameOutcome::Held;
+        };
+        self.pose = Some(to_face.inverse());
+        let mut changed = false;
+        for k in 0..self.m {
+            let t = self.idx[k];
+            let p = [frame[3 * t], frame[3 * t + 1], frame[3 * t + 2]];
+            let vis = p.iter().all(|v| v.is_finite());
+            if vis != self.visible[k] {
+                self.visible[k] = vis;
+                changed = true;
+            }
+            if vis {
+                let q = to_face.apply(p);
+                for a in 0..3 {
+                    self.d[3 * k + a] = q[a] as f64 - self.neutral[3 * k + a];
+                }
+            } else {
+                self.d[3 * k..3 * k + 3].fill(0.0);
+            }
+        }
+        if changed {
+            self.rebuild_h();
+        }
+        self.solve_displacement();
+        FrameOutcome::Solved
+    }
+
+    /// Solves for a displacement already in the face frame (`3M`, rig marker order; NaN rows are
+    /// dropped). Allocates nothing.
+    pub fn solve_face(&mut self, disp: &[f64]) {
+        let mut changed = false;
+        for k in 0..self.m {
+            let vis = disp[3 * k..3 * k + 3].iter().all(|v| v.is_finite());
+            if vis != self.visible[k] {
+                self.visible[k] = vis;
+                changed = true;
+            }
+            for a in 0..3 {
+                self.d[3 * k + a] = if vis { disp[3 * k + a] } else { 0.0 };
+            }
+        }
+        if changed {
+            self.rebuild_h();
+        }
+        self.solve_displacement();
+    }
+
+    fn rebuild_h(&mut self) {
+        let n = self.n;
+        self.h.copy_from_slice(&self.h_full);
+        for k in 0..self.m {
+            if self.visible[k] {
+                continue;
+            }
+            for r in 3 * k..3 * k + 3 {
+                let row = &self.b[r * n..(r + 1) * n];
+                for i in 0..n {
+                    if row[i] == 0.0 {
+                        continue;
+                    }
+                    for j in 0..n {
+                        self.h[i * n + j] -= row[i] * row[j];
+                    }
+                }
+            }
+        }
+        for i in 0..n {
+            let full = self.h_full[i * n + i];
+            let seen = if full > 0.0 {
+                (self.h[i * n + i] / full).clamp(0.0, 1.0)
+            } else {
+                1.0
+            };
+            self.diag[i] = self.p.lambda * seen + self.p.mu;
+        }
+        self.visible_gen += 1;
+    }
+
+    fn solve_displacement(&mut self) {
+        let n = self.n;
+        let mu = self.p.mu;
+        // g = B^T d + mu w_prev (missing rows of d are zero).
+        self.g.fill(0.0);
+        for (row, &dr) in self.b.chunks_exact(n).zip(&self.d) {
+            if dr == 0.0 {
+                continue;
+            }
+            for (g, &b) in self.g.iter_mut().zip(row) {
+                *g += b * dr;
+            }
+        }
+        for i in 0..n {
+            self.g[i] += mu * self.w[i];
+        }
+        // Start from the previous solution and its bound set (feasible).
+        for i in 0..n {
+            self.w[i] = self.w[i].clamp(0.0, 1.0);
+            if self.state[i] == LOWER {
+                self.w[i] = 0.0;
+            } else if self.state[i] == UPPER {
+                self.w[i] = 1.0;
+            }
+        }
+        let pdas = self.primal_dual();
+        let tol = 1e-9;
+        let mut it = pdas;
+        if self.pdas_converged {
+            self.iterations = it;
+            self.publish();
+            return;
+        }
+        // The primal-dual steps did not settle: finish with BVLS from the feasible point.
+        for i in 0..n {
+            self.w[i] = self.w[i].clamp(0.0, 1.0);
+            if self.state[i] == LOWER {
+                self.w[i] = 0.0;
+            } else if self.state[i] == UPPER {
+                self.w[i] = 1.0;
+            }
+        }
+        while it < self.p.max_iter {
+            it += 1;
+            self.free.clear();
+            for i in 0..n {
+                if self.state[i] == FREE {
+                    self.free.push(i);
+                }
+            }
+            // Free-block solve: H_FF w_F = g_F - H_FU * 1.
+            if !self.free.is_empty() {
+                self.factor_free();
+                self.free_rhs();
+                self.chol_solve();
+            }
+            // Step towards the free solution, stopping at the first bound it would cross.
+            let mut alpha = 1.0f64;
+            let mut hit = usize::MAX;
+            for (a, &i) in self.free.iter().enumerate() {
+                let target = self.sol[a];
+                let cur = self.w[i];
+                if target < 0.0 && target < cur {
+                    let s = cur / (cur - target);
+                    if s < alpha {
+                        alpha = s;
+                        hit = i;
+                    }
+                } else if target > 1.0 && target > cur {
+                    let s = (1.0 - cur) / (target - cur);
+                    if s < alpha {
+                        alpha = s;
+                        hit = i;
+                    }
+                }
+            }
+            for (a, &i) in self.free.iter().enumerate() {
+                self.w[i] += alpha * (self.sol[a] - self.w[i]);
+            }
+            if hit != usize::MAX {
+                // Fix the variable that hit its bound (and any that reached one too).
+                for a in 0..self.free.len() {
+                    let i = self.free[a];
+                    if i == hit || self.w[i] <= tol || self.w[i] >= 1.0 - tol {
+                        if self.w[i] <= 0.5 {
+                            self.w[i] = 0.0;
+                            self.state[i] = LOWER;
+                        } else {
+                            self.w[i] = 1.0;
+                            self.state[i] = UPPER;
+                        }
+                    }
+                }
+                continue;
+            }
+            // Optimal on the free set: free bound variables whose multipliers have the wrong
+            // sign. All of them at once while that makes progress (most frames then need two or
+            // three solves); after `BLOCK_ITERATIONS`, one at a time, as BVLS does, which
+            // cannot cycle.
+            self.gradient();
+            let block = it <= BLOCK_ITERATIONS;
+            let mut worst = 1e-12;
+            let mut release = usize::MAX;
+            let mut released = 0;
+            for i in 0..n {
+                let v = match self.state[i] {
+                    LOWER => -self.grad[i],
+                    UPPER => self.grad[i],
+                    _ => 0.0,
+                };
+                if block && v > 1e-12 {
+                    self.state[i] = FREE;
+                    released += 1;
+                } else if v > worst {
+                    worst = v;
+                    release = i;
+                }
+            }
+            if released == 0 {
+                if release == usize::MAX {
+                    break;
+                }
+                self.state[release] = FREE;
+            }
+        }
+        self.iterations = it;
+        self.publish();
+    }
+
+    fn publish(&mut self) {
+        for (k, &s) in self.order.iter().enumerate() {
+            self.w_rig[s] = self.w[k];
+        }
+    }
+
+    /// Primal-dual active set steps (Hintermuller, Ito and Kunisch 2002): bound sets from
+    /// `w - grad / H_ii`, an exact solve on the free set, repeated until the sets settle. From a
+    /// warm start this usually takes two or three solves. Returns the iterations used and sets
+    /// `pdas_converged` when the result satisfies the KKT conditions.
+    fn primal_dual(&mut self) -> usize {
+        let n = self.n;
+        self.pdas_converged = false;
+        let mut it = 0;
+        while it < PDAS_ITERATIONS {
+            it += 1;
+            self.free.clear();
+            for i in 0..n {
+                if self.state[i] == FREE {
+                    self.free.push(i);
+                }
+            }
+            if !self.free.is_empty() {
+                self.factor_free();
+                self.free_rhs();
+                self.chol_solve();
+            }
+            for i in 0..n {
+                self.w[i] = match self.state[i] {
+                    LOWER => 0.0,
+                    UPPER => 1.0,
+                    _ => 0.0,
+                };
+            }
+            for (a, &i) in self.free.iter().enumerate() {
+                self.w[i] = self.sol[a];
+            }
+            self.gradient();
+            let mut changed = false;
+            for i in 0..n {
+                let z = self.w[i] - self.grad[i] / (self.h[i * n + i] + self.diag[i]);
+                let s = if z < 0.0 {
+                    LOWER
+                } else if z > 1.0 {
+                    UPPER
+                } else {
+                    FREE
+                };
+                if s != self.state[i] {
+                    self.state[i] = s;
+                    changed = true;
+                }
+            }
+            if !changed {
+                // Settled: free values lie inside the box and bound multipliers have the right sign.
+                self.pdas_converged = self.w.iter().all(|w| (0.0..=1.0).contains(w));
+                break;
+            }
+        }
+        it
+    }
+
+    /// Right-hand side of the free-block system: `g_F - H_FU * 1`.
+    fn free_rhs(&mut self) {
+        let n = self.n;
+        for (a, &i) in self.free.iter().enumerate() {
+            self.rhs[a] = self.g[i];
+        }
+        for j in 0..n {
+            if self.state[j] != UPPER {
+                continue;
+            }
+            for (a, &i) in self.free.iter().enumerate() {
+                self.rhs[a] -= self.h[i * n + j];
+            }
+        }
+    }
+
+    /// `grad = H w - g` with the regularised diagonal.
+    fn gradient(&mut self) {
+        let n = self.n;
+        for i in 0..n {
+            self.grad[i] = self.diag[i] * self.w[i] - self.g[i];
+        }
+        // H is symmetric: add w_j times row j for the (few) nonzero weights.
+        for (j, row) in self.h.chunks_exact(n).enumerate() {
+            let wj = self.w[j];
+            if wj == 0.0 {
+                continue;
+            }
+            for (gr, &h) in self.grad.iter_mut().zip(row) {
+                *gr += h * wj;
+            }
+        }
+    }
+
+    fn factor_free(&mut self) {
+        let same_h = self.chol_valid && self.chol_gen == self.visible_gen;
+        if same_h && self.chol_free == self.free {
+            return;
+        }
+        // Rows of the factor depend only on the free variables up to their own: the rows of a
+        // shared leading run of the (sorted) free list are kept.
+        let keep = if same_h {
+            self.free
+                .iter()
+                .zip(&self.chol_free)
+                .take_while(|(a, b)| a == b)
+                .count()
+        } else {
+            0
+        };
+        let n = self.n;
+        let f = self.free.len();
+        for a in keep..f {
+            let ha = self.free[a] * n;
+            for c in 0..=a {
+                let mut v = self.h[ha + self.free[c]];
+                if a == c {
+                    v += self.diag[self.free[a]];
+                }
+                let (ra, rc) = (&self.chol[a * n..a * n + c], &self.chol[c * n..c * n + c]);
+                v -= ra.iter().zip(rc).map(|(x, y)| x * y).sum::<f64>();
+                if a == c {
+                    self.chol[a * n + a] = v.max(1e-300).sqrt();
+                } else {
+                    self.chol[a * n + c] = v / self.chol[c * n + c];
+                }
+            }
+        }
+        self.chol_free.clear();
+        self.chol_free.extend_from_slice(&self.free);
+        self.chol_gen = self.visible_gen;
+        self.chol_valid = true;
+        self.refactors += 1;
+    }
+
+    fn chol_solve(&mut self) {
+        let n = self.n;
+        let f = self.free.len();
+        for a in 0..f {
+            let dot: f64 = self.chol[a * n..a * n + a]
+                .iter()
+                .zip(&self.sol[..a])
+                .map(|(x, y)| x * y)
+                .sum();
+            self.sol[a] = (self.rhs[a] - dot) / self.chol[a * n + a];
+        }
+        // L^T x = y, by rows of L (contiguous) rather than its columns.
+        for k in (0..f).rev() {
+            let xk = self.sol[k] / self.chol[k * n + k];
+            self.sol[k] = xk;
+            for (s, &l) in self.sol[..k].iter_mut().zip(&self.chol[k * n..k * n + k]) {
+                *s -= l * xk;
+            }
+        }
+    }
+
+    /// The largest violation of the bounded problem's KKT conditions at the current weights:
+    /// stationarity on free variables, the multiplier's sign on bound ones, and feasibility.
+    /// (The previous frame's weights enter through `g`.)
+    pub fn kkt_violation(&mut self) -> f64 {
+        self.gradient();
+        let mut worst = 0.0f64;
+        for i in 0..self.n {
+            let w = self.w[i];
+            // The objective's gradient is twice `H w - g`.
+            let g = 2.0 * self.grad[i];
+            let v = if !(0.0..=1.0).contains(&w) {
+                f64::INFINITY
+            } else if w <= 0.0 {
+                (-g).max(0.0)
+            } else if w >= 1.0 {
+                g.max(0.0)
+            } else {
+                g.abs()
+            };
+            worst = worst.max(v);
+        }
+        worst
+    }
+}
+
+/// Solves every frame of a take; weights per frame (rig shape order) and the frames held.
+pub fn solve_take(
+    rig: &Rig,
+    take: &crate::formats::Take,
+    p: SolverParams,
+) -> Result<(Vec<Vec<f64>>, usize), Vec<String>> {
+    let mut s = Solver::new(rig, &take.labels, p)?;
+    let mut out = Vec::with_capacity(take.frames());
+    let mut held = 0;
+    for f in 0..take.frames() {
+        if s.solve_frame(take.frame(f)) == FrameOutcome::Held {
+            held += 1;
+        }
+        out.push(s.weights().to_vec());
+    }
+    Ok((out, held))
+}
