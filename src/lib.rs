@@ -12,6 +12,7 @@
 //! - [`synthesis`]: the paper's sections 5 and 6, patch-based sampling and intensity;
 //! - [`rig`]: markers to blend-shape weights (ARKit's 52), the bounded solver and rig fitting;
 //! - [`stabilise`], [`geometry`], [`shapes`]: head stabilisation, rigid fits, ARKit names;
+//! - [`live`]: the daemon, `replay` and `demo`;
 //! - [`inspect`]: what `expressd inspect` prints.
 #![deny(missing_docs)]
 // Numeric kernels index several arrays in step; index loops read clearer there than zips.
@@ -23,6 +24,7 @@ pub mod filter;
 pub mod formats;
 pub mod geometry;
 pub mod inspect;
+pub mod live;
 pub mod model;
 pub mod performer;
 pub mod plot;

@@ -121,9 +121,42 @@ enum Cmd {
         #[command(subcommand)]
         cmd: RigCmd,
     },
-    /// The main job on built-in defaults.
+    /// The live daemon: marker frames in, expression added, blend-shape weights out over OSC.
+    Serve {
+        /// Configuration file (see config/expressd.toml); defaults when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Validate the configuration and the files it names, then exit.
+        #[arg(long)]
+        check: bool,
+    },
+    /// Send a recorded take as a live MKF1 stream at its own rate.
+    Replay {
+        /// The take (C3D).
+        take: PathBuf,
+        /// Destination HOST:PORT.
+        #[arg(long)]
+        to: String,
+        /// Playback speed.
+        #[arg(long, default_value_t = 1.0)]
+        speed: f64,
+        /// Start again at the end.
+        #[arg(long = "loop")]
+        looping: bool,
+        /// Stream id.
+        #[arg(long, default_value_t = 0)]
+        stream_id: u32,
+        /// Fraction of frames not sent (for tests).
+        #[arg(long, default_value_t = 0.0)]
+        loss: f64,
+        /// Random extra delay per frame, up to this many ms (for tests).
+        #[arg(long, default_value_t = 0.0)]
+        jitter_ms: f64,
+    },
+    /// The main job on built-in defaults: replay built-in neutral speech into the daemon, add an
+    /// expression at a moving intensity, send VMC OSC.
     Demo {
-        /// How long to run, seconds.
+        /// How long to run, seconds (default: until Ctrl-C).
         #[arg(long)]
         seconds: Option<f64>,
         /// Emotion to add.
@@ -205,19 +238,33 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 eprintln!("warning: {}: {w}", file.display());
             }
             if json {
-                println!("{}", serde_json::to_string_pretty(&r.json).map_err(|e| expressd::Error::Other(e.to_string()))?);
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(&r.json)
+                        .map_err(|e| expressd::Error::Other(e.to_string()))?
+                );
             } else {
                 println!("{}: {}", file.display(), r.text);
             }
             Ok(())
         }
-        Cmd::Corpus { output, utterances, seed } => {
+        Cmd::Corpus {
+            output,
+            utterances,
+            seed,
+        } => {
             if utterances == 0 {
-                return Err(expressd::Error::Usage("--utterances must be at least 1".into()));
+                return Err(expressd::Error::Usage(
+                    "--utterances must be at least 1".into(),
+                ));
             }
             let t = std::time::Instant::now();
             let s = expressd::performer::write_corpus(&output, utterances, seed, true)?;
-            let per: Vec<String> = s.seconds.iter().map(|(e, secs)| format!("{e} {secs:.1} s")).collect();
+            let per: Vec<String> = s
+                .seconds
+                .iter()
+                .map(|(e, secs)| format!("{e} {secs:.1} s"))
+                .collect();
             println!(
                 "wrote {} takes ({} frames at 120 Hz) to {}: {} (in {:.1} s)",
                 s.takes,
@@ -228,11 +275,25 @@ fn run(cli: Cli) -> expressd::Result<()> {
             );
             Ok(())
         }
-        Cmd::Analyze { corpus, output, dims, tier, ignore, stable } => {
+        Cmd::Analyze {
+            corpus,
+            output,
+            dims,
+            tier,
+            ignore,
+            stable,
+        } => {
             if dims == 0 {
                 return Err(expressd::Error::Usage("--dims must be at least 1".into()));
             }
-            let opts = expressd::analysis::Options { dims, tier, ignore, stable, progress: true, ..Default::default() };
+            let opts = expressd::analysis::Options {
+                dims,
+                tier,
+                ignore,
+                stable,
+                progress: true,
+                ..Default::default()
+            };
             let t = std::time::Instant::now();
             let a = expressd::analysis::analyze(&corpus, &opts)?;
             a.model.save(&output)?;
@@ -271,7 +332,18 @@ fn run(cli: Cli) -> expressd::Result<()> {
             println!("wrote {}", output.display());
             Ok(())
         }
-        Cmd::Synth { model, neutral, expression, intensity, seed, rate, output, rig, weights, naming: preset } => {
+        Cmd::Synth {
+            model,
+            neutral,
+            expression,
+            intensity,
+            seed,
+            rate,
+            output,
+            rig,
+            weights,
+            naming: preset,
+        } => {
             use expressd::synthesis::{synthesize, Intensity, SynthOptions};
             let m = expressd::model::Model::load(&model)?;
             let take = expressd::formats::read_c3d_file(&neutral)?.take;
@@ -279,15 +351,23 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 return Err(expressd::Error::input(
                     &neutral,
                     "POINT:LABELS",
-                    format!("lacks {} of the model's markers: {missing:?}", missing.len()),
+                    format!(
+                        "lacks {} of the model's markers: {missing:?}",
+                        missing.len()
+                    ),
                 ));
             }
             let curve = match intensity.trim().parse::<f64>() {
                 Ok(v) if (0.0..=1.0).contains(&v) => Intensity::constant(&expression, v),
-                Ok(v) => return Err(expressd::Error::Usage(format!("--intensity {v} is outside 0..1"))),
+                Ok(v) => {
+                    return Err(expressd::Error::Usage(format!(
+                        "--intensity {v} is outside 0..1"
+                    )))
+                }
                 Err(_) => {
                     let p = PathBuf::from(&intensity);
-                    let text = std::fs::read_to_string(&p).map_err(|e| expressd::Error::read(&p, e))?;
+                    let text =
+                        std::fs::read_to_string(&p).map_err(|e| expressd::Error::read(&p, e))?;
                     Intensity::parse_csv(&text, &expression).map_err(|e| e.in_file(&p))?
                 }
             };
@@ -300,7 +380,16 @@ fn run(cli: Cli) -> expressd::Result<()> {
                     )));
                 }
             }
-            let r = synthesize(&m, &take, &curve, &SynthOptions { seed, rate_hz: rate, ..Default::default() })?;
+            let r = synthesize(
+                &m,
+                &take,
+                &curve,
+                &SynthOptions {
+                    seed,
+                    rate_hz: rate,
+                    ..Default::default()
+                },
+            )?;
             expressd::formats::write_c3d_file(&output, &r.take)?;
             for (e, s) in &r.stats {
                 println!(
@@ -314,7 +403,12 @@ fn run(cli: Cli) -> expressd::Result<()> {
             if r.unfitted > 0 {
                 eprintln!("warning: {} frames had too few stable markers to place the expression; left neutral", r.unfitted);
             }
-            println!("wrote {} ({} frames at {} Hz)", output.display(), r.take.frames(), r.take.rate_hz);
+            println!(
+                "wrote {} ({} frames at {} Hz)",
+                output.display(),
+                r.take.frames(),
+                r.take.rate_hz
+            );
             if let (Some(rig_path), Some(wpath)) = (rig, weights) {
                 let (rig, w, held) = solve_file(&rig_path, &output, &r.take)?;
                 let names = naming(&preset, None, &rig.shapes)?;
@@ -326,7 +420,13 @@ fn run(cli: Cli) -> expressd::Result<()> {
             }
             Ok(())
         }
-        Cmd::Solve { rig, take, output, naming: preset, rename } => {
+        Cmd::Solve {
+            rig,
+            take,
+            output,
+            naming: preset,
+            rename,
+        } => {
             let t = expressd::formats::read_c3d_file(&take)?.take;
             let (r, w, held) = solve_file(&rig, &take, &t)?;
             let names = naming(&preset, rename.as_ref(), &r.shapes)?;
@@ -334,10 +434,22 @@ fn run(cli: Cli) -> expressd::Result<()> {
             if held > 0 {
                 eprintln!("warning: {held} frames had too few stable markers; weights held from the frame before");
             }
-            println!("wrote {} ({} frames x {} shapes)", output.display(), w.len(), names.len());
+            println!(
+                "wrote {} ({} frames x {} shapes)",
+                output.display(),
+                w.len(),
+                names.len()
+            );
             Ok(())
         }
-        Cmd::Rig { cmd: RigCmd::Fit { pairs, output, stable } } => {
+        Cmd::Rig {
+            cmd:
+                RigCmd::Fit {
+                    pairs,
+                    output,
+                    stable,
+                },
+        } => {
             use expressd::rig::fit::{fit_rig, read_weights_csv, TrainingTake};
             let mut takes = Vec::new();
             for p in &pairs {
@@ -346,16 +458,26 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 })?;
                 let (c3d, csv) = (PathBuf::from(c3d), PathBuf::from(csv));
                 let take = expressd::formats::read_c3d_file(&c3d)?.take;
-                let text = std::fs::read_to_string(&csv).map_err(|e| expressd::Error::read(&csv, e))?;
+                let text =
+                    std::fs::read_to_string(&csv).map_err(|e| expressd::Error::read(&csv, e))?;
                 let (shapes, weights) = read_weights_csv(&text).map_err(|e| e.in_file(&csv))?;
                 if weights.len() != take.frames() {
                     return Err(expressd::Error::input(
                         &csv,
                         "",
-                        format!("{} rows, but {} has {} frames", weights.len(), c3d.display(), take.frames()),
+                        format!(
+                            "{} rows, but {} has {} frames",
+                            weights.len(),
+                            c3d.display(),
+                            take.frames()
+                        ),
                     ));
                 }
-                takes.push(TrainingTake { take, shapes, weights });
+                takes.push(TrainingTake {
+                    take,
+                    shapes,
+                    weights,
+                });
             }
             let rep = fit_rig(&takes, stable.as_deref())?;
             rep.rig.save(&output)?;
@@ -371,11 +493,101 @@ fn run(cli: Cli) -> expressd::Result<()> {
             println!("wrote {}", output.display());
             Ok(())
         }
-        Cmd::Demo { .. } => Err(expressd::Error::Other(
-            "the live demo is not built yet: this version reads and writes C3D, TextGrid and HTK files \
-             (`expressd inspect`)"
-                .to_string(),
-        )),
+        Cmd::Demo {
+            seconds,
+            expression,
+            osc,
+        } => expressd::live::demo::run(seconds, &expression, &osc),
+        Cmd::Serve { config, check } => {
+            use expressd::live::config::Config;
+            let cfg = match &config {
+                Some(p) => Config::load(p)?,
+                None => Config::default(),
+            };
+            for (key, path) in cfg.files() {
+                if !path.exists() {
+                    return Err(expressd::Error::input(
+                        &path,
+                        "",
+                        format!("named by {key} but does not exist"),
+                    ));
+                }
+            }
+            if check {
+                let (model, rig) = expressd::live::daemon::load_assets(&cfg)?;
+                expressd::live::pipeline::Core::new(
+                    &rig,
+                    model.as_ref(),
+                    &cfg.expression.emotion,
+                    cfg.expression.intensity as f32,
+                    cfg.expression.seed,
+                    expressd::live::pipeline::Timing {
+                        rate_hz: cfg.resample.rate_hz,
+                        delay_s: 0.0,
+                        hold_s: 0.0,
+                        ease_s: 0.0,
+                        max_gap_s: 0.0,
+                    },
+                )?;
+                println!(
+                    "{}: configuration is valid",
+                    config
+                        .as_ref()
+                        .map_or("defaults".to_string(), |p| p.display().to_string())
+                );
+                return Ok(());
+            }
+            let rt = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+                .map_err(|e| expressd::Error::Other(e.to_string()))?;
+            let opts = expressd::live::daemon::ServeOptions {
+                config_path: config.clone(),
+                signals: true,
+                status: true,
+                ..Default::default()
+            };
+            let s = rt.block_on(expressd::live::daemon::serve(
+                cfg,
+                async {
+                    let _ = tokio::signal::ctrl_c().await;
+                },
+                opts,
+            ))?;
+            eprintln!(
+                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late",
+                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late
+            );
+            Ok(())
+        }
+        Cmd::Replay {
+            take,
+            to,
+            speed,
+            looping,
+            stream_id,
+            loss,
+            jitter_ms,
+        } => {
+            let t = expressd::formats::read_c3d_file(&take)?.take;
+            let to = std::net::ToSocketAddrs::to_socket_addrs(&to)
+                .ok()
+                .and_then(|mut a| a.next())
+                .ok_or_else(|| expressd::Error::Usage(format!("--to {to:?} is not HOST:PORT")))?;
+            let opts = expressd::live::replay::ReplayOptions {
+                to,
+                speed,
+                looping,
+                stream_id,
+                loss,
+                jitter_ms,
+                seed: 1,
+            };
+            let stop = std::sync::atomic::AtomicBool::new(false);
+            let n = expressd::live::replay::replay(&t, &opts, &stop)?;
+            println!("sent {n} frames of {} to {to}", take.display());
+            Ok(())
+        }
     }
 }
 

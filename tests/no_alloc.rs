@@ -102,3 +102,70 @@ fn solver_frame_allocates_nothing() {
         after - before
     );
 }
+
+#[test]
+fn synthesis_thread_tick_allocates_nothing() {
+    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+    let dir = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(dir.path(), 8, 4, false, false).unwrap();
+    let model = expressd::analysis::analyze(dir.path(), &Default::default())
+        .unwrap()
+        .model;
+    let rig = expressd::rig::Rig::load(&dir.path().join("rig.json")).unwrap();
+    let take = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt001.c3d"))
+        .unwrap()
+        .take;
+    let timing = Timing {
+        rate_hz: 120.0,
+        delay_s: 0.01,
+        hold_s: 0.25,
+        ease_s: 0.5,
+        max_gap_s: 0.1,
+    };
+    let mut core = Core::new(&rig, Some(&model), "sad", 0.8, 3, timing).unwrap();
+    let mut out = OutFrame {
+        tick: 0,
+        t_s: 0.0,
+        frame_number: 0,
+        capture_us: 0,
+        recv_s: 0.0,
+        n: 0,
+        weights: [0.0; MAX_SHAPES],
+        head: None,
+        intensity: 0.0,
+        emotion: 0,
+        state: State::Neutral,
+    };
+    let mut frame = Box::new(InFrame::empty());
+    let step = |core: &mut Core, k: u64, frame: &mut InFrame, out: &mut OutFrame| {
+        let t = k as f64 / 120.0;
+        // Every 1000 ticks, a half-second stall: hold, ease, resume.
+        if k % 1000 < 940 {
+            frame.recv_s = t;
+            frame.frame_number = k as u32;
+            let f = (k as usize) % take.frames();
+            frame.xyz[..take.markers() * 3].copy_from_slice(take.frame(f));
+            core.push(frame);
+        }
+        if k % 500 == 0 {
+            core.command(Command::Intensity((k % 7) as f32 / 7.0));
+            core.command(Command::Expression((k / 500 % 3) as usize));
+        }
+        core.tick(k, t, out);
+    };
+    for k in 0..300 {
+        step(&mut core, k, &mut frame, &mut out);
+    }
+    let before = allocations();
+    for k in 300..20_300 {
+        step(&mut core, k, &mut frame, &mut out);
+    }
+    let after = allocations();
+    assert!(out.weights.iter().all(|w| w.is_finite()));
+    assert_eq!(
+        after - before,
+        0,
+        "the synthesis tick allocated {} times in 20,000 ticks",
+        after - before
+    );
+}

@@ -5,9 +5,13 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio 2>&1 \
+python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc 2>&1 \
   | grep -v "Running pip as the 'root' user" || true
-python3 -c "import c3d, ezc3d, praatio, numpy" || { echo "interop: python readers failed to install" >&2; exit 1; }
+python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc" || { echo "interop: python readers failed to install" >&2; exit 1; }
+if ! command -v oscdump >/dev/null; then
+  (apt-get install -y -q liblo-tools || { apt-get update -q && apt-get install -y -q liblo-tools; }) >/dev/null 2>&1
+fi
+command -v oscdump >/dev/null || { echo "interop: liblo-tools (oscdump) failed to install" >&2; exit 1; }
 
 cargo build --release --quiet
 bin=target/release/expressd
@@ -17,6 +21,32 @@ trap 'rm -rf "$work"' EXIT
 # A corpus from the synthetic performer, read by py-c3d and praatio.
 "$bin" corpus -o "$work/corpus" --utterances 4 --seed 2 >/dev/null
 python3 tools/corpus_readback.py "$work/corpus" "$bin"
+
+# The daemon's VMC output, decoded by python-osc and by liblo's oscdump.
+export EXPRESSD_CACHE="$work/cache"
+python3 tools/osc_readback.py 39601 14 &
+reader=$!
+sleep 0.5
+"$bin" demo --seconds 6 --osc 127.0.0.1:39601 2>"$work/demo.log" || { cat "$work/demo.log" >&2; exit 1; }
+wait "$reader"
+oscdump 39602 >"$work/oscdump.txt" 2>&1 &
+dumper=$!
+sleep 0.5
+"$bin" demo --seconds 3 --osc 127.0.0.1:39602 2>>"$work/demo.log"
+sleep 0.3
+kill "$dumper" 2>/dev/null || true
+wait "$dumper" 2>/dev/null || true
+vals=$(grep -c '/VMC/Ext/Blend/Val sf' "$work/oscdump.txt" || true)
+applies=$(grep -c '/VMC/Ext/Blend/Apply' "$work/oscdump.txt" || true)
+[ "$vals" -ge $((52 * 100)) ] && [ "$applies" -ge 100 ] || { echo "interop: oscdump saw $vals values, $applies frames" >&2; head "$work/oscdump.txt" >&2; exit 1; }
+echo "oscdump: $applies frames, $vals blend values decoded"
+
+# The systemd unit: verified and rated by systemd-analyze (with the binary that was built).
+sed "s#/usr/local/bin/expressd#$PWD/$bin#g" systemd/expressd.service >"$work/expressd.service"
+systemd-analyze verify "$work/expressd.service"
+score=$(systemd-analyze security --offline=true "$work/expressd.service" 2>/dev/null | sed -n 's/.*Overall exposure level for expressd.service: \([0-9.]*\).*/\1/p')
+echo "systemd-analyze: unit verifies; exposure $score"
+awk -v s="$score" 'BEGIN { exit !(s != "" && s <= 2.0) }' || { echo "interop: exposure $score is above 2.0" >&2; exit 1; }
 
 # A 70,000-frame take read back by py-c3d and ezc3d, value for value.
 export EXPRESSD_REQUIRE_INTEROP=1

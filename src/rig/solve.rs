@@ -243,6 +243,12 @@ impl Solver {
         FrameOutcome::Solved
     }
 
+    /// The head transform (world -> face frame) for a frame in the rig's marker order, from the
+    /// rig's stable markers. Allocates nothing.
+    pub fn fit_head(&mut self, frame: &[f32]) -> Option<Rigid> {
+        self.stab.fit(frame)
+    }
+
     /// Solves for a displacement already in the face frame (`3M`, rig marker order; NaN rows are
     /// dropped). Allocates nothing.
     pub fn solve_face(&mut self, disp: &[f64]) {

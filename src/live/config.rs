@@ -1,0 +1,359 @@
+//! The daemon's configuration (`config/expressd.toml` documents every key and its default).
+//! Unknown keys are errors, so a typo never silently falls back to a default.
+
+use crate::error::{Error, Result};
+use serde::Deserialize;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+/// The whole configuration.
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Marker input.
+    pub input: Input,
+    /// Resampling onto the synthesis grid.
+    pub resample: Resample,
+    /// The PIEES model.
+    pub model: ModelCfg,
+    /// The rig.
+    pub rig: RigCfg,
+    /// Expression defaults.
+    pub expression: Expression,
+    /// The serial fader.
+    pub fader: Fader,
+    /// OSC control input.
+    pub control: Control,
+    /// OSC output.
+    pub output: Output,
+    /// Logging.
+    pub log: Log,
+}
+
+/// `[input]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Input {
+    /// UDP address to receive marker frames on.
+    pub bind: String,
+    /// Wire format: "mkf1".
+    pub format: String,
+    /// Source addresses allowed to send (IP, or IP:port); empty = any.
+    pub allow: Vec<String>,
+    /// File of marker labels (one per line) in frame order; empty = take them from MKD1.
+    pub labels: String,
+    /// Stream id to follow; -1 = the first one heard.
+    pub stream_id: i64,
+}
+
+impl Default for Input {
+    fn default() -> Self {
+        Input {
+            bind: "127.0.0.1:9763".into(),
+            format: "mkf1".into(),
+            allow: Vec::new(),
+            labels: String::new(),
+            stream_id: -1,
+        }
+    }
+}
+
+/// `[resample]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Resample {
+    /// Synthesis rate, Hz (the paper's 120).
+    pub rate_hz: f64,
+    /// Delay behind capture time, ms (absorbs network jitter).
+    pub delay_ms: f64,
+    /// Longest marker gap bridged or held, ms.
+    pub max_gap_ms: f64,
+    /// A stalled stream is held this long, ms ...
+    pub hold_ms: f64,
+    /// ... then eased to neutral over this long, ms.
+    pub ease_ms: f64,
+}
+
+impl Default for Resample {
+    fn default() -> Self {
+        Resample {
+            rate_hz: 120.0,
+            delay_ms: 10.0,
+            max_gap_ms: 100.0,
+            hold_ms: 250.0,
+            ease_ms: 500.0,
+        }
+    }
+}
+
+/// `[model]`
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelCfg {
+    /// Model file; empty = the built-in model (from the synthetic performer).
+    pub path: String,
+}
+
+/// `[rig]`
+#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RigCfg {
+    /// Rig file; empty = the built-in rig (the synthetic performer's).
+    pub path: String,
+}
+
+/// `[expression]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Expression {
+    /// Emotion at start.
+    pub emotion: String,
+    /// Intensity at start, 0..1.
+    pub intensity: f64,
+    /// Seed of the patch samplers.
+    pub seed: u64,
+}
+
+impl Default for Expression {
+    fn default() -> Self {
+        Expression {
+            emotion: "happy".into(),
+            intensity: 1.0,
+            seed: 1,
+        }
+    }
+}
+
+/// `[fader]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Fader {
+    /// Serial device (e.g. /dev/ttyACM0); empty = no fader.
+    pub device: String,
+    /// Baud rate.
+    pub baud: u32,
+    /// Raw value read as intensity 0.
+    pub raw_min: f64,
+    /// Raw value read as intensity 1.
+    pub raw_max: f64,
+    /// Changes smaller than this are ignored.
+    pub deadband: f64,
+}
+
+impl Default for Fader {
+    fn default() -> Self {
+        Fader {
+            device: String::new(),
+            baud: 115_200,
+            raw_min: 0.0,
+            raw_max: 1023.0,
+            deadband: 0.005,
+        }
+    }
+}
+
+/// `[control]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Control {
+    /// UDP address for OSC control; empty = none.
+    pub listen: String,
+}
+
+impl Default for Control {
+    fn default() -> Self {
+        Control {
+            listen: "127.0.0.1:39541".into(),
+        }
+    }
+}
+
+/// `[output]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Output {
+    /// OSC destinations.
+    pub targets: Vec<String>,
+    /// "vmc" or "compact".
+    pub profile: String,
+    /// Output rate, Hz: 120, 60 or 30.
+    pub rate_hz: f64,
+    /// Shape names: "arkit", "unreal" or "raw".
+    pub naming: String,
+    /// Rename table (lines `shape,name`); empty = none.
+    pub rename: String,
+    /// Bundle each frame's messages (split so no datagram exceeds `max_datagram`).
+    pub bundle: bool,
+    /// Largest datagram sent, bytes.
+    pub max_datagram: usize,
+    /// Send the head pose (`/VMC/Ext/Bone/Pos` Head).
+    pub head_pose: bool,
+}
+
+impl Default for Output {
+    fn default() -> Self {
+        Output {
+            targets: vec!["127.0.0.1:39539".into()],
+            profile: "vmc".into(),
+            rate_hz: 60.0,
+            naming: "arkit".into(),
+            rename: String::new(),
+            bundle: true,
+            max_datagram: 1472,
+            head_pose: true,
+        }
+    }
+}
+
+/// `[log]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Log {
+    /// Seconds between status lines (0 = none).
+    pub status_interval_s: f64,
+}
+
+impl Default for Log {
+    fn default() -> Self {
+        Log {
+            status_interval_s: 5.0,
+        }
+    }
+}
+
+impl Config {
+    /// Parses TOML text; `source` names it in errors.
+    pub fn parse(text: &str, source: &Path) -> Result<Config> {
+        let c: Config = toml::from_str(text).map_err(|e| {
+            let place = e.span().map(|s| {
+                let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
+                format!("line {line}")
+            });
+            Error::input(source, place.unwrap_or_default(), e.message().to_string())
+        })?;
+        c.validate()
+            .map_err(|(place, what)| Error::input(source, place, what))?;
+        Ok(c)
+    }
+
+    /// Reads a configuration file.
+    pub fn load(path: &Path) -> Result<Config> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
+        Self::parse(&text, path)
+    }
+
+    /// Checks values; `(key, what is wrong)`.
+    pub fn validate(&self) -> std::result::Result<(), (String, String)> {
+        let err = |k: &str, w: String| Err((k.to_string(), w));
+        if self.input.bind.parse::<SocketAddr>().is_err() {
+            return err(
+                "input.bind",
+                format!("{:?} is not an address:port", self.input.bind),
+            );
+        }
+        if self.input.format != "mkf1" {
+            return err(
+                "input.format",
+                format!("{:?}: this version reads \"mkf1\"", self.input.format),
+            );
+        }
+        for a in &self.input.allow {
+            if a.parse::<std::net::IpAddr>().is_err() && a.parse::<SocketAddr>().is_err() {
+                return err(
+                    "input.allow",
+                    format!("{a:?} is not an IP address or address:port"),
+                );
+            }
+        }
+        let r = &self.resample;
+        if r.rate_hz.is_nan() || r.rate_hz <= 0.0 || r.rate_hz > 1000.0 {
+            return err(
+                "resample.rate_hz",
+                format!("{} is not a sensible rate", r.rate_hz),
+            );
+        }
+        for (k, v) in [
+            ("resample.delay_ms", r.delay_ms),
+            ("resample.max_gap_ms", r.max_gap_ms),
+            ("resample.hold_ms", r.hold_ms),
+            ("resample.ease_ms", r.ease_ms),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return err(k, format!("{v} must be zero or more"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.expression.intensity) {
+            return err(
+                "expression.intensity",
+                format!("{} is outside 0..1", self.expression.intensity),
+            );
+        }
+        let o = &self.output;
+        if o.targets.is_empty() {
+            return err("output.targets", "no targets".into());
+        }
+        for t in &o.targets {
+            if t.parse::<SocketAddr>().is_err() {
+                return err("output.targets", format!("{t:?} is not an address:port"));
+            }
+        }
+        if o.profile != "vmc" && o.profile != "compact" {
+            return err(
+                "output.profile",
+                format!("{:?}: use \"vmc\" or \"compact\"", o.profile),
+            );
+        }
+        let step = r.rate_hz / o.rate_hz;
+        if o.rate_hz.is_nan()
+            || o.rate_hz <= 0.0
+            || (step - step.round()).abs() > 1e-9
+            || step < 1.0
+        {
+            return err(
+                "output.rate_hz",
+                format!("{} must divide the synthesis rate {}", o.rate_hz, r.rate_hz),
+            );
+        }
+        if o.naming.parse::<crate::rig::naming::Preset>().is_err() {
+            return err(
+                "output.naming",
+                format!("{:?}: use arkit, unreal or raw", o.naming),
+            );
+        }
+        if o.max_datagram < 64 {
+            return err(
+                "output.max_datagram",
+                format!("{} is too small for one message", o.max_datagram),
+            );
+        }
+        if !self.control.listen.is_empty() && self.control.listen.parse::<SocketAddr>().is_err() {
+            return err(
+                "control.listen",
+                format!("{:?} is not an address:port", self.control.listen),
+            );
+        }
+        if !self.fader.device.is_empty()
+            && self.fader.raw_max.partial_cmp(&self.fader.raw_min)
+                != Some(std::cmp::Ordering::Greater)
+        {
+            return err("fader.raw_max", "must be above fader.raw_min".into());
+        }
+        Ok(())
+    }
+
+    /// Paths the configuration names, for `serve --check`.
+    pub fn files(&self) -> Vec<(&'static str, PathBuf)> {
+        let mut v = Vec::new();
+        for (k, p) in [
+            ("model.path", &self.model.path),
+            ("rig.path", &self.rig.path),
+            ("input.labels", &self.input.labels),
+            ("output.rename", &self.output.rename),
+        ] {
+            if !p.is_empty() {
+                v.push((k, PathBuf::from(p)));
+            }
+        }
+        v
+    }
+}

@@ -1,0 +1,683 @@
+//! `expressd serve`: the live daemon. I/O on tokio tasks (marker ingest, OSC control, status,
+//! signals, systemd notifications); synthesis on its own thread (see [`super::pipeline`]); OSC
+//! output on a sender thread that never blocks on a target (non-blocking sockets, errors
+//! counted). Like mini-redis, the shutdown signal is handed in as a future, so tests start the
+//! real daemon on `127.0.0.1:0` and stop it at will.
+
+use super::config::Config;
+use super::mkf1::{self, Reject};
+use super::osc::{parse_control, Control, Encoder, FrameInfo};
+use super::pipeline::{self, Command, Core, InFrame, OutFrame, State, Timing, MAX_MARKERS};
+use super::stats::{percentile, Stats};
+use crate::error::{Error, Result};
+use crate::model::Model;
+use crate::rig::Rig;
+use ringbuf::traits::{Consumer, Producer, Split};
+use ringbuf::HeapRb;
+use std::future::Future;
+use std::net::{IpAddr, SocketAddr};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Frames the input ring holds (about a second at 240 Hz).
+const INPUT_RING: usize = 256;
+/// Frames the output ring holds.
+const OUTPUT_RING: usize = 256;
+
+/// Where the daemon listens, once it does.
+#[derive(Debug, Clone, Copy)]
+pub struct Bound {
+    /// Marker input.
+    pub input: SocketAddr,
+    /// OSC control, if enabled.
+    pub control: Option<SocketAddr>,
+}
+
+/// How the daemon was started.
+#[derive(Default)]
+pub struct ServeOptions {
+    /// The configuration file (re-read on SIGHUP).
+    pub config_path: Option<PathBuf>,
+    /// Handle SIGHUP (reload) and SIGTERM/SIGINT (stop) itself.
+    pub signals: bool,
+    /// Told the bound addresses once listening.
+    pub ready: Option<tokio::sync::oneshot::Sender<Bound>>,
+    /// The model and rig to use (otherwise from the configuration, or built in).
+    pub assets: Option<(Option<Model>, Rig)>,
+    /// Print the status line (every `log.status_interval_s`).
+    pub status: bool,
+}
+
+/// What the daemon did, when it stops.
+#[derive(Debug, Clone, Default)]
+pub struct Summary {
+    /// Good frames in.
+    pub frames_in: u64,
+    /// OSC frames out.
+    pub frames_out: u64,
+    /// Malformed datagrams.
+    pub bad: u64,
+    /// Late or duplicate frames.
+    pub late: u64,
+    /// Frames dropped in the rings.
+    pub ring_drops: u64,
+}
+
+/// Loads the configured model and rig, or the built-in ones.
+pub fn load_assets(cfg: &Config) -> Result<(Option<Model>, Rig)> {
+    let rig = if cfg.rig.path.is_empty() {
+        crate::live::builtin::assets(true)?.1
+    } else {
+        Rig::load(std::path::Path::new(&cfg.rig.path))?
+    };
+    let model = if cfg.model.path.is_empty() {
+        Some(crate::live::builtin::assets(true)?.0)
+    } else {
+        Some(Model::load(std::path::Path::new(&cfg.model.path))?)
+    };
+    Ok((model, rig))
+}
+
+fn allowed(allow: &[String], src: SocketAddr) -> bool {
+    allow.is_empty()
+        || allow.iter().any(|a| match a.parse::<SocketAddr>() {
+            Ok(s) => s == src,
+            Err(_) => a
+                .parse::<IpAddr>()
+                .map(|ip| ip == src.ip())
+                .unwrap_or(false),
+        })
+}
+
+/// Sends a systemd notification when running under systemd (`NOTIFY_SOCKET`).
+pub fn sd_notify(state: &str) {
+    let Some(path) = std::env::var_os("NOTIFY_SOCKET") else {
+        return;
+    };
+    let Ok(sock) = std::os::unix::net::UnixDatagram::unbound() else {
+        return;
+    };
+    let p = path.to_string_lossy();
+    if let Some(name) = p.strip_prefix('@') {
+        use std::os::linux::net::SocketAddrExt;
+        if let Ok(addr) = std::os::unix::net::SocketAddr::from_abstract_name(name.as_bytes()) {
+            let _ = sock.send_to_addr(state.as_bytes(), &addr);
+        }
+    } else {
+        let _ = sock.send_to(state.as_bytes(), &*p);
+    }
+}
+
+/// Runs the daemon until `shutdown` completes (or SIGTERM, with `opts.signals`).
+pub async fn serve(
+    cfg: Config,
+    shutdown: impl Future<Output = ()>,
+    mut opts: ServeOptions,
+) -> Result<Summary> {
+    cfg.validate()
+        .map_err(|(k, w)| Error::Usage(format!("{k}: {w}")))?;
+    let (model, rig) = match opts.assets.take() {
+        Some(a) => a,
+        None => load_assets(&cfg)?,
+    };
+    let timing = Timing {
+        rate_hz: cfg.resample.rate_hz,
+        delay_s: cfg.resample.delay_ms * 1e-3,
+        hold_s: cfg.resample.hold_ms * 1e-3,
+        ease_s: cfg.resample.ease_ms * 1e-3,
+        max_gap_s: cfg.resample.max_gap_ms * 1e-3,
+    };
+    let core = Core::new(
+        &rig,
+        model.as_ref(),
+        &cfg.expression.emotion,
+        cfg.expression.intensity as f32,
+        cfg.expression.seed,
+        timing,
+    )?;
+    let emotions: Vec<String> = core.emotions().to_vec();
+    if !core.expression_on() {
+        eprintln!("expressd: no model fits the rig's markers: expression is off, weights are the solve of the input alone");
+    }
+    let preset: crate::rig::naming::Preset = cfg.output.naming.parse().map_err(Error::Usage)?;
+    let renames = if cfg.output.rename.is_empty() {
+        Default::default()
+    } else {
+        let p = PathBuf::from(&cfg.output.rename);
+        let text = std::fs::read_to_string(&p).map_err(|e| Error::read(&p, e))?;
+        crate::rig::naming::parse_renames(&text, &rig.shapes).map_err(|e| e.in_file(&p))?
+    };
+    let names = crate::rig::naming::output_names(&rig.shapes, preset, &renames);
+
+    let stats = Arc::new(Stats::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    let start = Instant::now();
+    let (in_prod, in_cons) = HeapRb::<InFrame>::new(INPUT_RING).split();
+    let (out_prod, out_cons) = HeapRb::<OutFrame>::new(OUTPUT_RING).split();
+    let (ctl_tx, ctl_rx) = crossbeam_channel::bounded::<Command>(64);
+
+    let input = tokio::net::UdpSocket::bind(&cfg.input.bind)
+        .await
+        .map_err(|e| Error::Usage(format!("input.bind {}: {e}", cfg.input.bind)))?;
+    let control = if cfg.control.listen.is_empty() {
+        None
+    } else {
+        Some(
+            tokio::net::UdpSocket::bind(&cfg.control.listen)
+                .await
+                .map_err(|e| Error::Usage(format!("control.listen {}: {e}", cfg.control.listen)))?,
+        )
+    };
+    let bound = Bound {
+        input: input
+            .local_addr()
+            .map_err(|e| Error::Other(e.to_string()))?,
+        control: control.as_ref().and_then(|c| c.local_addr().ok()),
+    };
+
+    // The synthesis thread.
+    let synth = {
+        let (stats, stop) = (stats.clone(), stop.clone());
+        std::thread::Builder::new()
+            .name("expressd-synth".into())
+            .spawn(move || pipeline::run(core, in_cons, ctl_rx, out_prod, stats, start, stop))
+            .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
+    };
+    // The OSC sender thread.
+    let targets: Arc<Mutex<Vec<SocketAddr>>> =
+        Arc::new(Mutex::new(parse_targets(&cfg.output.targets)?));
+    let sender = {
+        let (stats, stop, targets) = (stats.clone(), stop.clone(), targets.clone());
+        let enc = Encoder::new(
+            &names,
+            cfg.output.profile == "vmc",
+            cfg.output.bundle,
+            cfg.output.head_pose,
+            cfg.output.max_datagram,
+        );
+        let step = (cfg.resample.rate_hz / cfg.output.rate_hz).round().max(1.0) as u64;
+        std::thread::Builder::new()
+            .name("expressd-osc".into())
+            .spawn(move || send_loop(out_cons, enc, step, targets, stats, start, stop))
+            .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
+    };
+
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let ingest = tokio::spawn(ingest_loop(
+        input,
+        cfg.clone(),
+        rig.markers.clone(),
+        in_prod,
+        stats.clone(),
+        start,
+        stop_rx.clone(),
+    ));
+    let ctl_task = control.map(|c| {
+        tokio::spawn(control_loop(
+            c,
+            emotions.clone(),
+            ctl_tx.clone(),
+            stats.clone(),
+            stop_rx.clone(),
+        ))
+    });
+    let status_task = if opts.status && cfg.log.status_interval_s > 0.0 {
+        Some(tokio::spawn(status_loop(
+            stats.clone(),
+            cfg.log.status_interval_s,
+            stop_rx.clone(),
+        )))
+    } else {
+        None
+    };
+    if let Some(r) = opts.ready.take() {
+        let _ = r.send(bound);
+    }
+    sd_notify("READY=1");
+    let watchdog = std::env::var("WATCHDOG_USEC")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+        .map(|us| Duration::from_micros(us / 2));
+
+    tokio::pin!(shutdown);
+    #[cfg(unix)]
+    let mut hup = if opts.signals {
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::hangup()).ok()
+    } else {
+        None
+    };
+    #[cfg(unix)]
+    let mut term = if opts.signals {
+        tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok()
+    } else {
+        None
+    };
+    let mut tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            _ = async { match term.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => break,
+            _ = async { match hup.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => {
+                reload(&opts.config_path, &emotions, &ctl_tx, &targets);
+            }
+            _ = tick.tick() => {
+                if watchdog.is_some() && !synth.is_finished() {
+                    sd_notify("WATCHDOG=1");
+                }
+            }
+        }
+    }
+    sd_notify("STOPPING=1");
+    let _ = stop_tx.send(true);
+    let _ = ingest.await;
+    if let Some(t) = ctl_task {
+        let _ = t.await;
+    }
+    if let Some(t) = status_task {
+        t.abort();
+    }
+    // Let the last frames drain through synthesis and out.
+    tokio::time::sleep(Duration::from_millis(30)).await;
+    stop.store(true, Ordering::Relaxed);
+    let _ = synth.join();
+    let _ = sender.join();
+    Ok(Summary {
+        frames_in: stats.frames_in.load(Ordering::Relaxed),
+        frames_out: stats.frames_out.load(Ordering::Relaxed),
+        bad: stats.bad_total(),
+        late: stats.late.load(Ordering::Relaxed),
+        ring_drops: stats.drop_input_ring.load(Ordering::Relaxed)
+            + stats.drop_output_ring.load(Ordering::Relaxed),
+    })
+}
+
+fn parse_targets(t: &[String]) -> Result<Vec<SocketAddr>> {
+    t.iter()
+        .map(|s| {
+            s.parse::<SocketAddr>()
+                .map_err(|_| Error::Usage(format!("output.targets: {s:?} is not an address:port")))
+        })
+        .collect()
+}
+
+/// SIGHUP: re-read the configuration; apply what can change live (expression, intensity,
+/// targets); keep running on the old one if the new one is bad.
+fn reload(
+    path: &Option<PathBuf>,
+    emotions: &[String],
+    ctl: &crossbeam_channel::Sender<Command>,
+    targets: &Arc<Mutex<Vec<SocketAddr>>>,
+) {
+    let Some(path) = path else {
+        eprintln!("expressd: SIGHUP: started without a configuration file; nothing to reload");
+        return;
+    };
+    sd_notify("RELOADING=1");
+    match Config::load(path) {
+        Ok(c) => {
+            if let Some(i) = emotions.iter().position(|e| *e == c.expression.emotion) {
+                let _ = ctl.try_send(Command::Expression(i));
+            }
+            let _ = ctl.try_send(Command::Intensity(c.expression.intensity as f32));
+            match parse_targets(&c.output.targets) {
+                Ok(t) => {
+                    if let Ok(mut g) = targets.lock() {
+                        *g = t;
+                    }
+                }
+                Err(e) => eprintln!("expressd: reload: {e}"),
+            }
+            eprintln!("expressd: reloaded {}", path.display());
+        }
+        Err(e) => eprintln!("expressd: reload refused, keeping the running configuration: {e}"),
+    }
+    sd_notify("READY=1");
+}
+
+async fn ingest_loop(
+    sock: tokio::net::UdpSocket,
+    cfg: Config,
+    rig_labels: Vec<String>,
+    mut ring: impl Producer<Item = InFrame>,
+    stats: Arc<Stats>,
+    start: Instant,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    let mut buf = vec![0u8; 65_536];
+    let mut xyz = vec![0f32; MAX_MARKERS * 3];
+    let mut frame = Box::new(InFrame::empty());
+    let mut map: Option<(u32, Vec<Option<usize>>)> = None;
+    if !cfg.input.labels.is_empty() {
+        if let Ok(text) = std::fs::read_to_string(&cfg.input.labels) {
+            let labels: Vec<String> = text
+                .lines()
+                .map(|l| l.trim().to_string())
+                .filter(|l| !l.is_empty())
+                .collect();
+            map = Some((
+                mkf1::marker_set_id(&labels),
+                labels
+                    .iter()
+                    .map(|l| rig_labels.iter().position(|r| r == l))
+                    .collect(),
+            ));
+        }
+    }
+    let mut stream: Option<u32> = (cfg.input.stream_id >= 0).then_some(cfg.input.stream_id as u32);
+    let mut last: Option<u32> = None;
+    let mut said = [false; 12];
+    let mut once = |k: usize, msg: &str| {
+        if !said[k] {
+            said[k] = true;
+            eprintln!("expressd: {msg} (counted from now on; said once)");
+        }
+    };
+    loop {
+        let (n, src) = tokio::select! {
+            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
+            _ = stop.changed() => break,
+        };
+        if !allowed(&cfg.input.allow, src) {
+            stats.not_allowed.fetch_add(1, Ordering::Relaxed);
+            once(
+                8,
+                &format!("ignoring datagrams from {src}, which input.allow does not list"),
+            );
+            continue;
+        }
+        let d = &buf[..n];
+        if d.starts_with(mkf1::MAGIC_DESC) {
+            match mkf1::decode_description(d) {
+                Ok(desc) => {
+                    if stream.is_some_and(|s| s != desc.stream_id) {
+                        continue;
+                    }
+                    let m: Vec<Option<usize>> = desc
+                        .labels
+                        .iter()
+                        .map(|l| rig_labels.iter().position(|r| r == l))
+                        .collect();
+                    let known = m.iter().filter(|x| x.is_some()).count();
+                    if known < rig_labels.len() {
+                        once(
+                            9,
+                            &format!(
+                                "the stream names {} markers, {known} of them the rig's {}",
+                                desc.labels.len(),
+                                rig_labels.len()
+                            ),
+                        );
+                    }
+                    if map.as_ref().is_none_or(|(id, _)| *id != desc.marker_set_id) {
+                        map = Some((desc.marker_set_id, m));
+                    }
+                }
+                Err(r) => {
+                    stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
+                    once(
+                        r as usize,
+                        &format!("malformed MKD1 from {src} ({})", r.name()),
+                    );
+                }
+            }
+            continue;
+        }
+        let h = match mkf1::decode_frame(d, &mut xyz) {
+            Ok(h) => h,
+            Err(r) => {
+                stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
+                once(
+                    r as usize,
+                    &format!("malformed datagram from {src} ({})", r.name()),
+                );
+                continue;
+            }
+        };
+        match stream {
+            None => stream = Some(h.stream_id),
+            Some(s) if s != h.stream_id => {
+                stats.other_stream.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            _ => {}
+        }
+        let Some((set, idx)) = map.as_ref().filter(|(id, _)| *id == h.marker_set_id) else {
+            stats.unlabelled.fetch_add(1, Ordering::Relaxed);
+            once(
+                10,
+                "marker frames arrive before their labels (waiting for MKD1 or input.labels)",
+            );
+            continue;
+        };
+        let _ = set;
+        if let Some(l) = last {
+            if (h.frame_number.wrapping_sub(l) as i32) <= 0 {
+                stats.late.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+        }
+        last = Some(h.frame_number);
+        frame.xyz[..rig_labels.len() * 3].fill(f32::NAN);
+        for (k, r) in idx.iter().enumerate().take(h.marker_count) {
+            if let Some(r) = r {
+                frame.xyz[3 * r..3 * r + 3].copy_from_slice(&xyz[3 * k..3 * k + 3]);
+            }
+        }
+        frame.recv_s = start.elapsed().as_secs_f64();
+        frame.capture_us = h.capture_time_us;
+        frame.frame_number = h.frame_number;
+        stats.frames_in.fetch_add(1, Ordering::Relaxed);
+        if ring.try_push(*frame).is_err() {
+            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+async fn control_loop(
+    sock: tokio::net::UdpSocket,
+    emotions: Vec<String>,
+    tx: crossbeam_channel::Sender<Command>,
+    stats: Arc<Stats>,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    let mut buf = vec![0u8; 4096];
+    let mut said = false;
+    loop {
+        let n = tokio::select! {
+            r = sock.recv_from(&mut buf) => match r { Ok((n, _)) => n, Err(_) => continue },
+            _ = stop.changed() => break,
+        };
+        match parse_control(&buf[..n]) {
+            Ok(list) => {
+                for c in list {
+                    let cmd = match c {
+                        Control::Intensity(v) => Some(Command::Intensity(v)),
+                        Control::Expression(e) => emotions
+                            .iter()
+                            .position(|x| *x == e)
+                            .map(Command::Expression),
+                        Control::Mix(e, v) => emotions
+                            .iter()
+                            .position(|x| *x == e)
+                            .map(|i| Command::Mix(i, v)),
+                        Control::Calibrate => Some(Command::Calibrate),
+                    };
+                    match cmd {
+                        Some(c) => {
+                            let _ = tx.try_send(c);
+                            stats.control_ok.fetch_add(1, Ordering::Relaxed);
+                        }
+                        None => {
+                            stats.control_bad.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
+                }
+            }
+            Err(e) => {
+                stats.control_bad.fetch_add(1, Ordering::Relaxed);
+                if !said {
+                    said = true;
+                    eprintln!("expressd: control: {e} (counted from now on; said once)");
+                }
+            }
+        }
+    }
+}
+
+fn send_loop(
+    mut ring: impl Consumer<Item = OutFrame>,
+    mut enc: Encoder,
+    step: u64,
+    targets: Arc<Mutex<Vec<SocketAddr>>>,
+    stats: Arc<Stats>,
+    start: Instant,
+    stop: Arc<AtomicBool>,
+) {
+    // One socket per target: a target that is down answers with ICMP errors, which Linux
+    // reports on the sending socket's next send; separate sockets keep that from the others.
+    let mut socks: Vec<(SocketAddr, std::net::UdpSocket)> = Vec::new();
+    let mut acc = [0f32; pipeline::MAX_SHAPES];
+    let mut count = 0u64;
+    let mut last_names = Instant::now() - Duration::from_secs(2);
+    let mut said_down = false;
+    let mut dests: Vec<SocketAddr> = Vec::new();
+    loop {
+        let mut any = false;
+        while let Some(f) = ring.try_pop() {
+            any = true;
+            // Lower output rates average the frames in between (a causal low-pass), then decimate.
+            for k in 0..f.n {
+                acc[k] += f.weights[k];
+            }
+            count += 1;
+            if f.tick % step != step - 1 {
+                continue;
+            }
+            let n = f.n;
+            for v in acc[..n].iter_mut() {
+                *v /= count as f32;
+            }
+            let info = FrameInfo {
+                weights: &acc[..n],
+                time_s: f.t_s as f32,
+                head: if f.state == State::Neutral {
+                    None
+                } else {
+                    f.head
+                },
+                stream_id: 0,
+                frame_number: f.tick as u32,
+                capture_time_us: f.capture_us,
+            };
+            if let Ok(g) = targets.lock() {
+                if *g != dests {
+                    dests.clear();
+                    dests.extend_from_slice(&g);
+                    socks = dests
+                        .iter()
+                        .filter_map(|t| {
+                            let s = std::net::UdpSocket::bind(if t.is_ipv4() {
+                                "0.0.0.0:0"
+                            } else {
+                                "[::]:0"
+                            })
+                            .ok()?;
+                            s.set_nonblocking(true).ok()?;
+                            Some((*t, s))
+                        })
+                        .collect();
+                }
+            }
+            let dgrams = enc.encode(&info);
+            for (t, sock) in &socks {
+                for d in dgrams {
+                    if sock.send_to(d, t).is_err() {
+                        stats.send_errors.fetch_add(1, Ordering::Relaxed);
+                        if !said_down {
+                            said_down = true;
+                            eprintln!("expressd: OSC target {t} refuses datagrams (counted; output goes on)");
+                        }
+                    }
+                }
+            }
+            if !enc.names().is_empty()
+                && last_names.elapsed() >= Duration::from_secs(1)
+                && !enc_is_vmc(&enc)
+            {
+                let nd = enc.names_datagram();
+                for (t, sock) in &socks {
+                    let _ = sock.send_to(&nd, t);
+                }
+                last_names = Instant::now();
+            }
+            if f.recv_s.is_finite() {
+                let lat = start.elapsed().as_secs_f64() - f.recv_s;
+                if lat >= 0.0 {
+                    stats.latency.record((lat * 1e9) as u64);
+                }
+            }
+            stats.frames_out.fetch_add(1, Ordering::Relaxed);
+            acc[..n].fill(0.0);
+            count = 0;
+        }
+        if stop.load(Ordering::Relaxed) && !any {
+            break;
+        }
+        std::thread::sleep(Duration::from_micros(200));
+    }
+}
+
+fn enc_is_vmc(e: &Encoder) -> bool {
+    e.names().is_empty() || e.is_vmc()
+}
+
+async fn status_loop(stats: Arc<Stats>, every: f64, mut stop: tokio::sync::watch::Receiver<bool>) {
+    let period = Duration::from_secs_f64(every);
+    let (mut fin, mut fout) = (0u64, 0u64);
+    let (mut lat0, mut syn0) = (stats.latency.snapshot(), stats.synth.snapshot());
+    loop {
+        tokio::select! {
+            _ = tokio::time::sleep(period) => {}
+            _ = stop.changed() => break,
+        }
+        let (a, b) = (
+            stats.frames_in.load(Ordering::Relaxed),
+            stats.frames_out.load(Ordering::Relaxed),
+        );
+        let (lat, syn) = (stats.latency.snapshot(), stats.synth.snapshot());
+        let dl: [u64; 84] = std::array::from_fn(|i| lat[i] - lat0[i]);
+        let ds: [u64; 84] = std::array::from_fn(|i| syn[i] - syn0[i]);
+        let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
+        let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
+        eprintln!(
+            "expressd: in {:.0}/s out {:.0}/s | drops ring {} late {} bad {} | latency p50 {} p99 {} ms | synth p99 {} us | targets down {}",
+            (a - fin) as f64 / every,
+            (b - fout) as f64 / every,
+            stats.drop_input_ring.load(Ordering::Relaxed) + stats.drop_output_ring.load(Ordering::Relaxed),
+            stats.late.load(Ordering::Relaxed),
+            stats.bad_total(),
+            ms(percentile(&dl, 0.5)),
+            ms(percentile(&dl, 0.99)),
+            us(percentile(&ds, 0.99)),
+            stats.send_errors.load(Ordering::Relaxed),
+        );
+        fin = a;
+        fout = b;
+        lat0 = lat;
+        syn0 = syn;
+    }
+}
+
+/// Reject causes in counter order, for reports.
+pub const REJECT_NAMES: [Reject; 8] = [
+    Reject::Magic,
+    Reject::Short,
+    Reject::Version,
+    Reject::Length,
+    Reject::TooMany,
+    Reject::Units,
+    Reject::NotFinite,
+    Reject::Labels,
+];

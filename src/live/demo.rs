@@ -1,0 +1,84 @@
+//! `expressd demo`: the main job on built-in defaults. The built-in neutral speech is replayed
+//! over loopback into the real daemon, which adds the expression at a slowly moving intensity
+//! and sends VMC OSC to `--osc` (127.0.0.1:39539 by default), printing its status line.
+
+use super::config::Config;
+use super::daemon::{serve, ServeOptions};
+use super::replay::{replay, ReplayOptions};
+use crate::error::{Error, Result};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Runs the demo for `seconds` (or until Ctrl-C when `None`).
+pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
+    let (model, rig) = super::builtin::assets(true)?;
+    if !model.emotions.contains_key(expression) {
+        return Err(Error::Usage(format!(
+            "the built-in model has no emotion {expression:?} (it has {:?})",
+            model.emotions.keys().collect::<Vec<_>>()
+        )));
+    }
+    let take = super::builtin::neutral_take()?;
+    let mut cfg = Config::default();
+    cfg.input.bind = "127.0.0.1:0".into();
+    cfg.control.listen = "127.0.0.1:0".into();
+    cfg.output.targets = vec![osc.to_string()];
+    cfg.expression.emotion = expression.to_string();
+    cfg.log.status_interval_s = 2.0;
+    cfg.validate()
+        .map_err(|(k, w)| Error::Usage(format!("--osc: {k}: {w}")))?;
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::Other(e.to_string()))?;
+    rt.block_on(async move {
+        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opts = ServeOptions { signals: false, ready: Some(ready_tx), assets: Some((Some(model), rig)), status: true, ..Default::default() };
+        let daemon = tokio::spawn(serve(cfg, async { let _ = stop_rx.await; }, opts));
+        let bound = ready_rx.await.map_err(|_| Error::Other("the daemon did not start".into()))?;
+        eprintln!(
+            "expressd demo: replaying {:.0} s of neutral speech ({} markers at {} Hz) into {}, adding {expression}, sending VMC OSC to {osc}; Ctrl-C stops",
+            take.duration_s(),
+            take.markers(),
+            take.rate_hz,
+            bound.input
+        );
+        let stop = Arc::new(AtomicBool::new(false));
+        let player = {
+            let stop = stop.clone();
+            let opts = ReplayOptions { to: bound.input, looping: true, ..Default::default() };
+            std::thread::spawn(move || replay(&take, &opts, &stop))
+        };
+        // A moving intensity, as a fader would give: up and down over about ten seconds.
+        let ctl = tokio::net::UdpSocket::bind("127.0.0.1:0").await.map_err(|e| Error::Other(e.to_string()))?;
+        let control = bound.control.ok_or_else(|| Error::Other("no control socket".into()))?;
+        let t0 = Instant::now();
+        let deadline = seconds.map(|s| t0 + Duration::from_secs_f64(s));
+        let ctrl_c = tokio::signal::ctrl_c();
+        tokio::pin!(ctrl_c);
+        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        loop {
+            tokio::select! {
+                _ = &mut ctrl_c => break,
+                _ = tick.tick() => {
+                    if deadline.is_some_and(|d| Instant::now() >= d) { break; }
+                    let t = t0.elapsed().as_secs_f64();
+                    let v = (0.55 - 0.45 * (t * std::f64::consts::TAU / 10.0).cos()) as f32;
+                    let m = rosc::OscPacket::Message(rosc::OscMessage { addr: "/expressd/intensity".into(), args: vec![rosc::OscType::Float(v)] });
+                    if let Ok(b) = rosc::encoder::encode(&m) { let _ = ctl.send_to(&b, control).await; }
+                }
+            }
+        }
+        stop.store(true, Ordering::Relaxed);
+        let _ = player.join();
+        let _ = stop_tx.send(());
+        let s = daemon.await.map_err(|e| Error::Other(e.to_string()))??;
+        eprintln!(
+            "expressd demo: {} marker frames in, {} OSC frames out, {} dropped, {} malformed",
+            s.frames_in, s.frames_out, s.ring_drops, s.bad
+        );
+        Ok(())
+    })
+}

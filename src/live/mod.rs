@@ -1,0 +1,21 @@
+//! The live daemon (SPEC sections 7 and 8): marker frames in over UDP, resampled to 120 Hz,
+//! expression added on a real-time synthesis thread, blend-shape weights out over OSC.
+//!
+//! - [`mkf1`]: the MKF1/MKD1 wire format;
+//! - [`resample`]: any input rate onto the synthesis grid;
+//! - [`pipeline`]: the synthesis thread and its contract;
+//! - [`osc`]: VMC and compact OSC output, OSC control;
+//! - [`config`]: the configuration file, `config/expressd.toml`;
+//! - [`daemon`]: `expressd serve`; [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
+//! - [`builtin`]: the built-in model and rig.
+
+pub mod builtin;
+pub mod config;
+pub mod daemon;
+pub mod demo;
+pub mod mkf1;
+pub mod osc;
+pub mod pipeline;
+pub mod replay;
+pub mod resample;
+pub mod stats;

@@ -1,0 +1,335 @@
+//! OSC out (SPEC section 7): the `vmc` profile (VMC protocol blend shapes, Apply, time, head
+//! pose) and the `compact` profile (one message of all weights), bundled and split so no
+//! datagram exceeds `max_datagram`, or unbundled. Messages are built once; each frame only
+//! overwrites their float arguments and encodes them into reused buffers with `encode_into`,
+//! so sending a frame allocates nothing. Also OSC control in.
+
+use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
+
+/// VMC blend-shape value.
+pub const VMC_BLEND_VAL: &str = "/VMC/Ext/Blend/Val";
+/// VMC apply.
+pub const VMC_BLEND_APPLY: &str = "/VMC/Ext/Blend/Apply";
+/// VMC time.
+pub const VMC_TIME: &str = "/VMC/Ext/T";
+/// VMC bone position.
+pub const VMC_BONE_POS: &str = "/VMC/Ext/Bone/Pos";
+
+const IMMEDIATE: OscTime = OscTime {
+    seconds: 0,
+    fractional: 1,
+};
+
+/// What one output frame carries.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameInfo<'a> {
+    /// Weights in rig shape order.
+    pub weights: &'a [f32],
+    /// Seconds since the stream started.
+    pub time_s: f32,
+    /// Head position (m) and rotation quaternion (x, y, z, w), when known.
+    pub head: Option<[f32; 7]>,
+    /// Stream id.
+    pub stream_id: u32,
+    /// Frame number.
+    pub frame_number: u32,
+    /// Capture time, microseconds.
+    pub capture_time_us: u64,
+}
+
+/// Builds and encodes the datagrams of each output frame.
+#[derive(Debug)]
+pub struct Encoder {
+    vmc: bool,
+    bundle: bool,
+    head_pose: bool,
+    names: Vec<String>,
+    /// Datagram groups: each a packet (a bundle, or a single message).
+    packets: Vec<OscPacket>,
+    /// For each shape, (packet, element) of its message.
+    slots: Vec<(usize, usize)>,
+    time_slot: (usize, usize),
+    head_slot: Option<(usize, usize)>,
+    names_packet: OscPacket,
+    bufs: Vec<Vec<u8>>,
+}
+
+fn msg(addr: &str, args: Vec<OscType>) -> OscPacket {
+    OscPacket::Message(OscMessage {
+        addr: addr.to_string(),
+        args,
+    })
+}
+
+fn size(p: &OscPacket) -> usize {
+    rosc::encoder::encode(p).map(|v| v.len()).unwrap_or(0)
+}
+
+impl Encoder {
+    /// An encoder for shapes named `names` (output names, rig order).
+    pub fn new(
+        names: &[String],
+        vmc: bool,
+        bundle: bool,
+        head_pose: bool,
+        max_datagram: usize,
+    ) -> Self {
+        let mut messages: Vec<OscPacket> = Vec::new();
+        let mut roles: Vec<u8> = Vec::new(); // 0 shape, 1 apply, 2 time, 3 head
+        if vmc {
+            for n in names {
+                messages.push(msg(
+                    VMC_BLEND_VAL,
+                    vec![OscType::String(n.clone()), OscType::Float(0.0)],
+                ));
+                roles.push(0);
+            }
+            if head_pose {
+                messages.push(msg(
+                    VMC_BONE_POS,
+                    vec![
+                        OscType::String("Head".into()),
+                        OscType::Float(0.0),
+                        OscType::Float(0.0),
+                        OscType::Float(0.0),
+                        OscType::Float(0.0),
+                        OscType::Float(0.0),
+                        OscType::Float(0.0),
+                        OscType::Float(1.0),
+                    ],
+                ));
+                roles.push(3);
+            }
+            messages.push(msg(VMC_TIME, vec![OscType::Float(0.0)]));
+            roles.push(2);
+            messages.push(msg(VMC_BLEND_APPLY, vec![]));
+            roles.push(1);
+        } else {
+            let mut args = vec![OscType::Int(0), OscType::Int(0), OscType::Long(0)];
+            args.extend(names.iter().map(|_| OscType::Float(0.0)));
+            messages.push(msg("/expressd/weights", args));
+            roles.push(4);
+        }
+        // Group into datagrams: greedily fill bundles up to max_datagram (Apply ends the last).
+        let mut packets = Vec::new();
+        let mut positions = Vec::with_capacity(messages.len());
+        if bundle {
+            let empty = 16; // "#bundle\0" + time tag
+            let mut cur: Vec<OscPacket> = Vec::new();
+            let mut cur_size = empty;
+            for m in messages {
+                let s = 4 + size(&m);
+                if !cur.is_empty() && cur_size + s > max_datagram {
+                    packets.push(OscPacket::Bundle(OscBundle {
+                        timetag: IMMEDIATE,
+                        content: std::mem::take(&mut cur),
+                    }));
+                    cur_size = empty;
+                }
+                positions.push((packets.len(), cur.len()));
+                cur.push(m);
+                cur_size += s;
+            }
+            packets.push(OscPacket::Bundle(OscBundle {
+                timetag: IMMEDIATE,
+                content: cur,
+            }));
+        } else {
+            for m in messages {
+                positions.push((packets.len(), 0));
+                packets.push(m);
+            }
+        }
+        let mut slots = Vec::new();
+        let mut time_slot = (0, 0);
+        let mut head_slot = None;
+        for (r, p) in roles.iter().zip(&positions) {
+            match r {
+                0 | 4 => slots.push(*p),
+                2 => time_slot = *p,
+                3 => head_slot = Some(*p),
+                _ => {}
+            }
+        }
+        let mut names_args = Vec::with_capacity(names.len());
+        names_args.extend(names.iter().map(|n| OscType::String(n.clone())));
+        let bufs = packets
+            .iter()
+            .map(|p| Vec::with_capacity(size(p) + 64))
+            .collect();
+        Encoder {
+            vmc,
+            bundle,
+            head_pose,
+            names: names.to_vec(),
+            packets,
+            slots,
+            time_slot,
+            head_slot,
+            names_packet: msg("/expressd/names", names_args),
+            bufs,
+        }
+    }
+
+    /// Output names.
+    pub fn names(&self) -> &[String] {
+        &self.names
+    }
+
+    /// Whether this is the VMC profile.
+    pub fn is_vmc(&self) -> bool {
+        self.vmc
+    }
+
+    /// Whether messages are bundled.
+    pub fn bundled(&self) -> bool {
+        self.bundle
+    }
+
+    fn message(&mut self, at: (usize, usize)) -> Option<&mut OscMessage> {
+        match &mut self.packets[at.0] {
+            OscPacket::Bundle(b) => match b.content.get_mut(at.1) {
+                Some(OscPacket::Message(m)) => Some(m),
+                _ => None,
+            },
+            OscPacket::Message(m) => Some(m),
+        }
+    }
+
+    /// Encodes a frame; returns the datagrams (valid until the next call).
+    pub fn encode(&mut self, f: &FrameInfo) -> &[Vec<u8>] {
+        if self.vmc {
+            for k in 0..self.slots.len().min(f.weights.len()) {
+                let at = self.slots[k];
+                if let Some(m) = self.message(at) {
+                    m.args[1] = OscType::Float(f.weights[k]);
+                }
+            }
+            let ts = self.time_slot;
+            if let Some(m) = self.message(ts) {
+                m.args[0] = OscType::Float(f.time_s);
+            }
+            if let (true, Some(hs), Some(h)) = (self.head_pose, self.head_slot, f.head) {
+                if let Some(m) = self.message(hs) {
+                    for (i, v) in h.iter().enumerate() {
+                        m.args[1 + i] = OscType::Float(*v);
+                    }
+                }
+            }
+        } else if let Some(&at) = self.slots.first() {
+            let w: &[f32] = f.weights;
+            if let Some(m) = self.message(at) {
+                m.args[0] = OscType::Int(f.stream_id as i32);
+                m.args[1] = OscType::Int(f.frame_number as i32);
+                m.args[2] = OscType::Long(f.capture_time_us as i64);
+                for (k, v) in w.iter().enumerate() {
+                    if let Some(a) = m.args.get_mut(3 + k) {
+                        *a = OscType::Float(*v);
+                    }
+                }
+            }
+        }
+        for (p, buf) in self.packets.iter().zip(self.bufs.iter_mut()) {
+            buf.clear();
+            let _ = rosc::encoder::encode_into(p, buf);
+        }
+        &self.bufs
+    }
+
+    /// The `/expressd/names` datagram (compact profile, sent once a second).
+    pub fn names_datagram(&self) -> Vec<u8> {
+        rosc::encoder::encode(&self.names_packet).unwrap_or_default()
+    }
+}
+
+/// A control message.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Control {
+    /// `/expressd/intensity ,f`: the current emotion's intensity.
+    Intensity(f32),
+    /// `/expressd/expression ,s`: switch emotion.
+    Expression(String),
+    /// `/expressd/mix ,sf`: one emotion's intensity.
+    Mix(String, f32),
+    /// `/expressd/calibrate`: the current pose becomes neutral.
+    Calibrate,
+}
+
+fn number(a: &OscType) -> Option<f32> {
+    match a {
+        OscType::Float(v) => Some(*v),
+        OscType::Double(v) => Some(*v as f32),
+        OscType::Int(v) => Some(*v as f32),
+        _ => None,
+    }
+    .filter(|v| v.is_finite())
+}
+
+/// Parses a control datagram (a message or a bundle of them); unknown or malformed ones are `Err`.
+pub fn parse_control(d: &[u8]) -> Result<Vec<Control>, String> {
+    let (_, p) = rosc::decoder::decode_udp(d).map_err(|e| format!("not OSC: {e}"))?;
+    let mut out = Vec::new();
+    let mut stack = vec![p];
+    while let Some(p) = stack.pop() {
+        match p {
+            OscPacket::Bundle(b) => stack.extend(b.content),
+            OscPacket::Message(m) => out.push(match (m.addr.as_str(), m.args.as_slice()) {
+                ("/expressd/intensity", [a]) => {
+                    Control::Intensity(number(a).ok_or("intensity needs a number")?.clamp(0.0, 1.0))
+                }
+                ("/expressd/expression", [OscType::String(s)]) => Control::Expression(s.clone()),
+                ("/expressd/mix", [OscType::String(s), a]) => Control::Mix(
+                    s.clone(),
+                    number(a).ok_or("mix needs a number")?.clamp(0.0, 1.0),
+                ),
+                ("/expressd/calibrate", _) => Control::Calibrate,
+                (addr, _) => return Err(format!("unknown control message {addr}")),
+            }),
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vmc_bundles_fit_the_datagram_size_and_apply_comes_last() {
+        let names: Vec<String> = crate::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+        let mut e = Encoder::new(&names, true, true, true, 512);
+        let w = vec![0.25f32; 52];
+        let frame = FrameInfo {
+            weights: &w,
+            time_s: 1.5,
+            head: Some([0.0, 1.2, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            stream_id: 0,
+            frame_number: 0,
+            capture_time_us: 0,
+        };
+        let dgrams = e.encode(&frame).to_vec();
+        assert!(dgrams.len() > 1);
+        let mut addrs = Vec::new();
+        for d in &dgrams {
+            assert!(d.len() <= 512);
+            let (_, p) = rosc::decoder::decode_udp(d).unwrap();
+            if let OscPacket::Bundle(b) = p {
+                for c in b.content {
+                    if let OscPacket::Message(m) = c {
+                        addrs.push(m.addr);
+                    }
+                }
+            }
+        }
+        assert_eq!(addrs.iter().filter(|a| *a == VMC_BLEND_VAL).count(), 52);
+        assert_eq!(addrs.last().unwrap(), VMC_BLEND_APPLY);
+        assert_eq!(
+            parse_control(
+                &rosc::encoder::encode(&msg("/expressd/intensity", vec![OscType::Float(0.4)]))
+                    .unwrap()
+            )
+            .unwrap(),
+            vec![Control::Intensity(0.4)]
+        );
+    }
+}

@@ -1,0 +1,443 @@
+//! The synthesis thread.
+//!
+//! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
+//! only system calls are the clock and the sleep to the next absolute deadline. Input frames
+//! arrive through a `ringbuf` SPSC ring and control messages through a bounded
+//! `crossbeam-channel`, both read with non-blocking `try_` calls; weights leave through a second
+//! SPSC ring, and a full ring drops the frame and counts it (it never waits). A test proves the
+//! allocation part with a counting allocator (`tests/no_alloc.rs`).
+//!
+//! Per tick (120 Hz on absolute deadlines, so the grid does not drift): resample the input at
+//! `now - delay`, stabilise the head on the rig's stable markers, grow each emotion's expression
+//! with the same engine `expressd synth` uses, add it to the face at the current intensities,
+//! and solve blend-shape weights with the rig's bounded solver. A stalled stream holds, then
+//! eases to neutral; when frames return the face eases back in.
+
+use super::resample::{ResampleParams, Resampler, Sample};
+use super::stats::Stats;
+use crate::model::Model;
+use crate::rig::solve::{Solver, SolverParams};
+use crate::rig::Rig;
+use crate::synthesis::{Engine, PatchParams};
+use ringbuf::traits::{Consumer, Producer};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// Most markers a frame may hold.
+pub const MAX_MARKERS: usize = 256;
+/// Most shapes a rig may have for live output.
+pub const MAX_SHAPES: usize = 64;
+
+/// A marker frame on its way to the synthesis thread (markers in rig order, mm, NaN = missing).
+#[derive(Clone, Copy)]
+pub struct InFrame {
+    /// Receive time, seconds since the daemon started.
+    pub recv_s: f64,
+    /// Sender capture time, microseconds (0 = unknown).
+    pub capture_us: u64,
+    /// Sender frame number.
+    pub frame_number: u32,
+    /// Positions.
+    pub xyz: [f32; MAX_MARKERS * 3],
+}
+
+impl InFrame {
+    /// An empty frame.
+    pub fn empty() -> Self {
+        InFrame {
+            recv_s: 0.0,
+            capture_us: 0,
+            frame_number: 0,
+            xyz: [f32::NAN; MAX_MARKERS * 3],
+        }
+    }
+}
+
+/// What a tick produced.
+#[derive(Clone, Copy, Debug)]
+pub struct OutFrame {
+    /// Tick number.
+    pub tick: u64,
+    /// Tick time, seconds since start.
+    pub t_s: f64,
+    /// Frame number of the newest input used.
+    pub frame_number: u32,
+    /// Capture time of the newest input used, microseconds.
+    pub capture_us: u64,
+    /// Receive time of the newest input used (seconds since start; NaN if none).
+    pub recv_s: f64,
+    /// Shapes in `weights`.
+    pub n: usize,
+    /// Weights, rig order.
+    pub weights: [f32; MAX_SHAPES],
+    /// Head position (m) and quaternion (x, y, z, w).
+    pub head: Option<[f32; 7]>,
+    /// The current emotion's intensity.
+    pub intensity: f32,
+    /// The current emotion (index into the engine's emotions).
+    pub emotion: usize,
+    /// Whether the input is live, stalled (held or easing), or absent.
+    pub state: State,
+}
+
+/// Input state of an output frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum State {
+    /// Fresh input.
+    Live,
+    /// Input stalled: held, then eased to neutral.
+    Stalled,
+    /// Nothing received yet (or eased fully to neutral).
+    Neutral,
+}
+
+/// Control messages to the synthesis thread.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// The current emotion's intensity, 0..1.
+    Intensity(f32),
+    /// Switch to this emotion (index).
+    Expression(usize),
+    /// Set one emotion's intensity (index, 0..1).
+    Mix(usize, f32),
+    /// Take the current pose as neutral.
+    Calibrate,
+}
+
+/// Timing of stalls.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    /// Synthesis rate, Hz.
+    pub rate_hz: f64,
+    /// Delay behind capture, seconds.
+    pub delay_s: f64,
+    /// Hold a stalled stream this long, seconds.
+    pub hold_s: f64,
+    /// Then ease to neutral over this long, seconds.
+    pub ease_s: f64,
+    /// Marker gaps bridged up to this, seconds.
+    pub max_gap_s: f64,
+}
+
+/// Everything one tick needs, preallocated. Deterministic: the same inputs and commands give
+/// the same output, which is how the tests drive it without threads.
+pub struct Core {
+    timing: Timing,
+    resampler: Resampler,
+    engine: Option<Engine>,
+    solver: Solver,
+    /// For each model marker, its index in the rig's markers.
+    model_to_rig: Vec<usize>,
+    frame: Vec<f32>,
+    face: Vec<f64>,
+    offset: Vec<f64>,
+    intensities: Vec<f32>,
+    emotion: usize,
+    clock_offset: Option<f64>,
+    newest: (u32, u64, f64),
+    ease_in: f64,
+    last_weights: Vec<f32>,
+    calibrate: bool,
+    rig_neutral: Vec<f64>,
+    n_shapes: usize,
+}
+
+impl Core {
+    /// A core for a rig (and, when its markers are all in the rig, a model for expression).
+    pub fn new(
+        rig: &Rig,
+        model: Option<&Model>,
+        emotion: &str,
+        intensity: f32,
+        seed: u64,
+        timing: Timing,
+    ) -> crate::Result<Core> {
+        if rig.markers.len() > MAX_MARKERS || rig.shapes.len() > MAX_SHAPES {
+            return Err(crate::Error::Usage(format!(
+                "the live pipeline holds at most {MAX_MARKERS} markers and {MAX_SHAPES} shapes; the rig has {} and {}",
+                rig.markers.len(),
+                rig.shapes.len()
+            )));
+        }
+        let solver = Solver::new(rig, &rig.markers, SolverParams::default())
+            .map_err(|m| crate::Error::Usage(format!("rig lacks {m:?}")))?;
+        let mut engine = None;
+        let mut model_to_rig = Vec::new();
+        let mut intensities = Vec::new();
+        let mut current = 0;
+        if let Some(model) = model {
+            let map: Option<Vec<usize>> = model
+                .markers
+                .iter()
+                .map(|l| rig.markers.iter().position(|x| x == l))
+                .collect();
+            if let Some(map) = map {
+                let emotions: Vec<String> = model.emotions.keys().cloned().collect();
+                current = emotions.iter().position(|e| e == emotion).ok_or_else(|| {
+                    crate::Error::Usage(format!(
+                        "the model has no emotion {emotion:?} (it has {emotions:?})"
+                    ))
+                })?;
+                intensities = vec![0.0; emotions.len()];
+                intensities[current] = intensity;
+                engine = Some(Engine::new(model, &emotions, PatchParams::default(), seed)?);
+                model_to_rig = map;
+            }
+        }
+        let m3 = rig.markers.len() * 3;
+        Ok(Core {
+            timing,
+            resampler: Resampler::new(
+                rig.markers.len(),
+                ResampleParams {
+                    max_gap_s: timing.max_gap_s,
+                },
+            ),
+            engine,
+            solver,
+            model_to_rig,
+            frame: vec![f32::NAN; m3],
+            face: vec![0.0; m3],
+            offset: vec![0.0; m3],
+            intensities,
+            emotion: current,
+            clock_offset: None,
+            newest: (0, 0, f64::NAN),
+            ease_in: 1.0,
+            last_weights: vec![0.0; rig.shapes.len()],
+            calibrate: false,
+            rig_neutral: rig.neutral.clone(),
+            n_shapes: rig.shapes.len(),
+        })
+    }
+
+    /// The engine's emotions (empty when expression is off).
+    pub fn emotions(&self) -> &[String] {
+        self.engine.as_ref().map_or(&[], |e| e.emotions())
+    }
+
+    /// Whether expression can be added (a model fits the rig's markers).
+    pub fn expression_on(&self) -> bool {
+        self.engine.is_some()
+    }
+
+    /// Takes an input frame (markers already in rig order).
+    pub fn push(&mut self, f: &InFrame) {
+        // Sender clock -> ours: the smallest observed latency, following slow drift upwards.
+        let cap = if f.capture_us == 0 {
+            f.recv_s
+        } else {
+            f.capture_us as f64 * 1e-6
+        };
+        let d = f.recv_s - cap;
+        let off = match self.clock_offset {
+            None => d,
+            Some(o) if d < o => d,
+            Some(o) => o + (d - o) * 1e-3,
+        };
+        self.clock_offset = Some(off);
+        let m3 = self.frame.len();
+        if self.resampler.push(cap + off, &f.xyz[..m3]) {
+            self.newest = (f.frame_number, f.capture_us, f.recv_s);
+        }
+    }
+
+    /// Applies a control message.
+    pub fn command(&mut self, c: Command) {
+        match c {
+            Command::Intensity(v) => {
+                if let Some(x) = self.intensities.get_mut(self.emotion) {
+                    *x = v.clamp(0.0, 1.0);
+                }
+            }
+            Command::Expression(i) if i < self.intensities.len() => {
+                let v = self.intensities[self.emotion];
+                self.intensities.iter_mut().for_each(|x| *x = 0.0);
+                self.emotion = i;
+                self.intensities[i] = v;
+            }
+            Command::Mix(i, v) => {
+                if let Some(x) = self.intensities.get_mut(i) {
+                    *x = v.clamp(0.0, 1.0);
+                }
+            }
+            Command::Calibrate => self.calibrate = true,
+            Command::Expression(_) => {}
+        }
+    }
+
+    /// One output frame at time `t` (seconds since start). Allocates nothing.
+    pub fn tick(&mut self, tick: u64, t: f64, out: &mut OutFrame) {
+        let state = self
+            .resampler
+            .sample(t - self.timing.delay_s, &mut self.frame);
+        let mut fade = 1.0f64;
+        let mut st = State::Live;
+        match state {
+            Sample::Empty => {
+                fade = 0.0;
+                st = State::Neutral;
+            }
+            Sample::Stalled(age) if age > self.timing.hold_s => {
+                let u = ((age - self.timing.hold_s) / self.timing.ease_s.max(1e-6)).min(1.0);
+                fade = 1.0 - u * u * (3.0 - 2.0 * u);
+                st = if fade <= 0.0 {
+                    State::Neutral
+                } else {
+                    State::Stalled
+                };
+                self.ease_in = 0.0;
+            }
+            Sample::Stalled(_) => st = State::Stalled,
+            Sample::Live => {}
+        }
+        if st == State::Live && self.ease_in < 1.0 {
+            // Resuming after a stall: ease back in over the same time it took to ease out.
+            self.ease_in = (self.ease_in
+                + 1.0 / (self.timing.ease_s.max(1e-6) * self.timing.rate_hz))
+                .min(1.0);
+            fade = self.ease_in;
+        }
+        // Expression always advances, so the trajectory does not depend on the input.
+        let disp = self.engine.as_mut().map(|e| e.step(&self.intensities));
+        let mut solved = false;
+        if fade > 0.0 {
+            if let Some(to_face) = self.solver.fit_head(&self.frame) {
+                let pose = to_face.inverse();
+                let m = self.frame.len() / 3;
+                for k in 0..m {
+                    let p = [
+                        self.frame[3 * k],
+                        self.frame[3 * k + 1],
+                        self.frame[3 * k + 2],
+                    ];
+                    if p[0].is_finite() {
+                        let q = to_face.apply(p);
+                        for a in 0..3 {
+                            self.face[3 * k + a] =
+                                q[a] as f64 - self.rig_neutral[3 * k + a] - self.offset[3 * k + a];
+                        }
+                    } else {
+                        self.face[3 * k..3 * k + 3].fill(f64::NAN);
+                    }
+                }
+                if self.calibrate {
+                    for i in 0..self.face.len() {
+                        if self.face[i].is_finite() {
+                            self.offset[i] += self.face[i];
+                            self.face[i] = 0.0;
+                        }
+                    }
+                    self.calibrate = false;
+                }
+                if let Some(d) = disp {
+                    for (k, &r) in self.model_to_rig.iter().enumerate() {
+                        for a in 0..3 {
+                            self.face[3 * r + a] += d[3 * k + a] as f64;
+                        }
+                    }
+                }
+                self.solver.solve_face(&self.face);
+                let q = pose.quaternion();
+                out.head = Some([
+                    (pose.t.x * 1e-3) as f32,
+                    (pose.t.y * 1e-3) as f32,
+                    (pose.t.z * 1e-3) as f32,
+                    q[0] as f32,
+                    q[1] as f32,
+                    q[2] as f32,
+                    q[3] as f32,
+                ]);
+                solved = true;
+            }
+        }
+        let w = self.solver.weights();
+        for k in 0..self.n_shapes {
+            let v = if solved {
+                w[k] as f32
+            } else {
+                self.last_weights[k]
+            };
+            out.weights[k] = v * fade as f32;
+            if solved {
+                self.last_weights[k] = v;
+            }
+        }
+        if !solved && fade <= 0.0 {
+            out.head = None;
+        }
+        out.n = self.n_shapes;
+        out.tick = tick;
+        out.t_s = t;
+        out.frame_number = self.newest.0;
+        out.capture_us = self.newest.1;
+        out.recv_s = self.newest.2;
+        out.intensity = self.intensities.get(self.emotion).copied().unwrap_or(0.0);
+        out.emotion = self.emotion;
+        out.state = st;
+    }
+}
+
+/// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
+/// and control without waiting, writing output without waiting.
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    mut core: Core,
+    mut input: impl Consumer<Item = InFrame>,
+    control: crossbeam_channel::Receiver<Command>,
+    mut output: impl Producer<Item = OutFrame>,
+    stats: Arc<Stats>,
+    start: Instant,
+    stop: Arc<AtomicBool>,
+) {
+    let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
+    let mut frame = InFrame::empty();
+    let mut out = OutFrame {
+        tick: 0,
+        t_s: 0.0,
+        frame_number: 0,
+        capture_us: 0,
+        recv_s: f64::NAN,
+        n: 0,
+        weights: [0.0; MAX_SHAPES],
+        head: None,
+        intensity: 0.0,
+        emotion: 0,
+        state: State::Neutral,
+    };
+    let mut k: u64 = 0;
+    let first = Instant::now().duration_since(start).as_secs_f64();
+    let k0 = (first * core.timing.rate_hz).ceil() as u64;
+    while !stop.load(Ordering::Relaxed) {
+        let tick = k0 + k;
+        let deadline = start + period.mul_f64(tick as f64);
+        let now = Instant::now();
+        if deadline > now {
+            std::thread::sleep(deadline - now);
+        } else if now - deadline > period * 4 {
+            // Far behind (the machine stalled us): skip to the present rather than burst.
+            let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;
+            stats.overruns.fetch_add(behind, Ordering::Relaxed);
+            k += behind;
+            continue;
+        }
+        let t0 = Instant::now();
+        while let Ok(c) = control.try_recv() {
+            core.command(c);
+        }
+        while let Some(f) = input.try_pop() {
+            core.push(&f);
+            frame = f;
+        }
+        let _ = &frame;
+        core.tick(tick, tick as f64 / core.timing.rate_hz, &mut out);
+        let cost = t0.elapsed();
+        stats.record_synth(cost.as_nanos() as u64);
+        stats.ticks.fetch_add(1, Ordering::Relaxed);
+        if output.try_push(out).is_err() {
+            stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
+        }
+        k += 1;
+    }
+}

@@ -1,0 +1,108 @@
+//! Counters and latency histograms shared by the daemon's threads (atomics only: the
+//! synthesis thread updates them without locking).
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Bins of a histogram: 4 per octave from 1 microsecond to about 1 second.
+const BINS: usize = 84;
+
+/// A fixed-bin histogram of durations (nanoseconds), updated with atomics.
+#[derive(Debug)]
+pub struct Histogram {
+    bins: [AtomicU64; BINS],
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram {
+            bins: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+}
+
+fn bin(ns: u64) -> usize {
+    let us = (ns as f64 / 1000.0).max(1.0);
+    ((us.log2() * 4.0) as usize).min(BINS - 1)
+}
+
+fn bin_upper_ns(b: usize) -> f64 {
+    2f64.powf((b + 1) as f64 / 4.0) * 1000.0
+}
+
+impl Histogram {
+    /// Records one duration.
+    pub fn record(&self, ns: u64) {
+        self.bins[bin(ns)].fetch_add(1, Ordering::Relaxed);
+    }
+
+    /// A copy of the counts.
+    pub fn snapshot(&self) -> [u64; BINS] {
+        std::array::from_fn(|i| self.bins[i].load(Ordering::Relaxed))
+    }
+}
+
+/// Percentile (0..1) of counts (the difference of two snapshots, say), as an upper bound in ns.
+pub fn percentile(counts: &[u64; BINS], q: f64) -> Option<f64> {
+    let total: u64 = counts.iter().sum();
+    if total == 0 {
+        return None;
+    }
+    let want = (q * total as f64).ceil().max(1.0) as u64;
+    let mut acc = 0;
+    for (b, &c) in counts.iter().enumerate() {
+        acc += c;
+        if acc >= want {
+            return Some(bin_upper_ns(b));
+        }
+    }
+    Some(bin_upper_ns(BINS - 1))
+}
+
+/// Everything the daemon counts.
+#[derive(Debug, Default)]
+pub struct Stats {
+    /// Good marker frames received.
+    pub frames_in: AtomicU64,
+    /// Datagrams rejected as malformed, by cause (see `Reject`).
+    pub bad: [AtomicU64; 8],
+    /// Frames older than the last one (late or duplicate).
+    pub late: AtomicU64,
+    /// Datagrams from sources not allowed.
+    pub not_allowed: AtomicU64,
+    /// Frames from other streams.
+    pub other_stream: AtomicU64,
+    /// Frames before their labels were known.
+    pub unlabelled: AtomicU64,
+    /// Frames dropped because the input ring was full.
+    pub drop_input_ring: AtomicU64,
+    /// Output frames dropped because the output ring was full.
+    pub drop_output_ring: AtomicU64,
+    /// Synthesis ticks.
+    pub ticks: AtomicU64,
+    /// Ticks skipped because the thread was stalled.
+    pub overruns: AtomicU64,
+    /// OSC frames sent (to all targets).
+    pub frames_out: AtomicU64,
+    /// Datagrams a target refused (target down).
+    pub send_errors: AtomicU64,
+    /// Control messages applied, and rejected.
+    pub control_ok: AtomicU64,
+    /// Control messages that were not understood.
+    pub control_bad: AtomicU64,
+    /// Synthesis cost per tick.
+    pub synth: Histogram,
+    /// Receive-to-send latency.
+    pub latency: Histogram,
+}
+
+impl Stats {
+    /// Records a tick's synthesis cost.
+    pub fn record_synth(&self, ns: u64) {
+        self.synth.record(ns);
+    }
+
+    /// All malformed datagrams.
+    pub fn bad_total(&self) -> u64 {
+        self.bad.iter().map(|a| a.load(Ordering::Relaxed)).sum()
+    }
+}

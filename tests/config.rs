@@ -1,0 +1,81 @@
+//! The documented configuration is the default one, and bad keys are refused.
+
+use expressd::live::config::Config;
+use std::path::Path;
+use std::process::Command;
+
+fn documented() -> String {
+    std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/config/expressd.toml")).unwrap()
+}
+
+#[test]
+fn the_documented_file_holds_exactly_the_defaults() {
+    let c = Config::parse(&documented(), Path::new("config/expressd.toml")).unwrap();
+    assert_eq!(c, Config::default());
+}
+
+#[test]
+fn unknown_keys_and_bad_values_are_errors_naming_the_line() {
+    let text = documented().replace("delay_ms = 10.0", "delay_ms = 10.0\ndelay_msec = 3");
+    let e = Config::parse(&text, Path::new("x.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("x.toml") && e.contains("delay_msec"), "{e}");
+    let text = documented().replace("profile = \"vmc\"", "profile = \"osc\"");
+    let e = Config::parse(&text, Path::new("x.toml"))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("output.profile"), "{e}");
+    let text = documented().replace("rate_hz = 60.0", "rate_hz = 50.0");
+    assert!(Config::parse(&text, Path::new("x.toml"))
+        .unwrap_err()
+        .to_string()
+        .contains("output.rate_hz"));
+}
+
+#[test]
+fn serve_check_validates_and_exits() {
+    let dir = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(dir.path(), 3, 2, false, false).unwrap();
+    let model = dir.path().join("m.json");
+    expressd::analysis::analyze(dir.path(), &Default::default())
+        .unwrap()
+        .model
+        .save(&model)
+        .unwrap();
+    let good = documented()
+        .replace("[model]\n# PIEES model (from `expressd analyze`). Empty = the built-in model (synthetic performer).\npath = \"\"", &format!("[model]\npath = {:?}", model.to_str().unwrap()))
+        .replace("[rig]\n# Rig file (SPEC section 5). Empty = the built-in rig (synthetic performer, ARKit's 52 shapes).\npath = \"\"", &format!("[rig]\npath = {:?}", dir.path().join("rig.json").to_str().unwrap()));
+    let cfg = dir.path().join("expressd.toml");
+    std::fs::write(&cfg, &good).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args(["serve", "--check", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::write(
+        &cfg,
+        good.replace("emotion = \"happy\"", "emotion = \"bored\""),
+    )
+    .unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args(["serve", "--check", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("bored"));
+    std::fs::write(&cfg, good.replace("[log]", "[logging]")).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args(["serve", "--check", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("expressd.toml"));
+}

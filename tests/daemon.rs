@@ -1,0 +1,522 @@
+//! The live daemon, black box: the real daemon on 127.0.0.1:0, takes replayed over loopback,
+//! OSC read back from a real socket. Plus the synthesis core driven deterministically.
+
+#![allow(clippy::needless_range_loop)]
+
+mod common;
+
+use expressd::formats::Take;
+use expressd::live::config::Config;
+use expressd::live::daemon::{serve, ServeOptions};
+use expressd::live::mkf1;
+use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+use expressd::live::replay::{replay, ReplayOptions};
+use expressd::live::resample::{ResampleParams, Resampler};
+use expressd::model::Model;
+use expressd::rig::Rig;
+use std::net::UdpSocket;
+use std::sync::atomic::AtomicBool;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+struct Assets {
+    _dir: tempfile::TempDir,
+    model: Model,
+    rig: Rig,
+    neutral: Take,
+}
+
+fn assets() -> &'static Assets {
+    static A: OnceLock<Assets> = OnceLock::new();
+    A.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        expressd::performer::write_corpus_with(dir.path(), 12, 13, false, false).unwrap();
+        let model = expressd::analysis::analyze(dir.path(), &Default::default())
+            .unwrap()
+            .model;
+        let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
+        let neutral = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt003.c3d"))
+            .unwrap()
+            .take;
+        Assets {
+            _dir: dir,
+            model,
+            rig,
+            neutral,
+        }
+    })
+}
+
+fn out_frame() -> OutFrame {
+    OutFrame {
+        tick: 0,
+        t_s: 0.0,
+        frame_number: 0,
+        capture_us: 0,
+        recv_s: 0.0,
+        n: 0,
+        weights: [0.0; MAX_SHAPES],
+        head: None,
+        intensity: 0.0,
+        emotion: 0,
+        state: State::Neutral,
+    }
+}
+
+fn timing() -> Timing {
+    Timing {
+        rate_hz: 120.0,
+        delay_s: 0.0,
+        hold_s: 0.25,
+        ease_s: 0.5,
+        max_gap_s: 0.1,
+    }
+}
+
+/// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
+fn run_core(
+    core: &mut Core,
+    take: &Take,
+    mut on_tick: impl FnMut(usize, &mut Core),
+) -> Vec<Vec<f64>> {
+    let mut out = out_frame();
+    let mut res = Vec::new();
+    let mut f = InFrame::empty();
+    for k in 0..take.frames() {
+        let t = k as f64 / 120.0;
+        f.recv_s = t;
+        f.capture_us = 0;
+        f.frame_number = k as u32;
+        f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
+        core.push(&f);
+        on_tick(k, core);
+        core.tick(k as u64, t, &mut out);
+        res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
+    }
+    res
+}
+
+#[test]
+fn intensity_zero_gives_the_neutral_solve_and_commands_act_on_the_next_frame() {
+    let a = assets();
+    let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
+    let live = run_core(&mut core, &a.neutral, |_, _| {});
+    // The offline solve of the same stream as the resampler delivers it (short gaps bridged).
+    let mut r = Resampler::new(a.neutral.markers(), ResampleParams { max_gap_s: 0.1 });
+    let mut bridged = a.neutral.clone();
+    for k in 0..a.neutral.frames() {
+        r.push(k as f64 / 120.0, a.neutral.frame(k));
+        r.sample(k as f64 / 120.0, bridged.frame_mut(k));
+    }
+    let (offline, _) =
+        expressd::rig::solve::solve_take(&a.rig, &bridged, Default::default()).unwrap();
+    for (f, (x, y)) in live.iter().zip(&offline).enumerate() {
+        for (p, q) in x.iter().zip(y) {
+            assert!((p - q).abs() < 1e-5, "frame {f}: live {p} vs offline {q}");
+        }
+    }
+    // An intensity change applies from the very next tick.
+    let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
+    let smile = a
+        .rig
+        .shapes
+        .iter()
+        .position(|s| s == "mouthSmileLeft")
+        .unwrap();
+    let w = run_core(&mut core, &a.neutral, |k, c| {
+        if k == 100 {
+            c.command(Command::Intensity(1.0));
+        }
+    });
+    assert!((w[99][smile] - offline[99][smile]).abs() < 1e-5);
+    assert!(
+        w[100][smile] > offline[100][smile] + 0.1,
+        "frame 100 smiles {} (neutral {})",
+        w[100][smile],
+        offline[100][smile]
+    );
+    for f in &w {
+        assert!(f.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+}
+
+#[test]
+fn a_stalled_stream_holds_then_eases_to_neutral_and_resumes() {
+    let a = assets();
+    let mut core = Core::new(&a.rig, Some(&a.model), "angry", 1.0, 1, timing()).unwrap();
+    let mut out = out_frame();
+    let mut f = InFrame::empty();
+    let take = &a.neutral;
+    let brow = a
+        .rig
+        .shapes
+        .iter()
+        .position(|s| s == "browDownLeft")
+        .unwrap();
+    let mut k = 0u64;
+    let mut feed = |core: &mut Core, frame: usize, t: f64| {
+        f.recv_s = t;
+        f.frame_number = frame as u32;
+        f.xyz[..take.markers() * 3].copy_from_slice(take.frame(frame % take.frames()));
+        core.push(&f);
+    };
+    for i in 0..120 {
+        feed(&mut core, i, i as f64 / 120.0);
+        core.tick(k, i as f64 / 120.0, &mut out);
+        k += 1;
+    }
+    let live = out.weights[brow];
+    assert!(live > 0.2);
+    // No input for 1.5 s: held for 0.25 s, then eased out over 0.5 s.
+    let mut seen = Vec::new();
+    for i in 120..300 {
+        core.tick(k, i as f64 / 120.0, &mut out);
+        k += 1;
+        seen.push((out.state, out.weights[brow]));
+    }
+    assert_eq!(seen[10].0, State::Stalled);
+    assert!((seen[10].1 - live).abs() < 0.05, "held");
+    assert_eq!(seen.last().unwrap().0, State::Neutral);
+    assert!(seen.last().unwrap().1.abs() < 1e-6, "eased to neutral");
+    let steps: f32 = seen
+        .windows(2)
+        .map(|w| (w[1].1 - w[0].1).abs())
+        .fold(0.0, f32::max);
+    assert!(steps < 0.05, "easing jumps by {steps}");
+    // Frames return: live again, easing back in without a jump.
+    let mut back = Vec::new();
+    for i in 300..420 {
+        feed(&mut core, i, i as f64 / 120.0);
+        core.tick(k, i as f64 / 120.0, &mut out);
+        k += 1;
+        back.push((out.state, out.weights[brow]));
+    }
+    assert_eq!(back.last().unwrap().0, State::Live);
+    assert!(back.last().unwrap().1 > 0.2);
+    let steps: f32 = back
+        .windows(2)
+        .map(|w| (w[1].1 - w[0].1).abs())
+        .fold(0.0, f32::max);
+    assert!(steps < 0.1, "resuming jumps by {steps}");
+}
+
+#[test]
+fn the_facial_capture_resamples_from_60_to_120_hz() {
+    let Some(p) = common::shared("facial/AnimFace_JawMoCap.c3d") else {
+        return;
+    };
+    let take = expressd::formats::read_c3d_file(&p).unwrap().take;
+    assert_eq!(take.rate_hz, 60.0);
+    let mut r = Resampler::new(take.markers(), ResampleParams::default());
+    let mut out = vec![0f32; take.markers() * 3];
+    let mut next = 0;
+    let (mut shared, mut between) = (0, 0);
+    for k in 0..2 * take.frames() - 2 {
+        let t = k as f64 / 120.0;
+        // Frames arrive as their capture time passes.
+        while next < take.frames() && next as f64 / 60.0 <= t + 1e-9 {
+            r.push(next as f64 / 60.0, take.frame(next));
+            next += 1;
+        }
+        // One frame of delay behind the newest, as the daemon runs.
+        let ts = t - 1.0 / 60.0;
+        if ts < 0.0 {
+            continue;
+        }
+        r.sample(ts, &mut out);
+        let src = ts * 60.0;
+        if (src - src.round()).abs() < 1e-9 {
+            let f = src.round() as usize;
+            for i in 0..out.len() {
+                let s = take.frame(f)[i];
+                assert!(
+                    s.is_nan() && out[i].is_nan() || (s - out[i]).abs() < 1e-4,
+                    "frame {f} value {i}: {} vs {s}",
+                    out[i]
+                );
+            }
+            shared += 1;
+        } else {
+            let f = src.floor() as usize;
+            for i in 0..out.len() {
+                let (x, y) = (take.frame(f)[i], take.frame(f + 1)[i]);
+                if x.is_finite() && y.is_finite() {
+                    assert!((out[i] - 0.5 * (x + y)).abs() < 1e-3);
+                }
+            }
+            between += 1;
+        }
+    }
+    assert!(shared > 1500 && between > 1500);
+}
+
+fn cfg(out_port: u16) -> Config {
+    let mut c = Config::default();
+    c.input.bind = "127.0.0.1:0".into();
+    c.control.listen = "127.0.0.1:0".into();
+    c.output.targets = vec![format!("127.0.0.1:{out_port}")];
+    c.expression.emotion = "happy".into();
+    c
+}
+
+/// Reads OSC until `until`; returns (receive instant, frame time, weights) per VMC frame.
+fn collect_vmc(sock: &UdpSocket, until: Instant) -> Vec<(Instant, f32, Vec<f32>)> {
+    sock.set_read_timeout(Some(Duration::from_millis(20)))
+        .unwrap();
+    let mut frames = Vec::new();
+    let mut cur: Vec<f32> = Vec::new();
+    let mut time = 0.0;
+    let mut buf = vec![0u8; 65_536];
+    while Instant::now() < until {
+        let Ok(n) = sock.recv(&mut buf) else { continue };
+        let (_, p) = rosc::decoder::decode_udp(&buf[..n]).expect("valid OSC");
+        let mut stack = vec![p];
+        let mut msgs = Vec::new();
+        while let Some(p) = stack.pop() {
+            match p {
+                rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
+                rosc::OscPacket::Message(m) => msgs.push(m),
+            }
+        }
+        for m in msgs {
+            match m.addr.as_str() {
+                "/VMC/Ext/Blend/Val" => {
+                    if let Some(rosc::OscType::Float(v)) = m.args.get(1) {
+                        cur.push(*v);
+                    }
+                }
+                "/VMC/Ext/T" => {
+                    if let Some(rosc::OscType::Float(v)) = m.args.first() {
+                        time = *v;
+                    }
+                }
+                "/VMC/Ext/Blend/Apply" => {
+                    // A collection that starts inside a frame sees its tail only: skip that one.
+                    let w = std::mem::take(&mut cur);
+                    if !(frames.is_empty() && w.len() < 52) {
+                        frames.push((Instant::now(), time, w));
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    frames
+}
+
+#[test]
+fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
+    let a = assets();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = osc.local_addr().unwrap().port();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let opts = ServeOptions {
+        ready: Some(ready_tx),
+        assets: Some((Some(a.model.clone()), a.rig.clone())),
+        ..Default::default()
+    };
+    let daemon = rt.spawn(serve(
+        cfg(port),
+        async {
+            let _ = stop_rx.await;
+        },
+        opts,
+    ));
+    let bound = rt.block_on(ready_rx).unwrap();
+
+    // A hostile sender: malformed datagrams of every kind, interleaved with the good stream.
+    let bad_sent = std::thread::spawn(move || {
+        let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut rng = 7u64;
+        let mut next = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng
+        };
+        let labels: Vec<String> = (0..102).map(|i| format!("M{i}")).collect();
+        let h = mkf1::FrameHeader {
+            stream_id: 0,
+            frame_number: 1,
+            capture_time_us: 1,
+            marker_set_id: 5,
+            marker_count: 102,
+        };
+        let mut good = Vec::new();
+        mkf1::encode_frame(&h, &vec![1.0; 306], &mut good);
+        let mut sent = 0;
+        for k in 0..100_000u32 {
+            let mut d: Vec<u8> = match k % 6 {
+                0 => (0..(next() % 200) as usize).map(|_| next() as u8).collect(),
+                1 => good[..(next() as usize % (good.len() - 1)).max(1)].to_vec(),
+                2 => {
+                    let mut g = good.clone();
+                    g[28] = 7; // wrong marker count
+                    g
+                }
+                3 => {
+                    let mut g = good.clone();
+                    g[32..36].copy_from_slice(&f32::INFINITY.to_le_bytes());
+                    g
+                }
+                4 => {
+                    let mut g = good.clone();
+                    g.extend(std::iter::repeat_n(0u8, 4000)); // oversized
+                    g
+                }
+                _ => {
+                    let mut g = mkf1::encode_description(0, &labels);
+                    g[10] ^= 0xff; // marker-set id does not match the labels
+                    g
+                }
+            };
+            if d.is_empty() {
+                d.push(0);
+            }
+            let _ = s.send_to(&d, bound.input);
+            sent += 1;
+            if k % 50 == 49 {
+                std::thread::sleep(Duration::from_micros(400));
+            }
+        }
+        sent
+    });
+    let take = a.neutral.clone();
+    let to = bound.input;
+    let t_start = Instant::now();
+    let player = std::thread::spawn(move || {
+        replay(
+            &take,
+            &ReplayOptions {
+                to,
+                ..Default::default()
+            },
+            &AtomicBool::new(false),
+        )
+        .unwrap()
+    });
+    let frames = collect_vmc(
+        &osc,
+        t_start + Duration::from_secs_f64(a.neutral.duration_s() + 0.3),
+    );
+    let sent_good = player.join().unwrap();
+    let bad = bad_sent.join().unwrap();
+    std::thread::sleep(Duration::from_millis(50));
+    stop_tx.send(()).unwrap();
+    let summary = rt.block_on(daemon).unwrap().unwrap();
+
+    assert_eq!(sent_good as usize, a.neutral.frames());
+    assert_eq!(summary.frames_in, sent_good, "every good frame processed");
+    assert_eq!(summary.bad, bad, "every bad datagram counted");
+    assert_eq!(summary.ring_drops, 0);
+    // Output at 60 Hz over the replay: count frames received while the take played.
+    let dur = a.neutral.duration_s();
+    let in_window = frames
+        .iter()
+        .filter(|f| f.0.duration_since(t_start).as_secs_f64() <= dur)
+        .count();
+    let want = dur * 60.0;
+    eprintln!("{in_window} VMC frames in {dur:.3} s (want {want:.1}); {} frames in all; {} bad datagrams counted", frames.len(), summary.bad);
+    assert!(
+        (in_window as f64 - want).abs() <= 2.0,
+        "{in_window} frames for {want}"
+    );
+    for (_, _, w) in &frames {
+        assert_eq!(w.len(), 52);
+        assert!(w.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+    let times: Vec<f32> = frames.iter().map(|f| f.1).collect();
+    assert!(
+        times.windows(2).all(|w| w[1] > w[0]),
+        "frame times increase"
+    );
+}
+
+#[test]
+fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
+    let a = assets();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = osc.local_addr().unwrap().port();
+    let mut c = cfg(port);
+    // A second target nobody listens on: sends to it fail, output to the first goes on.
+    let dead = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let dead_port = dead.local_addr().unwrap().port();
+    drop(dead);
+    c.output.targets.push(format!("127.0.0.1:{dead_port}"));
+    c.output.rate_hz = 120.0;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let opts = ServeOptions {
+        ready: Some(ready_tx),
+        assets: Some((Some(a.model.clone()), a.rig.clone())),
+        ..Default::default()
+    };
+    let daemon = rt.spawn(serve(
+        c,
+        async {
+            let _ = stop_rx.await;
+        },
+        opts,
+    ));
+    let bound = rt.block_on(ready_rx).unwrap();
+    let take = a.neutral.clone();
+    let to = bound.input;
+    let player = std::thread::spawn(move || {
+        replay(
+            &take,
+            &ReplayOptions {
+                to,
+                looping: true,
+                ..Default::default()
+            },
+            &AtomicBool::new(false),
+        )
+    });
+    let _ = player;
+    let smile = a
+        .rig
+        .shapes
+        .iter()
+        .position(|s| s == "mouthSmileLeft")
+        .unwrap();
+    let ctl = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let send = |v: f32| {
+        let m = rosc::OscPacket::Message(rosc::OscMessage {
+            addr: "/expressd/intensity".into(),
+            args: vec![rosc::OscType::Float(v)],
+        });
+        ctl.send_to(&rosc::encoder::encode(&m).unwrap(), bound.control.unwrap())
+            .unwrap();
+    };
+    send(1.0);
+    let high = collect_vmc(&osc, Instant::now() + Duration::from_millis(800));
+    send(0.0);
+    std::thread::sleep(Duration::from_millis(50));
+    let low = collect_vmc(&osc, Instant::now() + Duration::from_millis(800));
+    // A malformed control message is counted, not fatal.
+    ctl.send_to(b"junk", bound.control.unwrap()).unwrap();
+    let after = collect_vmc(&osc, Instant::now() + Duration::from_millis(300));
+    stop_tx.send(()).unwrap();
+    rt.block_on(daemon).unwrap().unwrap();
+    let mean = |f: &[(Instant, f32, Vec<f32>)]| {
+        f.iter().map(|x| x.2[smile]).sum::<f32>() / f.len().max(1) as f32
+    };
+    let (h, l) = (mean(&high[20..]), mean(&low));
+    eprintln!("mouthSmileLeft: {h:.3} at intensity 1, {l:.3} at intensity 0");
+    assert!(h > l + 0.2);
+    assert!(
+        high.len() > 60 && low.len() > 60 && after.len() > 20,
+        "output went on with a dead target"
+    );
+}
