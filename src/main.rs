@@ -555,8 +555,8 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 opts,
             ))?;
             eprintln!(
-                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late",
-                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late
+                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late, {} send errors; synth p50 {:.1} p99 {:.1} us; latency beyond delay p50 {:.2} p99 {:.2} ms",
+                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late, s.send_errors, s.synth_us.0, s.synth_us.1, s.latency_ms.0, s.latency_ms.1
             );
             Ok(())
         }

@@ -250,6 +250,9 @@ fn the_facial_capture_resamples_from_60_to_120_hz() {
     assert!(shared > 1500 && between > 1500);
 }
 
+/// The daemon tests share the machine's two cores: one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn cfg(out_port: u16) -> Config {
     let mut c = Config::default();
     c.input.bind = "127.0.0.1:0".into();
@@ -306,6 +309,7 @@ fn collect_vmc(sock: &UdpSocket, until: Instant) -> Vec<(Instant, f32, Vec<f32>)
 
 #[test]
 fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let port = osc.local_addr().unwrap().port();
@@ -367,7 +371,7 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
                 }
                 4 => {
                     let mut g = good.clone();
-                    g.extend(std::iter::repeat_n(0u8, 4000)); // oversized
+                    g.extend(std::iter::repeat_n(0u8, 700)); // longer than its header says
                     g
                 }
                 _ => {
@@ -381,8 +385,10 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
             }
             let _ = s.send_to(&d, bound.input);
             sent += 1;
-            if k % 50 == 49 {
-                std::thread::sleep(Duration::from_micros(400));
+            // Interleaved, not a flood: the kernel's socket buffer (not the daemon) would drop a
+            // flood, good frames with it.
+            if k % 10 == 9 {
+                std::thread::sleep(Duration::from_micros(150));
             }
         }
         sent
@@ -440,6 +446,7 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
 
 #[test]
 fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let port = osc.local_addr().unwrap().port();

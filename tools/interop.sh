@@ -12,6 +12,10 @@ if ! command -v oscdump >/dev/null; then
   (apt-get install -y -q liblo-tools || { apt-get update -q && apt-get install -y -q liblo-tools; }) >/dev/null 2>&1
 fi
 command -v oscdump >/dev/null || { echo "interop: liblo-tools (oscdump) failed to install" >&2; exit 1; }
+if ! command -v socat >/dev/null; then
+  (apt-get install -y -q socat || { apt-get update -q && apt-get install -y -q socat; }) >/dev/null 2>&1
+fi
+command -v socat >/dev/null || { echo "interop: socat failed to install" >&2; exit 1; }
 
 cargo build --release --quiet
 bin=target/release/expressd
@@ -40,6 +44,9 @@ vals=$(grep -c '/VMC/Ext/Blend/Val sf' "$work/oscdump.txt" || true)
 applies=$(grep -c '/VMC/Ext/Blend/Apply' "$work/oscdump.txt" || true)
 [ "$vals" -ge $((52 * 100)) ] && [ "$applies" -ge 100 ] || { echo "interop: oscdump saw $vals values, $applies frames" >&2; head "$work/oscdump.txt" >&2; exit 1; }
 echo "oscdump: $applies frames, $vals blend values decoded"
+
+# The serial fader through a socat pty pair, unplugged and plugged back in.
+python3 tools/fader_check.py "$bin" "$work"
 
 # The systemd unit: verified and rated by systemd-analyze (with the binary that was built).
 sed "s#/usr/local/bin/expressd#$PWD/$bin#g" systemd/expressd.service >"$work/expressd.service"

@@ -63,6 +63,12 @@ pub struct Summary {
     pub late: u64,
     /// Frames dropped in the rings.
     pub ring_drops: u64,
+    /// Synthesis cost per tick, p50 and p99, microseconds.
+    pub synth_us: (f64, f64),
+    /// Receive-to-send latency beyond the resampling delay, p50 and p99, milliseconds.
+    pub latency_ms: (f64, f64),
+    /// Datagrams a target refused.
+    pub send_errors: u64,
 }
 
 /// Loads the configured model and rig, or the built-in ones.
@@ -198,12 +204,32 @@ pub async fn serve(
             cfg.output.max_datagram,
         );
         let step = (cfg.resample.rate_hz / cfg.output.rate_hz).round().max(1.0) as u64;
+        let delay = cfg.resample.delay_ms * 1e-3;
         std::thread::Builder::new()
             .name("expressd-osc".into())
-            .spawn(move || send_loop(out_cons, enc, step, targets, stats, start, stop))
+            .spawn(move || send_loop(out_cons, enc, step, delay, targets, stats, start, stop))
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
 
+    // The serial fader, on its own blocking thread.
+    let fader_stop = Arc::new(AtomicBool::new(false));
+    let fader = if cfg.fader.device.is_empty() {
+        None
+    } else {
+        let fc = super::fader::FaderConfig {
+            device: cfg.fader.device.clone(),
+            baud: cfg.fader.baud,
+            raw_min: cfg.fader.raw_min,
+            raw_max: cfg.fader.raw_max,
+            deadband: cfg.fader.deadband as f32,
+        };
+        let (tx, em, st) = (ctl_tx.clone(), emotions.clone(), fader_stop.clone());
+        let fstats = Arc::new(super::fader::FaderStats::default());
+        std::thread::Builder::new()
+            .name("expressd-fader".into())
+            .spawn(move || super::fader::run(fc, em, tx, fstats, st))
+            .ok()
+    };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let ingest = tokio::spawn(ingest_loop(
         input,
@@ -271,6 +297,10 @@ pub async fn serve(
     }
     sd_notify("STOPPING=1");
     let _ = stop_tx.send(true);
+    fader_stop.store(true, Ordering::Relaxed);
+    if let Some(f) = fader {
+        let _ = f.join();
+    }
     let _ = ingest.await;
     if let Some(t) = ctl_task {
         let _ = t.await;
@@ -283,7 +313,12 @@ pub async fn serve(
     stop.store(true, Ordering::Relaxed);
     let _ = synth.join();
     let _ = sender.join();
+    let (syn, lat) = (stats.synth.snapshot(), stats.latency.snapshot());
+    let p = |c: &[u64; 84], q: f64, scale: f64| percentile(c, q).map_or(f64::NAN, |v| v / scale);
     Ok(Summary {
+        synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
+        latency_ms: (p(&lat, 0.5, 1e6), p(&lat, 0.99, 1e6)),
+        send_errors: stats.send_errors.load(Ordering::Relaxed),
         frames_in: stats.frames_in.load(Ordering::Relaxed),
         frames_out: stats.frames_out.load(Ordering::Relaxed),
         bad: stats.bad_total(),
@@ -526,10 +561,12 @@ async fn control_loop(
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn send_loop(
     mut ring: impl Consumer<Item = OutFrame>,
     mut enc: Encoder,
     step: u64,
+    delay: f64,
     targets: Arc<Mutex<Vec<SocketAddr>>>,
     stats: Arc<Stats>,
     start: Instant,
@@ -613,10 +650,9 @@ fn send_loop(
                 last_names = Instant::now();
             }
             if f.recv_s.is_finite() {
-                let lat = start.elapsed().as_secs_f64() - f.recv_s;
-                if lat >= 0.0 {
-                    stats.latency.record((lat * 1e9) as u64);
-                }
+                // Receive-to-send time beyond the configured resampling delay.
+                let lat = start.elapsed().as_secs_f64() - f.recv_s - delay;
+                stats.latency.record((lat.max(0.0) * 1e9) as u64);
             }
             stats.frames_out.fetch_add(1, Ordering::Relaxed);
             acc[..n].fill(0.0);
@@ -652,7 +688,7 @@ async fn status_loop(stats: Arc<Stats>, every: f64, mut stop: tokio::sync::watch
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
         eprintln!(
-            "expressd: in {:.0}/s out {:.0}/s | drops ring {} late {} bad {} | latency p50 {} p99 {} ms | synth p99 {} us | targets down {}",
+            "expressd: in {:.0}/s out {:.0}/s | drops ring {} late {} bad {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
             stats.drop_input_ring.load(Ordering::Relaxed) + stats.drop_output_ring.load(Ordering::Relaxed),

@@ -4,7 +4,7 @@
 //! - [`mkf1`]: the MKF1/MKD1 wire format;
 //! - [`resample`]: any input rate onto the synthesis grid;
 //! - [`pipeline`]: the synthesis thread and its contract;
-//! - [`osc`]: VMC and compact OSC output, OSC control;
+//! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
 //! - [`config`]: the configuration file, `config/expressd.toml`;
 //! - [`daemon`]: `expressd serve`; [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
 //! - [`builtin`]: the built-in model and rig.
@@ -13,6 +13,7 @@ pub mod builtin;
 pub mod config;
 pub mod daemon;
 pub mod demo;
+pub mod fader;
 pub mod mkf1;
 pub mod osc;
 pub mod pipeline;

@@ -65,7 +65,8 @@ pub struct OutFrame {
     pub frame_number: u32,
     /// Capture time of the newest input used, microseconds.
     pub capture_us: u64,
-    /// Receive time of the newest input used (seconds since start; NaN if none).
+    /// Receive time of the input frame that completed this output (seconds since start; NaN
+    /// when stalled or empty).
     pub recv_s: f64,
     /// Shapes in `weights`.
     pub n: usize,
@@ -138,6 +139,9 @@ pub struct Core {
     newest: (u32, u64, f64),
     ease_in: f64,
     last_weights: Vec<f32>,
+    /// (mapped capture time, receive time) of recent frames, newest last, fixed size.
+    arrivals: [(f64, f64); super::resample::HISTORY],
+    n_arrivals: usize,
     calibrate: bool,
     rig_neutral: Vec<f64>,
     n_shapes: usize,
@@ -206,6 +210,8 @@ impl Core {
             newest: (0, 0, f64::NAN),
             ease_in: 1.0,
             last_weights: vec![0.0; rig.shapes.len()],
+            arrivals: [(0.0, 0.0); super::resample::HISTORY],
+            n_arrivals: 0,
             calibrate: false,
             rig_neutral: rig.neutral.clone(),
             n_shapes: rig.shapes.len(),
@@ -240,6 +246,12 @@ impl Core {
         let m3 = self.frame.len();
         if self.resampler.push(cap + off, &f.xyz[..m3]) {
             self.newest = (f.frame_number, f.capture_us, f.recv_s);
+            if self.n_arrivals == self.arrivals.len() {
+                self.arrivals.copy_within(1.., 0);
+                self.n_arrivals -= 1;
+            }
+            self.arrivals[self.n_arrivals] = (cap + off, f.recv_s);
+            self.n_arrivals += 1;
         }
     }
 
@@ -299,8 +311,11 @@ impl Core {
                 .min(1.0);
             fade = self.ease_in;
         }
-        // Expression always advances, so the trajectory does not depend on the input.
-        let disp = self.engine.as_mut().map(|e| e.step(&self.intensities));
+        // Expression advances whatever the input does; emotions dialled to zero stand still.
+        let disp = self
+            .engine
+            .as_mut()
+            .map(|e| e.step_active(&self.intensities));
         let mut solved = false;
         if fade > 0.0 {
             if let Some(to_face) = self.solver.fit_head(&self.frame) {
@@ -372,7 +387,18 @@ impl Core {
         out.t_s = t;
         out.frame_number = self.newest.0;
         out.capture_us = self.newest.1;
-        out.recv_s = self.newest.2;
+        // Latency is measured from the arrival of the frame that completed this output (the
+        // first one at or after the sampled instant); stalled frames have none.
+        let ts = t - self.timing.delay_s;
+        out.recv_s = f64::NAN;
+        if st == State::Live {
+            for &(m, r) in &self.arrivals[..self.n_arrivals] {
+                if m >= ts - 1e-9 {
+                    out.recv_s = r;
+                    break;
+                }
+            }
+        }
         out.intensity = self.intensities.get(self.emotion).copied().unwrap_or(0.0);
         out.emotion = self.emotion;
         out.state = st;

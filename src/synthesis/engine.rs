@@ -97,6 +97,30 @@ impl Engine {
         &self.disp
     }
 
+    /// Like [`Engine::step`], but samplers of emotions at zero intensity stand still (live use:
+    /// an emotion dialled out costs nothing, and resumes its trajectory where it left off).
+    pub fn step_active(&mut self, intensities: &[f32]) -> &[f32] {
+        let d = self.dims;
+        let n = self.mean.len();
+        self.disp.fill(0.0);
+        for (e, s) in self.samplers.iter_mut().enumerate() {
+            let w = intensities.get(e).copied().unwrap_or(0.0);
+            if w == 0.0 {
+                continue;
+            }
+            let c = &mut self.coords[e * d..(e + 1) * d];
+            s.next_frame(c);
+            for (i, out) in self.disp.iter_mut().enumerate() {
+                let mut v = self.mean[i];
+                for (k, &ck) in c.iter().enumerate() {
+                    v += self.basis[k * n + i] * ck as f32;
+                }
+                *out += w * v;
+            }
+        }
+        &self.disp
+    }
+
     /// The coordinates each emotion's sampler produced at the last step (`dims` per emotion).
     pub fn last_coords(&self) -> &[f64] {
         &self.coords
