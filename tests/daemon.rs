@@ -527,3 +527,119 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
         "output went on with a dead target"
     );
 }
+
+/// The daemon as users run it: a process with a configuration file, SIGHUP mid-stream, input
+/// stopped and restarted, an OSC target closed and reopened, SIGTERM at the end.
+#[test]
+fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_target() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.json");
+    a.model.save(&model).unwrap();
+    let rig = dir.path().join("r.json");
+    a.rig.save(&rig).unwrap();
+    let take = dir.path().join("t.c3d");
+    expressd::formats::write_c3d_file(&take, &a.neutral).unwrap();
+    let inp = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let outp = osc.local_addr().unwrap().port();
+    let write_cfg = |emotion: &str| {
+        let text = format!(
+            "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 0.0\n",
+            model.to_str().unwrap(),
+            rig.to_str().unwrap()
+        );
+        std::fs::write(dir.path().join("e.toml"), text).unwrap();
+    };
+    write_cfg("happy");
+    let log = dir.path().join("log");
+    let mut daemon = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args(["serve", "--config"])
+        .arg(dir.path().join("e.toml"))
+        .stderr(std::fs::File::create(&log).unwrap())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(700));
+    let play = || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
+            .arg("replay")
+            .arg(&take)
+            .args(["--to", &format!("127.0.0.1:{inp}")])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap()
+    };
+    let brow = a
+        .rig
+        .shapes
+        .iter()
+        .position(|s| s == "browDownLeft")
+        .unwrap();
+    let smile = a
+        .rig
+        .shapes
+        .iter()
+        .position(|s| s == "mouthSmileLeft")
+        .unwrap();
+    let mut p = play();
+    let happy = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
+    // SIGHUP mid-stream with a new emotion.
+    write_cfg("angry");
+    std::process::Command::new("kill")
+        .args(["-HUP", &daemon.id().to_string()])
+        .status()
+        .unwrap();
+    let angry = collect_vmc(&osc, Instant::now() + Duration::from_millis(1000));
+    p.wait().unwrap();
+    // Input stops: output goes on (held, then neutral); then input restarts.
+    let paused = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
+    // The target goes away and comes back on the same port.
+    drop(osc);
+    std::thread::sleep(Duration::from_millis(300));
+    let osc = UdpSocket::bind(("127.0.0.1", outp)).unwrap();
+    let mut p = play();
+    let resumed = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
+    p.wait().unwrap();
+    std::process::Command::new("kill")
+        .args(["-TERM", &daemon.id().to_string()])
+        .status()
+        .unwrap();
+    let status = daemon.wait().unwrap();
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "exit {status}; {text}");
+    assert!(text.contains("reloaded"), "{text}");
+    let mean = |f: &[(Instant, f32, Vec<f32>)], k: usize| {
+        f.iter().map(|x| x.2[k]).sum::<f32>() / f.len().max(1) as f32
+    };
+    let late = &angry[angry.len() / 2..];
+    eprintln!(
+        "happy: smile {:.2} brow {:.2}; after SIGHUP to angry: smile {:.2} brow {:.2}; paused {} frames; resumed {} frames",
+        mean(&happy, smile),
+        mean(&happy, brow),
+        mean(late, smile),
+        mean(late, brow),
+        paused.len(),
+        resumed.len()
+    );
+    assert!(
+        mean(late, brow) > mean(&happy, brow) + 0.2,
+        "the reload switched the emotion"
+    );
+    let frames_in_window = |f: &[(Instant, f32, Vec<f32>)]| f.len();
+    assert!(
+        frames_in_window(&angry) >= 55,
+        "no frames dropped around the reload: {}",
+        angry.len()
+    );
+    assert!(paused.len() >= 65, "output goes on while input pauses");
+    assert!(
+        resumed.len() >= 65,
+        "output reaches the target again after it comes back"
+    );
+    assert!(text.contains("stopped:"));
+}
