@@ -152,6 +152,9 @@ enum Cmd {
         /// Random extra delay per frame, up to this many ms (for tests).
         #[arg(long, default_value_t = 0.0)]
         jitter_ms: f64,
+        /// Wire format: mkf1 or natnet (NatNet 3.0 FrameOfData, labeled markers).
+        #[arg(long, default_value = "mkf1")]
+        format: String,
     },
     /// The main job on built-in defaults: replay built-in neutral speech into the daemon, add an
     /// expression at a moving intensity, send VMC OSC.
@@ -568,7 +571,17 @@ fn run(cli: Cli) -> expressd::Result<()> {
             stream_id,
             loss,
             jitter_ms,
+            format,
         } => {
+            let natnet = match format.as_str() {
+                "mkf1" => false,
+                "natnet" => true,
+                other => {
+                    return Err(expressd::Error::Usage(format!(
+                        "--format {other:?}: use mkf1 or natnet (vicon is not built yet)"
+                    )))
+                }
+            };
             let t = expressd::formats::read_c3d_file(&take)?.take;
             let to = std::net::ToSocketAddrs::to_socket_addrs(&to)
                 .ok()
@@ -582,6 +595,7 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 loss,
                 jitter_ms,
                 seed: 1,
+                natnet,
             };
             let stop = std::sync::atomic::AtomicBool::new(false);
             let n = expressd::live::replay::replay(&t, &opts, &stop)?;

@@ -48,6 +48,25 @@ echo "oscdump: $applies frames, $vals blend values decoded"
 # The serial fader through a socat pty pair, unplugged and plugged back in.
 python3 tools/fader_check.py "$bin" "$work"
 
+# The real NatNet capture replayed by tools/pcap_replay.py parses (the same datagrams the
+# Rust tests feed the daemon).
+if [ -f ../shared/data/natnet/traffic.pcapng ]; then
+  python3 -c "
+import socket, subprocess, sys
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM); s.bind(('127.0.0.1', 39631)); s.settimeout(3)
+p = subprocess.Popen([sys.executable, 'tools/pcap_replay.py', '../shared/data/natnet/traffic.pcapng', '127.0.0.1:39631', '--speed', '4'])
+n = 0
+try:
+    while True:
+        d, _ = s.recvfrom(65536); n += 1
+except socket.timeout:
+    pass
+p.wait()
+assert n == 550, n
+print('pcap_replay: 550 datagrams of the NatNet session received')
+"
+fi
+
 # The systemd unit: verified and rated by systemd-analyze (with the binary that was built).
 sed "s#/usr/local/bin/expressd#$PWD/$bin#g" systemd/expressd.service >"$work/expressd.service"
 systemd-analyze verify "$work/expressd.service"

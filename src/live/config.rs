@@ -44,6 +44,17 @@ pub struct Input {
     pub labels: String,
     /// Stream id to follow; -1 = the first one heard.
     pub stream_id: i64,
+    /// NatNet version of the frames until the server's info message says otherwise ("3.0").
+    pub natnet_version: String,
+    /// NatNet marker table: lines `model_id,marker_id,label`; empty = model 1, marker k is the
+    /// rig's k-th marker (as `expressd replay --format natnet` sends).
+    pub natnet_map: String,
+    /// Up axis of the incoming coordinates: "z" (as is) or "y" (Motive's default; turned to Z-up).
+    pub up_axis: String,
+    /// Multicast group to join (e.g. "239.255.42.99"); empty = unicast.
+    pub multicast: String,
+    /// Interface address to join the group on.
+    pub interface: String,
 }
 
 impl Default for Input {
@@ -54,6 +65,11 @@ impl Default for Input {
             allow: Vec::new(),
             labels: String::new(),
             stream_id: -1,
+            natnet_version: "3.0".into(),
+            natnet_map: String::new(),
+            up_axis: "z".into(),
+            multicast: String::new(),
+            interface: "0.0.0.0".into(),
         }
     }
 }
@@ -251,11 +267,43 @@ impl Config {
                 format!("{:?} is not an address:port", self.input.bind),
             );
         }
-        if self.input.format != "mkf1" {
+        if self.input.format != "mkf1" && self.input.format != "natnet" {
             return err(
                 "input.format",
-                format!("{:?}: this version reads \"mkf1\"", self.input.format),
+                format!("{:?}: use \"mkf1\" or \"natnet\"", self.input.format),
             );
+        }
+        if parse_version(&self.input.natnet_version).is_none() {
+            return err(
+                "input.natnet_version",
+                format!(
+                    "{:?} is not a version like \"3.0\"",
+                    self.input.natnet_version
+                ),
+            );
+        }
+        if self.input.up_axis != "y" && self.input.up_axis != "z" {
+            return err(
+                "input.up_axis",
+                format!("{:?}: use \"y\" or \"z\"", self.input.up_axis),
+            );
+        }
+        if !self.input.multicast.is_empty() {
+            match self.input.multicast.parse::<std::net::Ipv4Addr>() {
+                Ok(g) if g.is_multicast() => {}
+                _ => {
+                    return err(
+                        "input.multicast",
+                        format!("{:?} is not an IPv4 multicast group", self.input.multicast),
+                    )
+                }
+            }
+            if self.input.interface.parse::<std::net::Ipv4Addr>().is_err() {
+                return err(
+                    "input.interface",
+                    format!("{:?} is not an IPv4 address", self.input.interface),
+                );
+            }
         }
         for a in &self.input.allow {
             if a.parse::<std::net::IpAddr>().is_err() && a.parse::<SocketAddr>().is_err() {
@@ -356,4 +404,13 @@ impl Config {
         }
         v
     }
+}
+
+/// Parses "3.0" or "4.1" into a NatNet version.
+pub fn parse_version(s: &str) -> Option<crate::live::natnet::Version> {
+    let (a, b) = s.trim().split_once('.')?;
+    Some(crate::live::natnet::Version(
+        a.parse().ok()?,
+        b.parse().ok()?,
+    ))
 }

@@ -167,6 +167,21 @@ pub async fn serve(
     let input = tokio::net::UdpSocket::bind(&cfg.input.bind)
         .await
         .map_err(|e| Error::Usage(format!("input.bind {}: {e}", cfg.input.bind)))?;
+    if !cfg.input.multicast.is_empty() {
+        let group: std::net::Ipv4Addr = cfg
+            .input
+            .multicast
+            .parse()
+            .map_err(|_| Error::Usage("input.multicast".into()))?;
+        let iface: std::net::Ipv4Addr = cfg
+            .input
+            .interface
+            .parse()
+            .map_err(|_| Error::Usage("input.interface".into()))?;
+        input
+            .join_multicast_v4(group, iface)
+            .map_err(|e| Error::Usage(format!("input.multicast {group} on {iface}: {e}")))?;
+    }
     let control = if cfg.control.listen.is_empty() {
         None
     } else {
@@ -231,15 +246,29 @@ pub async fn serve(
             .ok()
     };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let ingest = tokio::spawn(ingest_loop(
-        input,
-        cfg.clone(),
-        rig.markers.clone(),
-        in_prod,
-        stats.clone(),
-        start,
-        stop_rx.clone(),
-    ));
+    let ingest = if cfg.input.format == "natnet" {
+        let map = natnet_map(&cfg, rig.markers.len())?;
+        tokio::spawn(natnet_loop(
+            input,
+            cfg.clone(),
+            map,
+            rig.markers.len(),
+            in_prod,
+            stats.clone(),
+            start,
+            stop_rx.clone(),
+        ))
+    } else {
+        tokio::spawn(ingest_loop(
+            input,
+            cfg.clone(),
+            rig.markers.clone(),
+            in_prod,
+            stats.clone(),
+            start,
+            stop_rx.clone(),
+        ))
+    };
     let ctl_task = control.map(|c| {
         tokio::spawn(control_loop(
             c,
@@ -503,6 +532,164 @@ async fn ingest_loop(
         frame.recv_s = start.elapsed().as_secs_f64();
         frame.capture_us = h.capture_time_us;
         frame.frame_number = h.frame_number;
+        stats.frames_in.fetch_add(1, Ordering::Relaxed);
+        if ring.try_push(*frame).is_err() {
+            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The NatNet marker table: (model id, marker id) -> rig marker index.
+fn natnet_map(
+    cfg: &Config,
+    markers: usize,
+) -> Result<std::collections::HashMap<(u16, u16), usize>> {
+    let mut map = std::collections::HashMap::new();
+    if cfg.input.natnet_map.is_empty() {
+        for k in 0..markers {
+            map.insert((1u16, k as u16 + 1), k);
+        }
+        return Ok(map);
+    }
+    let path = PathBuf::from(&cfg.input.natnet_map);
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::read(&path, e))?;
+    let rig = match load_assets_rig_labels(cfg) {
+        Some(l) => l,
+        None => return Err(Error::input(&path, "", "needs the rig's labels")),
+    };
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').map(|x| x.trim()).collect();
+        let bad = || {
+            Error::input(
+                &path,
+                format!("line {}", i + 1),
+                format!("expected model_id,marker_id,label; found {line:?}"),
+            )
+        };
+        if f.len() != 3 {
+            return Err(bad());
+        }
+        let (m, k) = (
+            f[0].parse::<u16>().map_err(|_| bad())?,
+            f[1].parse::<u16>().map_err(|_| bad())?,
+        );
+        let r = rig.iter().position(|l| l == f[2]).ok_or_else(|| {
+            Error::input(
+                &path,
+                format!("line {}", i + 1),
+                format!("{:?} is not a rig marker", f[2]),
+            )
+        })?;
+        map.insert((m, k), r);
+    }
+    Ok(map)
+}
+
+fn load_assets_rig_labels(cfg: &Config) -> Option<Vec<String>> {
+    if cfg.rig.path.is_empty() {
+        crate::live::builtin::assets(false)
+            .ok()
+            .map(|a| a.1.markers)
+    } else {
+        Rig::load(std::path::Path::new(&cfg.rig.path))
+            .ok()
+            .map(|r| r.markers)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn natnet_loop(
+    sock: tokio::net::UdpSocket,
+    cfg: Config,
+    map: std::collections::HashMap<(u16, u16), usize>,
+    markers: usize,
+    mut ring: impl Producer<Item = InFrame>,
+    stats: Arc<Stats>,
+    start: Instant,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    use super::natnet;
+    let mut version =
+        super::config::parse_version(&cfg.input.natnet_version).unwrap_or(natnet::Version(3, 0));
+    let y_up = cfg.input.up_axis == "y";
+    let mut buf = vec![0u8; 65_536];
+    let mut frame = Box::new(InFrame::empty());
+    let mut last: Option<i32> = None;
+    let (mut said_bad, mut said_unknown) = (false, false);
+    loop {
+        let (n, src) = tokio::select! {
+            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
+            _ = stop.changed() => break,
+        };
+        if !allowed(&cfg.input.allow, src) {
+            stats.not_allowed.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        let d = &buf[..n];
+        let id = if d.len() >= 2 {
+            u16::from_le_bytes([d[0], d[1]])
+        } else {
+            u16::MAX
+        };
+        if id == natnet::NAT_SERVERINFO {
+            if let Ok(info) = natnet::decode_server_info(d) {
+                version = info.version();
+                eprintln!(
+                    "expressd: NatNet server {} speaks NatNet {}.{}",
+                    info.app, version.0, version.1
+                );
+            }
+            continue;
+        }
+        if id != natnet::NAT_FRAMEOFDATA {
+            continue;
+        }
+        let f = match natnet::decode_frame(d, version) {
+            Ok(f) => f,
+            Err(e) => {
+                stats.bad[Reject::Length as usize].fetch_add(1, Ordering::Relaxed);
+                if !said_bad {
+                    said_bad = true;
+                    eprintln!("expressd: malformed NatNet frame from {src}: {e} (counted from now on; said once)");
+                }
+                continue;
+            }
+        };
+        if let Some(l) = last {
+            if f.frame.wrapping_sub(l) <= 0 {
+                stats.late.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+        }
+        last = Some(f.frame);
+        frame.xyz[..markers * 3].fill(f32::NAN);
+        for m in &f.labeled_markers {
+            match map.get(&(m.model_id, m.marker_id)) {
+                Some(&r) if !m.occluded() => {
+                    let p = m.pos.map(|v| v * 1000.0);
+                    let q = if y_up { [p[0], -p[2], p[1]] } else { p };
+                    frame.xyz[3 * r..3 * r + 3].copy_from_slice(&q);
+                }
+                Some(_) => {}
+                None => {
+                    stats.unlabelled.fetch_add(1, Ordering::Relaxed);
+                    if !said_unknown {
+                        said_unknown = true;
+                        eprintln!(
+                            "expressd: NatNet marker {}/{} is not in input.natnet_map; ignored (counted; said once)",
+                            m.model_id, m.marker_id
+                        );
+                    }
+                }
+            }
+        }
+        frame.recv_s = start.elapsed().as_secs_f64();
+        frame.capture_us = (f.timestamp.max(0.0) * 1e6) as u64;
+        frame.frame_number = f.frame as u32;
         stats.frames_in.fetch_add(1, Ordering::Relaxed);
         if ring.try_push(*frame).is_err() {
             stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);

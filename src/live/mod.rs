@@ -1,7 +1,7 @@
 //! The live daemon (SPEC sections 7 and 8): marker frames in over UDP, resampled to 120 Hz,
 //! expression added on a real-time synthesis thread, blend-shape weights out over OSC.
 //!
-//! - [`mkf1`]: the MKF1/MKD1 wire format;
+//! - [`mkf1`]: the MKF1/MKD1 wire format; [`natnet`]: OptiTrack NatNet frames;
 //! - [`resample`]: any input rate onto the synthesis grid;
 //! - [`pipeline`]: the synthesis thread and its contract;
 //! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
@@ -15,6 +15,7 @@ pub mod daemon;
 pub mod demo;
 pub mod fader;
 pub mod mkf1;
+pub mod natnet;
 pub mod osc;
 pub mod pipeline;
 pub mod replay;

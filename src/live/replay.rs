@@ -25,6 +25,8 @@ pub struct ReplayOptions {
     pub jitter_ms: f64,
     /// Seed of loss and jitter.
     pub seed: u64,
+    /// Send NatNet 3.0 FrameOfData instead of MKF1.
+    pub natnet: bool,
 }
 
 impl Default for ReplayOptions {
@@ -39,6 +41,7 @@ impl Default for ReplayOptions {
             loss: 0.0,
             jitter_ms: 0.0,
             seed: 1,
+            natnet: false,
         }
     }
 }
@@ -79,7 +82,9 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
     let mut sent = 0u64;
     let mut k: u64 = 0;
     let mut last_desc = -1.0f64;
-    let _ = sock.send_to(&desc, opts.to);
+    if !opts.natnet {
+        let _ = sock.send_to(&desc, opts.to);
+    }
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
@@ -99,7 +104,7 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
             std::thread::sleep(Duration::from_secs_f64(due - now));
         }
         let t = start.elapsed().as_secs_f64();
-        if t - last_desc >= 1.0 {
+        if t - last_desc >= 1.0 && !opts.natnet {
             let _ = sock.send_to(&desc, opts.to);
             last_desc = t;
         }
@@ -114,7 +119,11 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
             marker_set_id: set,
             marker_count: take.markers(),
         };
-        mkf1::encode_frame(&h, take.frame(f), &mut buf);
+        if opts.natnet {
+            super::natnet::encode_frame_v3(k as i32, k as f64 * period, take.frame(f), &mut buf);
+        } else {
+            mkf1::encode_frame(&h, take.frame(f), &mut buf);
+        }
         if sock.send_to(&buf, opts.to).is_ok() {
             sent += 1;
         }
