@@ -156,6 +156,18 @@ enum Cmd {
         #[arg(long, default_value = "mkf1")]
         format: String,
     },
+    /// Record a live MKF1 stream to C3D, crash-safe (a kill -9 loses at most the last second).
+    Record {
+        /// UDP address to listen on.
+        #[arg(long)]
+        listen: String,
+        /// C3D file to write.
+        #[arg(short, long)]
+        output: PathBuf,
+        /// The stream's frame rate, Hz.
+        #[arg(long, default_value_t = 120.0)]
+        rate: f64,
+    },
     /// The main job on built-in defaults: replay built-in neutral speech into the daemon, add an
     /// expression at a moving intensity, send VMC OSC.
     Demo {
@@ -494,6 +506,50 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 rep.worst_marker.1
             );
             println!("wrote {}", output.display());
+            Ok(())
+        }
+        Cmd::Record {
+            listen,
+            output,
+            rate,
+        } => {
+            if !(rate > 0.0 && rate.is_finite()) {
+                return Err(expressd::Error::Usage(format!(
+                    "--rate {rate} must be positive"
+                )));
+            }
+            let sock = std::net::UdpSocket::bind(&listen)
+                .map_err(|e| expressd::Error::Usage(format!("--listen {listen}: {e}")))?;
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let s2 = stop.clone();
+            std::thread::spawn(move || {
+                if let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                    .enable_all()
+                    .build()
+                {
+                    rt.block_on(async {
+                        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+                        tokio::select! {
+                            _ = tokio::signal::ctrl_c() => {}
+                            _ = async { match term.as_mut() { Some(t) => { t.recv().await; } None => std::future::pending::<()>().await } } => {}
+                        }
+                    });
+                }
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            });
+            eprintln!(
+                "expressd: recording {listen} to {} (Ctrl-C stops)",
+                output.display()
+            );
+            let s = expressd::live::record::record(&sock, &output, rate, &stop)?;
+            println!(
+                "wrote {} frames to {} ({} received, {} gap frames left occluded, {} datagrams rejected)",
+                s.frames,
+                output.display(),
+                s.received,
+                s.gap_frames,
+                s.bad
+            );
             Ok(())
         }
         Cmd::Demo {

@@ -7,6 +7,7 @@
 //! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
 //! - [`config`]: the configuration file, `config/expressd.toml`;
 //! - [`daemon`]: `expressd serve`; [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
+//!   [`record`]: `expressd record`;
 //! - [`builtin`]: the built-in model and rig.
 
 pub mod builtin;
@@ -18,6 +19,7 @@ pub mod mkf1;
 pub mod natnet;
 pub mod osc;
 pub mod pipeline;
+pub mod record;
 pub mod replay;
 pub mod resample;
 pub mod stats;
