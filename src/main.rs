@@ -152,7 +152,8 @@ enum Cmd {
         /// Random extra delay per frame, up to this many ms (for tests).
         #[arg(long, default_value_t = 0.0)]
         jitter_ms: f64,
-        /// Wire format: mkf1 or natnet (NatNet 3.0 FrameOfData, labeled markers).
+        /// Wire format: mkf1, natnet (NatNet 3.0 FrameOfData, labeled markers) or vicon (serve
+        /// the take as a Vicon DataStream server on --to).
         #[arg(long, default_value = "mkf1")]
         format: String,
     },

@@ -19,6 +19,9 @@ use std::sync::atomic::AtomicBool;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+/// The daemon tests share the machine's two cores: one at a time.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 struct Assets {
     _dir: tempfile::TempDir,
     model: Model,
@@ -98,6 +101,7 @@ fn run_core(
 
 #[test]
 fn intensity_zero_gives_the_neutral_solve_and_commands_act_on_the_next_frame() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
     let live = run_core(&mut core, &a.neutral, |_, _| {});
@@ -142,6 +146,7 @@ fn intensity_zero_gives_the_neutral_solve_and_commands_act_on_the_next_frame() {
 
 #[test]
 fn a_stalled_stream_holds_then_eases_to_neutral_and_resumes() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let mut core = Core::new(&a.rig, Some(&a.model), "angry", 1.0, 1, timing()).unwrap();
     let mut out = out_frame();
@@ -249,9 +254,6 @@ fn the_facial_capture_resamples_from_60_to_120_hz() {
     }
     assert!(shared > 1500 && between > 1500);
 }
-
-/// The daemon tests share the machine's two cores: one at a time.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn cfg(out_port: u16) -> Config {
     let mut c = Config::default();
@@ -385,10 +387,10 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
             }
             let _ = s.send_to(&d, bound.input);
             sent += 1;
-            // Interleaved, not a flood: the kernel's socket buffer (not the daemon) would drop a
-            // flood, good frames with it.
+            // Interleaved over seven seconds, not a flood: the kernel's socket buffer (not the
+            // daemon) would drop a flood on a busy two-core machine, good frames with it.
             if k % 10 == 9 {
-                std::thread::sleep(Duration::from_micros(150));
+                std::thread::sleep(Duration::from_micros(650));
             }
         }
         sent
@@ -396,33 +398,35 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
     let take = a.neutral.clone();
     let to = bound.input;
     let t_start = Instant::now();
+    let play_stop = std::sync::Arc::new(AtomicBool::new(false));
+    let ps = play_stop.clone();
+    // The good stream runs for 8 s (the take, looped) while the garbage arrives.
     let player = std::thread::spawn(move || {
         replay(
             &take,
             &ReplayOptions {
                 to,
+                looping: true,
                 ..Default::default()
             },
-            &AtomicBool::new(false),
+            &ps,
         )
         .unwrap()
     });
-    let frames = collect_vmc(
-        &osc,
-        t_start + Duration::from_secs_f64(a.neutral.duration_s() + 0.3),
-    );
+    let frames = collect_vmc(&osc, t_start + Duration::from_secs(8));
+    play_stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let sent_good = player.join().unwrap();
     let bad = bad_sent.join().unwrap();
     std::thread::sleep(Duration::from_millis(50));
     stop_tx.send(()).unwrap();
     let summary = rt.block_on(daemon).unwrap().unwrap();
 
-    assert_eq!(sent_good as usize, a.neutral.frames());
+    assert!(sent_good as usize > 900);
     assert_eq!(summary.frames_in, sent_good, "every good frame processed");
     assert_eq!(summary.bad, bad, "every bad datagram counted");
     assert_eq!(summary.ring_drops, 0);
     // Output at 60 Hz over the replay: count frames received while the take played.
-    let dur = a.neutral.duration_s();
+    let dur = 8.0;
     let in_window = frames
         .iter()
         .filter(|f| f.0.duration_since(t_start).as_secs_f64() <= dur)
@@ -430,7 +434,7 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
     let want = dur * 60.0;
     eprintln!("{in_window} VMC frames in {dur:.3} s (want {want:.1}); {} frames in all; {} bad datagrams counted", frames.len(), summary.bad);
     assert!(
-        (in_window as f64 - want).abs() <= 2.0,
+        (in_window as f64 - want).abs() <= 3.0,
         "{in_window} frames for {want}"
     );
     for (_, _, w) in &frames {

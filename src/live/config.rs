@@ -55,6 +55,11 @@ pub struct Input {
     pub multicast: String,
     /// Interface address to join the group on.
     pub interface: String,
+    /// Vicon DataStream server (format "vicon"), e.g. "192.168.1.10:801".
+    pub server: String,
+    /// Vicon marker table: lines `subject,marker,label`; empty = a marker whose name is a rig
+    /// label is that marker.
+    pub vicon_map: String,
 }
 
 impl Default for Input {
@@ -70,6 +75,8 @@ impl Default for Input {
             up_axis: "z".into(),
             multicast: String::new(),
             interface: "0.0.0.0".into(),
+            server: "127.0.0.1:801".into(),
+            vicon_map: String::new(),
         }
     }
 }
@@ -267,10 +274,21 @@ impl Config {
                 format!("{:?} is not an address:port", self.input.bind),
             );
         }
-        if self.input.format != "mkf1" && self.input.format != "natnet" {
+        if !["mkf1", "natnet", "vicon"].contains(&self.input.format.as_str()) {
             return err(
                 "input.format",
-                format!("{:?}: use \"mkf1\" or \"natnet\"", self.input.format),
+                format!(
+                    "{:?}: use \"mkf1\", \"natnet\" or \"vicon\"",
+                    self.input.format
+                ),
+            );
+        }
+        if self.input.format == "vicon"
+            && std::net::ToSocketAddrs::to_socket_addrs(&self.input.server).is_err()
+        {
+            return err(
+                "input.server",
+                format!("{:?} is not host:port", self.input.server),
             );
         }
         if parse_version(&self.input.natnet_version).is_none() {

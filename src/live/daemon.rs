@@ -246,7 +246,18 @@ pub async fn serve(
             .ok()
     };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let ingest = if cfg.input.format == "natnet" {
+    let ingest = if cfg.input.format == "vicon" {
+        let map = vicon_map(&cfg, &rig.markers)?;
+        tokio::spawn(vicon_loop(
+            cfg.clone(),
+            map,
+            rig.markers.clone(),
+            in_prod,
+            stats.clone(),
+            start,
+            stop_rx.clone(),
+        ))
+    } else if cfg.input.format == "natnet" {
         let map = natnet_map(&cfg, rig.markers.len())?;
         tokio::spawn(natnet_loop(
             input,
@@ -693,6 +704,204 @@ async fn natnet_loop(
         stats.frames_in.fetch_add(1, Ordering::Relaxed);
         if ring.try_push(*frame).is_err() {
             stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The Vicon marker table: (subject, marker) -> rig index; `None` subject = any.
+type ViconMap = Vec<(Option<String>, String, usize)>;
+
+fn vicon_map(cfg: &Config, rig: &[String]) -> Result<ViconMap> {
+    if cfg.input.vicon_map.is_empty() {
+        return Ok(rig
+            .iter()
+            .enumerate()
+            .map(|(i, l)| (None, l.clone(), i))
+            .collect());
+    }
+    let path = PathBuf::from(&cfg.input.vicon_map);
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::read(&path, e))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let f: Vec<&str> = line.split(',').map(|x| x.trim()).collect();
+        if f.len() != 3 {
+            return Err(Error::input(
+                &path,
+                format!("line {}", i + 1),
+                format!("expected subject,marker,label; found {line:?}"),
+            ));
+        }
+        let r = rig.iter().position(|l| l == f[2]).ok_or_else(|| {
+            Error::input(
+                &path,
+                format!("line {}", i + 1),
+                format!("{:?} is not a rig marker", f[2]),
+            )
+        })?;
+        out.push((Some(f[0].to_string()), f[1].to_string(), r));
+    }
+    Ok(out)
+}
+
+#[allow(clippy::too_many_arguments)]
+async fn vicon_loop(
+    cfg: Config,
+    map: ViconMap,
+    rig: Vec<String>,
+    mut ring: impl Producer<Item = InFrame>,
+    stats: Arc<Stats>,
+    start: Instant,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    use super::vicon::{self, ViconError};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let server = cfg.input.server.clone();
+    let mut backoff = Duration::from_millis(250);
+    let mut said = [false; 8];
+    let mut once = |k: usize, msg: String| {
+        if !said[k] {
+            said[k] = true;
+            eprintln!("expressd: {msg} (said once)");
+        }
+    };
+    let mut frame = Box::new(InFrame::empty());
+    let mut last: Option<u32> = None;
+    'connect: loop {
+        if *stop.borrow() {
+            return;
+        }
+        let conn = tokio::time::timeout(
+            Duration::from_secs(2),
+            tokio::net::TcpStream::connect(&server),
+        )
+        .await;
+        let mut sock = match conn {
+            Ok(Ok(s)) => s,
+            Ok(Err(e)) => {
+                once(
+                    0,
+                    format!("Vicon server {server}: {e}; retrying with backoff"),
+                );
+                tokio::select! { _ = tokio::time::sleep(backoff) => {}, _ = stop.changed() => return }
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue;
+            }
+            Err(_) => {
+                once(
+                    0,
+                    format!("Vicon server {server}: no answer in 2 s; retrying with backoff"),
+                );
+                continue;
+            }
+        };
+        let _ = sock.set_nodelay(true);
+        let mut dec = vicon::Decoder::new();
+        let mut buf: Vec<u8> = Vec::with_capacity(1 << 16);
+        let mut tmp = vec![0u8; 1 << 16];
+        let mut requested = false;
+        loop {
+            let n = tokio::select! {
+                r = tokio::time::timeout(Duration::from_secs(3), sock.read(&mut tmp)) => match r {
+                    Ok(Ok(0)) | Ok(Err(_)) => {
+                        once(1, format!("Vicon server {server} went away; reconnecting"));
+                        continue 'connect;
+                    }
+                    Ok(Ok(n)) => n,
+                    Err(_) => {
+                        once(2, format!("Vicon server {server} sends nothing (is it a DataStream server, and streaming?)"));
+                        continue 'connect;
+                    }
+                },
+                _ = stop.changed() => return,
+            };
+            buf.extend_from_slice(&tmp[..n]);
+            loop {
+                let len = match vicon::packet_len(&buf) {
+                    Ok(Some(l)) => l,
+                    Ok(None) => break,
+                    Err(e @ ViconError::Magic(_)) => {
+                        once(3, format!("{server}: {e}"));
+                        tokio::select! { _ = tokio::time::sleep(Duration::from_secs(5)) => {}, _ = stop.changed() => return }
+                        continue 'connect;
+                    }
+                    Err(e) => {
+                        stats.bad[Reject::Length as usize].fetch_add(1, Ordering::Relaxed);
+                        once(4, format!("{server}: {e}; reconnecting"));
+                        continue 'connect;
+                    }
+                };
+                let p: Vec<u8> = buf.drain(..len).collect();
+                let got = dec.feed(&p);
+                if !requested {
+                    if let Some(offered) = dec.offered.clone() {
+                        let missing: Vec<u32> = vicon::REQUIRED
+                            .iter()
+                            .copied()
+                            .filter(|t| !offered.contains(t))
+                            .collect();
+                        if !missing.is_empty() {
+                            once(5, format!("Vicon server {server} does not offer object types {missing:?}, which expressd needs"));
+                        }
+                        let wants: std::collections::BTreeSet<u32> = vicon::REQUEST_SET
+                            .iter()
+                            .copied()
+                            .filter(|t| offered.contains(t))
+                            .collect();
+                        if sock
+                            .write_all(&vicon::client_request(&wants))
+                            .await
+                            .is_err()
+                        {
+                            continue 'connect;
+                        }
+                        requested = true;
+                        backoff = Duration::from_millis(250);
+                    }
+                }
+                let f = match got {
+                    Ok(Some(f)) => f,
+                    Ok(None) => continue,
+                    Err(_) => {
+                        stats.bad[Reject::Length as usize].fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
+                };
+                if !dec.has_subjects() {
+                    once(6, "Vicon: waiting for subject table".to_string());
+                    continue;
+                }
+                if last.is_some_and(|l| f.frame_id.wrapping_sub(l) as i32 <= 0) {
+                    stats.late.fetch_add(1, Ordering::Relaxed);
+                    continue;
+                }
+                last = Some(f.frame_id);
+                frame.xyz[..rig.len() * 3].fill(f32::NAN);
+                for s in &f.subjects {
+                    for (name, pos) in &s.markers {
+                        let Some(p) = pos else { continue };
+                        if let Some(&(_, _, r)) = map.iter().find(|(sub, m, _)| {
+                            m == name && sub.as_ref().is_none_or(|x| *x == s.name)
+                        }) {
+                            let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
+                            for a in 0..3 {
+                                frame.xyz[3 * r + a] = q[a] as f32;
+                            }
+                        }
+                    }
+                }
+                let rate = f.rate_hz.unwrap_or(120.0);
+                frame.recv_s = start.elapsed().as_secs_f64();
+                frame.capture_us = (f.frame_id as f64 * 1e6 / rate) as u64;
+                frame.frame_number = f.frame_id;
+                stats.frames_in.fetch_add(1, Ordering::Relaxed);
+                if ring.try_push(*frame).is_err() {
+                    stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+                }
+            }
         }
     }
 }

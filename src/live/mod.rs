@@ -1,7 +1,8 @@
 //! The live daemon (SPEC sections 7 and 8): marker frames in over UDP, resampled to 120 Hz,
 //! expression added on a real-time synthesis thread, blend-shape weights out over OSC.
 //!
-//! - [`mkf1`]: the MKF1/MKD1 wire format; [`natnet`]: OptiTrack NatNet frames;
+//! - [`mkf1`]: the MKF1/MKD1 wire format; [`natnet`]: OptiTrack NatNet frames; [`vicon`]:
+//!   Vicon DataStream packets;
 //! - [`resample`]: any input rate onto the synthesis grid;
 //! - [`pipeline`]: the synthesis thread and its contract;
 //! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
@@ -23,3 +24,5 @@ pub mod record;
 pub mod replay;
 pub mod resample;
 pub mod stats;
+pub mod vicon;
+pub mod vicon_server;
