@@ -168,6 +168,12 @@ enum Cmd {
         /// The stream's frame rate, Hz.
         #[arg(long, default_value_t = 120.0)]
         rate: f64,
+        /// Input: mkf1, or natnet (labeled markers, named M<model>_<marker>).
+        #[arg(long, default_value = "mkf1")]
+        format: String,
+        /// NatNet version of the stream.
+        #[arg(long, default_value = "3.0")]
+        natnet_version: String,
     },
     /// The main job on built-in defaults: replay built-in neutral speech into the daemon, add an
     /// expression at a moving intensity, send VMC OSC.
@@ -513,7 +519,22 @@ fn run(cli: Cli) -> expressd::Result<()> {
             listen,
             output,
             rate,
+            format,
+            natnet_version,
         } => {
+            let fmt = match format.as_str() {
+                "mkf1" => expressd::live::record::RecordFormat::Mkf1,
+                "natnet" => expressd::live::record::RecordFormat::NatNet(
+                    expressd::live::config::parse_version(&natnet_version).ok_or_else(|| {
+                        expressd::Error::Usage(format!("--natnet-version {natnet_version:?}"))
+                    })?,
+                ),
+                other => {
+                    return Err(expressd::Error::Usage(format!(
+                        "--format {other:?}: use mkf1 or natnet"
+                    )))
+                }
+            };
             if !(rate > 0.0 && rate.is_finite()) {
                 return Err(expressd::Error::Usage(format!(
                     "--rate {rate} must be positive"
@@ -542,7 +563,7 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 "expressd: recording {listen} to {} (Ctrl-C stops)",
                 output.display()
             );
-            let s = expressd::live::record::record(&sock, &output, rate, &stop)?;
+            let s = expressd::live::record::record_as(&sock, &output, rate, fmt, &stop)?;
             println!(
                 "wrote {} frames to {} ({} received, {} gap frames left occluded, {} datagrams rejected)",
                 s.frames,

@@ -344,3 +344,76 @@ mod live {
         );
     }
 }
+
+#[test]
+fn an_independent_decoder_agrees_on_every_frame() {
+    let Some(dir) = common::shared("natnet") else {
+        return;
+    };
+    let ok = std::process::Command::new("python3")
+        .args(["-c", "import natnet"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !ok {
+        assert!(
+            std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
+            "the PyPI natnet package is required"
+        );
+        eprintln!("skipped: pip install natnet for the cross-check");
+        return;
+    }
+    let pcap = dir.join("traffic.pcapng");
+    let out = std::process::Command::new("python3")
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/tools/natnet_decode.py"
+        ))
+        .arg(&pcap)
+        .args(["3", "0"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let theirs: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let theirs = theirs.as_array().unwrap();
+    let ours: Vec<_> = pcapng_udp(&std::fs::read(&pcap).unwrap())
+        .into_iter()
+        .filter(|(_, d)| d.len() >= 2 && u16::from_le_bytes([d[0], d[1]]) == NAT_FRAMEOFDATA)
+        .map(|(_, d)| decode_frame(&d, Version(3, 0)).unwrap())
+        .collect();
+    assert_eq!(ours.len(), theirs.len());
+    let close = |a: f32, b: &serde_json::Value| (a as f64 - b.as_f64().unwrap()).abs() < 1e-9;
+    for (o, t) in ours.iter().zip(theirs) {
+        assert_eq!(o.frame as i64, t["frame"].as_i64().unwrap());
+        let rb = t["rigid_bodies"].as_array().unwrap();
+        assert_eq!(o.rigid_bodies.len(), rb.len());
+        for (a, b) in o.rigid_bodies.iter().zip(rb) {
+            assert_eq!(a.id as i64, b["id"].as_i64().unwrap());
+            assert_eq!(a.tracked, b["tracked"].as_bool().unwrap());
+            assert!(
+                (0..3).all(|k| close(a.pos[k], &b["pos"][k]))
+                    && (0..4).all(|k| close(a.quat[k], &b["rot"][k]))
+            );
+        }
+        let lm = t["labeled_markers"].as_array().unwrap();
+        assert_eq!(o.labeled_markers.len(), lm.len(), "frame {}", o.frame);
+        for (a, b) in o.labeled_markers.iter().zip(lm) {
+            assert_eq!(
+                ((a.model_id as u64) << 16) | a.marker_id as u64,
+                b["id"].as_u64().unwrap()
+            );
+            assert_eq!(a.params as u16 as u64, b["param"].as_u64().unwrap());
+            assert!((0..3).all(|k| close(a.pos[k], &b["pos"][k])));
+            assert!(close(a.residual, &b["residual"]));
+        }
+        assert_eq!(o.other_markers.len(), t["other"].as_array().unwrap().len());
+    }
+    eprintln!(
+        "the PyPI natnet decoder agrees with expressd on all {} frames",
+        ours.len()
+    );
+}

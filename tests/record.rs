@@ -161,3 +161,63 @@ fn a_clean_stop_keeps_a_long_take_whole_and_kill_9_keeps_all_but_the_last_second
     );
     py_check(&out, &take, n);
 }
+
+#[test]
+fn natnet_input_records_too() {
+    let take = long_take(600);
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.c3d");
+    expressd::formats::write_c3d_file(&src, &take).unwrap();
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let out = dir.path().join("natnet.c3d");
+    let mut rec = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args([
+            "record",
+            "--format",
+            "natnet",
+            "--listen",
+            &format!("127.0.0.1:{port}"),
+            "-o",
+        ])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let ok = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .arg("replay")
+        .arg(&src)
+        .args([
+            "--to",
+            &format!("127.0.0.1:{port}"),
+            "--speed",
+            "4",
+            "--format",
+            "natnet",
+        ])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    std::thread::sleep(Duration::from_millis(300));
+    Command::new("kill")
+        .args(["-TERM", &rec.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(rec.wait().unwrap().success());
+    let got = expressd::formats::read_c3d_file(&out).unwrap().take;
+    assert_eq!(got.frames(), take.frames());
+    assert_eq!(got.labels[0], "M1_1");
+    // Sent in metres as f32: back in mm to within the rounding of that.
+    for (a, b) in got.data.iter().zip(&take.data) {
+        assert!(
+            a.is_nan() == b.is_nan() && (a.is_nan() || (a - b).abs() < 1e-3),
+            "{a} vs {b}"
+        );
+    }
+}

@@ -33,11 +33,36 @@ pub struct RecordSummary {
     pub bad: u64,
 }
 
-/// Records from `sock` into `path` until `stop` is set.
+/// Input formats `record` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RecordFormat {
+    /// MKF1 frames, labels from MKD1.
+    Mkf1,
+    /// NatNet FrameOfData of this version; markers named `M<model>_<marker>` from the first frame.
+    NatNet(super::natnet::Version),
+}
+
+/// One decoded input frame (its positions are in the shared buffer).
+struct Incoming {
+    frame: u32,
+}
+
+/// Records from `sock` into `path` until `stop` is set (MKF1).
 pub fn record(
     sock: &UdpSocket,
     path: &Path,
     rate_hz: f64,
+    stop: &AtomicBool,
+) -> Result<RecordSummary> {
+    record_as(sock, path, rate_hz, RecordFormat::Mkf1, stop)
+}
+
+/// Records from `sock` into `path` until `stop` is set.
+pub fn record_as(
+    sock: &UdpSocket,
+    path: &Path,
+    rate_hz: f64,
+    format: RecordFormat,
     stop: &AtomicBool,
 ) -> Result<RecordSummary> {
     sock.set_read_timeout(Some(Duration::from_millis(50)))
@@ -45,19 +70,43 @@ pub fn record(
     let mut buf = vec![0u8; 65_536];
     let mut xyz = vec![0f32; 3 * 4096];
     let mut s = RecordSummary::default();
-    // Wait for the stream's description.
+    // Wait for the stream's description (MKD1), or the first NatNet frame's marker ids.
+    let mut natnet_ids: Vec<(u16, u16)> = Vec::new();
+    let mut first_natnet: Option<Vec<u8>> = None;
     let desc = loop {
         if stop.load(Ordering::Relaxed) {
             return Ok(s);
         }
         let Ok(n) = sock.recv(&mut buf) else { continue };
-        match mkf1::decode_description(&buf[..n]) {
-            Ok(d) => break d,
-            Err(_) => {
-                if mkf1::decode_frame(&buf[..n], &mut xyz).is_err() {
-                    s.bad += 1;
+        match format {
+            RecordFormat::Mkf1 => match mkf1::decode_description(&buf[..n]) {
+                Ok(d) => break d,
+                Err(_) => {
+                    if mkf1::decode_frame(&buf[..n], &mut xyz).is_err() {
+                        s.bad += 1;
+                    }
                 }
-            }
+            },
+            RecordFormat::NatNet(v) => match super::natnet::decode_frame(&buf[..n], v) {
+                Ok(f) if !f.labeled_markers.is_empty() => {
+                    natnet_ids = f
+                        .labeled_markers
+                        .iter()
+                        .map(|m| (m.model_id, m.marker_id))
+                        .collect();
+                    let labels: Vec<String> = natnet_ids
+                        .iter()
+                        .map(|(a, b)| format!("M{a}_{b}"))
+                        .collect();
+                    first_natnet = Some(buf[..n].to_vec());
+                    break mkf1::Description {
+                        stream_id: 0,
+                        marker_set_id: mkf1::marker_set_id(&labels),
+                        labels,
+                    };
+                }
+                _ => s.bad += 1,
+            },
         }
     };
     let m = desc.labels.len();
@@ -87,20 +136,58 @@ pub fn record(
             flush(&mut file, &mut pending, written)?;
             last_flush = Instant::now();
         }
-        let Ok(n) = sock.recv(&mut buf) else { continue };
-        let d = &buf[..n];
-        if d.starts_with(mkf1::MAGIC_DESC) {
-            continue;
-        }
-        let h = match mkf1::decode_frame(d, &mut xyz) {
-            Ok(h) if h.marker_set_id == desc.marker_set_id && h.marker_count == m => h,
-            _ => {
-                s.bad += 1;
-                continue;
+        let inc = match format {
+            RecordFormat::Mkf1 => {
+                let Ok(n) = sock.recv(&mut buf) else { continue };
+                let d = &buf[..n];
+                if d.starts_with(mkf1::MAGIC_DESC) {
+                    continue;
+                }
+                match mkf1::decode_frame(d, &mut xyz) {
+                    Ok(h) if h.marker_set_id == desc.marker_set_id && h.marker_count == m => {
+                        Incoming {
+                            frame: h.frame_number,
+                        }
+                    }
+                    _ => {
+                        s.bad += 1;
+                        continue;
+                    }
+                }
+            }
+            RecordFormat::NatNet(v) => {
+                let bytes = match first_natnet.take() {
+                    Some(b) => b,
+                    None => {
+                        let Ok(n) = sock.recv(&mut buf) else { continue };
+                        buf[..n].to_vec()
+                    }
+                };
+                let Ok(f) = super::natnet::decode_frame(&bytes, v) else {
+                    s.bad += 1;
+                    continue;
+                };
+                xyz[..m * 3].fill(f32::NAN);
+                for lm in &f.labeled_markers {
+                    if let Some(k) = natnet_ids
+                        .iter()
+                        .position(|&id| id == (lm.model_id, lm.marker_id))
+                    {
+                        if !lm.occluded() {
+                            for a in 0..3 {
+                                xyz[3 * k + a] = lm.pos[a] * 1000.0;
+                            }
+                        }
+                    }
+                }
+                Incoming {
+                    frame: f.frame as u32,
+                }
             }
         };
+        let h = inc;
         if let Some(l) = last {
-            let step = h.frame_number.wrapping_sub(l) as i32;
+            let step = h.frame.wrapping_sub(l) as i32;
             if step <= 0 {
                 continue;
             }
@@ -110,7 +197,7 @@ pub fn record(
                 s.gap_frames += 1;
             }
         }
-        last = Some(h.frame_number);
+        last = Some(h.frame);
         c3d::encode_frame(&xyz[..m * 3], &mut pending);
         written += 1;
         s.received += 1;
