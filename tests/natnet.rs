@@ -417,3 +417,74 @@ fn an_independent_decoder_agrees_on_every_frame() {
         ours.len()
     );
 }
+
+#[test]
+fn natnet_multicast_is_joined_on_the_chosen_interface() {
+    use expressd::live::config::Config;
+    use expressd::live::daemon::{serve, ServeOptions};
+    use std::net::{Ipv4Addr, SocketAddrV4};
+    use std::time::Duration;
+    let corpus = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(corpus.path(), 2, 2, false, false).unwrap();
+    let rig = expressd::rig::Rig::load(&corpus.path().join("rig.json")).unwrap();
+    let take = expressd::formats::read_c3d_file(&corpus.path().join("neutral/utt001.c3d"))
+        .unwrap()
+        .take;
+    let port = std::net::UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let group = Ipv4Addr::new(239, 255, 42, 99);
+    let mut cfg = Config::default();
+    cfg.input.bind = format!("0.0.0.0:{port}");
+    cfg.input.format = "natnet".into();
+    cfg.input.multicast = group.to_string();
+    cfg.input.interface = "127.0.0.1".into();
+    cfg.control.listen = String::new();
+    cfg.output.targets = vec!["127.0.0.1:9".into()];
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let opts = ServeOptions {
+        ready: Some(ready_tx),
+        assets: Some((None, rig)),
+        ..Default::default()
+    };
+    let h = rt.spawn(serve(
+        cfg,
+        async {
+            let _ = stop_rx.await;
+        },
+        opts,
+    ));
+    if rt.block_on(ready_rx).is_err() {
+        let e = rt.block_on(h).unwrap().unwrap_err();
+        eprintln!("skipped: this machine cannot join multicast on loopback ({e})");
+        return;
+    }
+    // A sender on the loopback interface, as Motive multicasts on its interface.
+    let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::DGRAM, None).unwrap();
+    s.set_multicast_if_v4(&Ipv4Addr::LOCALHOST).unwrap();
+    s.set_multicast_loop_v4(true).unwrap();
+    let dest = socket2::SockAddr::from(SocketAddrV4::new(group, port));
+    let mut buf = Vec::new();
+    for f in 0..120 {
+        expressd::live::natnet::encode_frame_v3(
+            f as i32,
+            f as f64 / 120.0,
+            take.frame(f),
+            &mut buf,
+        );
+        s.send_to(&buf, &dest).unwrap();
+        std::thread::sleep(Duration::from_millis(8));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    stop_tx.send(()).unwrap();
+    let sum = rt.block_on(h).unwrap().unwrap();
+    assert_eq!(sum.frames_in, 120, "every multicast frame received");
+}

@@ -63,8 +63,10 @@ pub struct Summary {
     pub late: u64,
     /// Frames dropped in the rings.
     pub ring_drops: u64,
-    /// Synthesis cost per tick, p50 and p99, microseconds.
+    /// Synthesis wall time per tick, p50 and p99, microseconds.
     pub synth_us: (f64, f64),
+    /// Synthesis CPU time per tick, p50 and p99, microseconds.
+    pub synth_cpu_us: (f64, f64),
     /// Receive-to-send latency beyond the resampling delay, p50 and p99, milliseconds.
     pub latency_ms: (f64, f64),
     /// Datagrams a target refused.
@@ -353,10 +355,15 @@ pub async fn serve(
     stop.store(true, Ordering::Relaxed);
     let _ = synth.join();
     let _ = sender.join();
-    let (syn, lat) = (stats.synth.snapshot(), stats.latency.snapshot());
+    let (syn, lat, cpu) = (
+        stats.synth.snapshot(),
+        stats.latency.snapshot(),
+        stats.synth_cpu.snapshot(),
+    );
     let p = |c: &[u64; 84], q: f64, scale: f64| percentile(c, q).map_or(f64::NAN, |v| v / scale);
     Ok(Summary {
         synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
+        synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
         latency_ms: (p(&lat, 0.5, 1e6), p(&lat, 0.99, 1e6)),
         send_errors: stats.send_errors.load(Ordering::Relaxed),
         frames_in: stats.frames_in.load(Ordering::Relaxed),

@@ -1,7 +1,7 @@
 //! The synthesis thread.
 //!
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
-//! only system calls are the clock and the sleep to the next absolute deadline. Input frames
+//! only system calls are the clocks and the sleep to the next absolute deadline. Input frames
 //! arrive through a `ringbuf` SPSC ring and control messages through a bounded
 //! `crossbeam-channel`, both read with non-blocking `try_` calls; weights leave through a second
 //! SPSC ring, and a full ring drops the frame and counts it (it never waits). A test proves the
@@ -405,6 +405,22 @@ impl Core {
     }
 }
 
+/// CPU time this thread has used, nanoseconds (the clock the cost figures use: time the thread
+/// was preempted by other work on the machine is not the synthesis' cost).
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer to a local.
+    let r = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if r == 0 {
+        ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+    } else {
+        0
+    }
+}
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
@@ -449,6 +465,7 @@ pub fn run(
             continue;
         }
         let t0 = Instant::now();
+        let c0 = thread_cpu_ns();
         while let Ok(c) = control.try_recv() {
             core.command(c);
         }
@@ -460,6 +477,7 @@ pub fn run(
         core.tick(tick, tick as f64 / core.timing.rate_hz, &mut out);
         let cost = t0.elapsed();
         stats.record_synth(cost.as_nanos() as u64);
+        stats.synth_cpu.record(thread_cpu_ns().saturating_sub(c0));
         stats.ticks.fetch_add(1, Ordering::Relaxed);
         if output.try_push(out).is_err() {
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);

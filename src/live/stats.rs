@@ -89,8 +89,10 @@ pub struct Stats {
     pub control_ok: AtomicU64,
     /// Control messages that were not understood.
     pub control_bad: AtomicU64,
-    /// Synthesis cost per tick.
+    /// Synthesis time per tick, wall clock (includes preemption by other processes).
     pub synth: Histogram,
+    /// Synthesis CPU time per tick (the thread's own cost).
+    pub synth_cpu: Histogram,
     /// Receive-to-send latency.
     pub latency: Histogram,
 }
