@@ -296,3 +296,111 @@ mod served {
         assert!(e.contains("not a Vicon DataStream server"), "{e}");
     }
 }
+
+mod passive {
+    use expressd::live::config::Config;
+    use expressd::live::daemon::{serve, ServeOptions};
+    use expressd::live::vicon_server::{frame_packet, OFFERED};
+    use std::net::{Ipv4Addr, SocketAddrV4};
+    use std::time::Duration;
+
+    /// Sends a take as DataStream datagrams: the first 20 frames before any statics (a late
+    /// joiner's view), then statics every 60 frames. Returns the daemon's frames in.
+    fn run(multicast: bool) -> Option<(u64, u64)> {
+        let dir = tempfile::tempdir().unwrap();
+        expressd::performer::write_corpus_with(dir.path(), 2, 4, false, false).unwrap();
+        let rig = expressd::rig::Rig::load(&dir.path().join("rig.json")).unwrap();
+        let take = expressd::formats::read_c3d_file(&dir.path().join("sad/utt001.c3d"))
+            .unwrap()
+            .take;
+        let port = std::net::UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let group = Ipv4Addr::new(239, 0, 0, 1);
+        let mut cfg = Config::default();
+        cfg.input.format = "vicon".into();
+        cfg.input.server = String::new();
+        if multicast {
+            cfg.input.bind = format!("0.0.0.0:{port}");
+            cfg.input.multicast = group.to_string();
+            cfg.input.interface = "127.0.0.1".into();
+        } else {
+            cfg.input.bind = format!("127.0.0.1:{port}");
+        }
+        cfg.control.listen = String::new();
+        cfg.output.targets = vec!["127.0.0.1:9".into()];
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let opts = ServeOptions {
+            ready: Some(ready_tx),
+            assets: Some((None, rig)),
+            ..Default::default()
+        };
+        let h = rt.spawn(serve(
+            cfg,
+            async {
+                let _ = stop_rx.await;
+            },
+            opts,
+        ));
+        if rt.block_on(ready_rx).is_err() {
+            eprintln!("skipped: {:?}", rt.block_on(h).unwrap().unwrap_err());
+            return None;
+        }
+        let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::DGRAM, None).unwrap();
+        s.set_multicast_if_v4(&Ipv4Addr::LOCALHOST).unwrap();
+        s.set_multicast_loop_v4(true).unwrap();
+        let dest = socket2::SockAddr::from(SocketAddrV4::new(
+            if multicast {
+                group
+            } else {
+                Ipv4Addr::LOCALHOST
+            },
+            port,
+        ));
+        let wants = OFFERED.iter().copied().collect();
+        for f in 0..take.frames() {
+            let statics = f >= 20 && (f - 20) % 60 == 0;
+            let p = frame_packet(
+                &wants,
+                f as u32,
+                120.0,
+                "Face",
+                &take.labels,
+                take.frame(f),
+                statics,
+                None,
+            );
+            s.send_to(&p, &dest).unwrap();
+            std::thread::sleep(Duration::from_micros(2500));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+        stop_tx.send(()).unwrap();
+        let sum = rt.block_on(h).unwrap().unwrap();
+        Some((sum.frames_in, take.frames() as u64))
+    }
+
+    #[test]
+    fn unicast_datagrams_decode_after_the_subject_table_arrives() {
+        let (got, sent) = run(false).unwrap();
+        assert_eq!(
+            got,
+            sent - 20,
+            "frames before the first SubjectInfo wait; every one after counts"
+        );
+    }
+
+    #[test]
+    fn true_multicast_on_loopback() {
+        if let Some((got, sent)) = run(true) {
+            assert_eq!(got, sent - 20);
+        }
+    }
+}

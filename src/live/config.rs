@@ -55,7 +55,8 @@ pub struct Input {
     pub multicast: String,
     /// Interface address to join the group on.
     pub interface: String,
-    /// Vicon DataStream server (format "vicon"), e.g. "192.168.1.10:801".
+    /// Vicon DataStream server (format "vicon"), e.g. "192.168.1.10:801"; empty = listen
+    /// passively on `bind` (and `multicast`) for the server's UDP re-send.
     pub server: String,
     /// Vicon marker table: lines `subject,marker,label`; empty = a marker whose name is a rig
     /// label is that marker.
@@ -284,6 +285,7 @@ impl Config {
             );
         }
         if self.input.format == "vicon"
+            && !self.input.server.is_empty()
             && std::net::ToSocketAddrs::to_socket_addrs(&self.input.server).is_err()
         {
             return err(

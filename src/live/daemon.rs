@@ -248,7 +248,19 @@ pub async fn serve(
             .ok()
     };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let ingest = if cfg.input.format == "vicon" {
+    let ingest = if cfg.input.format == "vicon" && cfg.input.server.is_empty() {
+        let map = vicon_map(&cfg, &rig.markers)?;
+        tokio::spawn(vicon_udp_loop(
+            input,
+            cfg.clone(),
+            map,
+            rig.markers.len(),
+            in_prod,
+            stats.clone(),
+            start,
+            stop_rx.clone(),
+        ))
+    } else if cfg.input.format == "vicon" {
         let map = vicon_map(&cfg, &rig.markers)?;
         tokio::spawn(vicon_loop(
             cfg.clone(),
@@ -886,29 +898,103 @@ async fn vicon_loop(
                     continue;
                 }
                 last = Some(f.frame_id);
-                frame.xyz[..rig.len() * 3].fill(f32::NAN);
-                for s in &f.subjects {
-                    for (name, pos) in &s.markers {
-                        let Some(p) = pos else { continue };
-                        if let Some(&(_, _, r)) = map.iter().find(|(sub, m, _)| {
-                            m == name && sub.as_ref().is_none_or(|x| *x == s.name)
-                        }) {
-                            let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
-                            for a in 0..3 {
-                                frame.xyz[3 * r + a] = q[a] as f32;
-                            }
-                        }
-                    }
-                }
-                let rate = f.rate_hz.unwrap_or(120.0);
-                frame.recv_s = start.elapsed().as_secs_f64();
-                frame.capture_us = (f.frame_id as f64 * 1e6 / rate) as u64;
-                frame.frame_number = f.frame_id;
+                vicon_frame(&f, &map, rig.len(), start, &mut frame);
                 stats.frames_in.fetch_add(1, Ordering::Relaxed);
                 if ring.try_push(*frame).is_err() {
                     stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
                 }
             }
+        }
+    }
+}
+
+/// A decoded Vicon frame as an input frame in rig order.
+fn vicon_frame(
+    f: &super::vicon::Frame,
+    map: &ViconMap,
+    markers: usize,
+    start: Instant,
+    frame: &mut InFrame,
+) {
+    frame.xyz[..markers * 3].fill(f32::NAN);
+    for s in &f.subjects {
+        for (name, pos) in &s.markers {
+            let Some(p) = pos else { continue };
+            if let Some(&(_, _, r)) = map
+                .iter()
+                .find(|(sub, m, _)| m == name && sub.as_ref().is_none_or(|x| *x == s.name))
+            {
+                let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
+                for a in 0..3 {
+                    frame.xyz[3 * r + a] = q[a] as f32;
+                }
+            }
+        }
+    }
+    let rate = f.rate_hz.unwrap_or(120.0);
+    frame.recv_s = start.elapsed().as_secs_f64();
+    frame.capture_us = (f.frame_id as f64 * 1e6 / rate) as u64;
+    frame.frame_number = f.frame_id;
+}
+
+/// The passive form: DataStream packets as UDP datagrams (the server's multicast re-send, or
+/// unicast), one complete packet per datagram, decoded by the same decoder.
+#[allow(clippy::too_many_arguments)]
+async fn vicon_udp_loop(
+    sock: tokio::net::UdpSocket,
+    cfg: Config,
+    map: ViconMap,
+    markers: usize,
+    mut ring: impl Producer<Item = InFrame>,
+    stats: Arc<Stats>,
+    start: Instant,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    let mut buf = vec![0u8; 65_536];
+    let mut dec = super::vicon::Decoder::new();
+    let mut frame = Box::new(InFrame::empty());
+    let mut last: Option<u32> = None;
+    let (mut said_wait, mut said_bad) = (false, false);
+    loop {
+        let (n, src) = tokio::select! {
+            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
+            _ = stop.changed() => break,
+        };
+        if !allowed(&cfg.input.allow, src) {
+            stats.not_allowed.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        let f = match dec.feed(&buf[..n]) {
+            Ok(Some(f)) => f,
+            Ok(None) => continue,
+            Err(e) => {
+                stats.bad[Reject::Length as usize].fetch_add(1, Ordering::Relaxed);
+                if !said_bad {
+                    said_bad = true;
+                    eprintln!(
+                        "expressd: Vicon datagram from {src}: {e} (counted from now on; said once)"
+                    );
+                }
+                continue;
+            }
+        };
+        if !dec.has_subjects() {
+            stats.unlabelled.fetch_add(1, Ordering::Relaxed);
+            if !said_wait {
+                said_wait = true;
+                eprintln!("expressd: Vicon: waiting for subject table (frames count from the first SubjectInfo)");
+            }
+            continue;
+        }
+        if last.is_some_and(|l| f.frame_id.wrapping_sub(l) as i32 <= 0) {
+            stats.late.fetch_add(1, Ordering::Relaxed);
+            continue;
+        }
+        last = Some(f.frame_id);
+        vicon_frame(&f, &map, markers, start, &mut frame);
+        stats.frames_in.fetch_add(1, Ordering::Relaxed);
+        if ring.try_push(*frame).is_err() {
+            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
         }
     }
 }
