@@ -7,7 +7,6 @@ mod common;
 
 use expressd::formats::Take;
 use expressd::live::config::Config;
-use expressd::live::daemon::{serve, ServeOptions};
 use expressd::live::mkf1;
 use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
 use expressd::live::replay::{replay, ReplayOptions};
@@ -315,26 +314,9 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
     let a = assets();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let port = osc.local_addr().unwrap().port();
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let opts = ServeOptions {
-        ready: Some(ready_tx),
-        assets: Some((Some(a.model.clone()), a.rig.clone())),
-        ..Default::default()
-    };
-    let daemon = rt.spawn(serve(
-        cfg(port),
-        async {
-            let _ = stop_rx.await;
-        },
-        opts,
-    ));
-    let bound = rt.block_on(ready_rx).unwrap();
+    let daemon =
+        common::Daemon::start(cfg(port), Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
+    let bound = daemon.bound;
 
     // A hostile sender: malformed datagrams of every kind, interleaved with the good stream.
     let bad_sent = std::thread::spawn(move || {
@@ -418,8 +400,7 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
     let sent_good = player.join().unwrap();
     let bad = bad_sent.join().unwrap();
     std::thread::sleep(Duration::from_millis(50));
-    stop_tx.send(()).unwrap();
-    let summary = rt.block_on(daemon).unwrap().unwrap();
+    let summary = daemon.stop();
 
     assert!(sent_good as usize > 900);
     assert_eq!(summary.frames_in, sent_good, "every good frame processed");
@@ -461,26 +442,8 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
     drop(dead);
     c.output.targets.push(format!("127.0.0.1:{dead_port}"));
     c.output.rate_hz = 120.0;
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let opts = ServeOptions {
-        ready: Some(ready_tx),
-        assets: Some((Some(a.model.clone()), a.rig.clone())),
-        ..Default::default()
-    };
-    let daemon = rt.spawn(serve(
-        c,
-        async {
-            let _ = stop_rx.await;
-        },
-        opts,
-    ));
-    let bound = rt.block_on(ready_rx).unwrap();
+    let daemon = common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
+    let bound = daemon.bound;
     let take = a.neutral.clone();
     let to = bound.input;
     let player = std::thread::spawn(move || {
@@ -518,8 +481,7 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
     // A malformed control message is counted, not fatal.
     ctl.send_to(b"junk", bound.control.unwrap()).unwrap();
     let after = collect_vmc(&osc, Instant::now() + Duration::from_millis(300));
-    stop_tx.send(()).unwrap();
-    rt.block_on(daemon).unwrap().unwrap();
+    daemon.stop();
     let mean = |f: &[(Instant, f32, Vec<f32>)]| {
         f.iter().map(|x| x.2[smile]).sum::<f32>() / f.len().max(1) as f32
     };

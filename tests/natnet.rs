@@ -178,7 +178,6 @@ proptest! {
 mod live {
     use super::*;
     use expressd::live::config::Config;
-    use expressd::live::daemon::{serve, ServeOptions};
     use std::net::UdpSocket;
     use std::time::{Duration, Instant};
 
@@ -213,44 +212,6 @@ mod live {
         (frames, last)
     }
 
-    fn start(
-        cfg: Config,
-        assets: Option<(Option<expressd::model::Model>, expressd::rig::Rig)>,
-    ) -> (
-        tokio::runtime::Runtime,
-        tokio::task::JoinHandle<expressd::Result<expressd::live::daemon::Summary>>,
-        std::net::SocketAddr,
-        tokio::sync::oneshot::Sender<()>,
-    ) {
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
-        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = ServeOptions {
-            ready: Some(ready_tx),
-            assets,
-            ..Default::default()
-        };
-        let h = rt.spawn(serve(
-            cfg,
-            async {
-                let _ = stop_rx.await;
-            },
-            opts,
-        ));
-        let bound = match rt.block_on(ready_rx) {
-            Ok(b) => b,
-            Err(_) => panic!(
-                "the daemon did not start: {:?}",
-                rt.block_on(h).unwrap().unwrap_err()
-            ),
-        };
-        (rt, h, bound.input, stop_tx)
-    }
-
     #[test]
     fn the_real_capture_replayed_at_its_spacing_comes_out_at_120_hz() {
         let Some(dir) = common::shared("natnet") else {
@@ -270,7 +231,8 @@ mod live {
         cfg.output.rate_hz = 120.0;
         // No face rig fits a rigid body's six markers: expression and weights stay neutral,
         // and the stream still flows through resampling and out.
-        let (rt, h, input, stop) = start(cfg, Some((None, rig)));
+        let d = common::Daemon::start(cfg, Some((None, rig))).unwrap();
+        let input = d.bound.input;
         let t0 = dgrams[0].0;
         let sender = std::thread::spawn(move || {
             let s = UdpSocket::bind("127.0.0.1:0").unwrap();
@@ -286,8 +248,7 @@ mod live {
         });
         let (frames, _) = count_vmc_frames(&osc, Instant::now() + Duration::from_secs_f64(4.4));
         let span = sender.join().unwrap();
-        stop.send(()).unwrap();
-        let s = rt.block_on(h).unwrap().unwrap();
+        let s = d.stop();
         eprintln!("NatNet capture replayed over {span:.2} s: {} frames in, {frames} VMC frames out, {} dropped", s.frames_in, s.ring_drops);
         assert_eq!(s.frames_in, 518);
         assert_eq!(s.ring_drops, 0);
@@ -312,7 +273,8 @@ mod live {
         cfg.input.format = "natnet".into();
         cfg.control.listen = String::new();
         cfg.output.targets = vec![osc.local_addr().unwrap().to_string()];
-        let (rt, h, input, stop) = start(cfg, Some((Some(model), rig.clone())));
+        let d = common::Daemon::start(cfg, Some((Some(model), rig.clone()))).unwrap();
+        let input = d.bound.input;
         let t = take.clone();
         let sender = std::thread::spawn(move || {
             let opts = expressd::live::replay::ReplayOptions {
@@ -328,8 +290,7 @@ mod live {
             Instant::now() + Duration::from_secs_f64(take.duration_s() - 0.1),
         );
         let sent = sender.join().unwrap();
-        stop.send(()).unwrap();
-        let s = rt.block_on(h).unwrap().unwrap();
+        let s = d.stop();
         assert_eq!(s.frames_in, sent);
         assert!(frames > 100);
         let smile = rig
@@ -421,7 +382,6 @@ fn an_independent_decoder_agrees_on_every_frame() {
 #[test]
 fn natnet_multicast_is_joined_on_the_chosen_interface() {
     use expressd::live::config::Config;
-    use expressd::live::daemon::{serve, ServeOptions};
     use std::net::{Ipv4Addr, SocketAddrV4};
     use std::time::Duration;
     let corpus = tempfile::tempdir().unwrap();
@@ -443,30 +403,13 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
     cfg.input.interface = "127.0.0.1".into();
     cfg.control.listen = String::new();
     cfg.output.targets = vec!["127.0.0.1:9".into()];
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
-    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let opts = ServeOptions {
-        ready: Some(ready_tx),
-        assets: Some((None, rig)),
-        ..Default::default()
+    let d = match common::Daemon::start(cfg, Some((None, rig))) {
+        Ok(d) => d,
+        Err(e) => {
+            eprintln!("skipped: this machine cannot join multicast on loopback ({e})");
+            return;
+        }
     };
-    let h = rt.spawn(serve(
-        cfg,
-        async {
-            let _ = stop_rx.await;
-        },
-        opts,
-    ));
-    if rt.block_on(ready_rx).is_err() {
-        let e = rt.block_on(h).unwrap().unwrap_err();
-        eprintln!("skipped: this machine cannot join multicast on loopback ({e})");
-        return;
-    }
     // A sender on the loopback interface, as Motive multicasts on its interface.
     let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::DGRAM, None).unwrap();
     s.set_multicast_if_v4(&Ipv4Addr::LOCALHOST).unwrap();
@@ -484,7 +427,6 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
         std::thread::sleep(Duration::from_millis(8));
     }
     std::thread::sleep(Duration::from_millis(100));
-    stop_tx.send(()).unwrap();
-    let sum = rt.block_on(h).unwrap().unwrap();
+    let sum = d.stop();
     assert_eq!(sum.frames_in, 120, "every multicast frame received");
 }

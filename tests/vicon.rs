@@ -205,7 +205,6 @@ mod served {
     #[test]
     fn the_daemon_reads_vicon_and_reconnects_after_a_server_restart() {
         use expressd::live::config::Config;
-        use expressd::live::daemon::{serve as daemon, ServeOptions};
         let t = take();
         let dir = tempfile::tempdir().unwrap();
         expressd::performer::write_corpus_with(dir.path(), 2, 8, false, false).unwrap();
@@ -219,26 +218,7 @@ mod served {
         cfg.input.server = addr.to_string();
         cfg.control.listen = String::new();
         cfg.output.targets = vec![osc.local_addr().unwrap().to_string()];
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
-        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = ServeOptions {
-            ready: Some(ready_tx),
-            assets: Some((None, rig)),
-            ..Default::default()
-        };
-        let h = rt.spawn(daemon(
-            cfg,
-            async {
-                let _ = stop_rx.await;
-            },
-            opts,
-        ));
-        rt.block_on(ready_rx).unwrap();
+        let d = super::common::Daemon::start(cfg, Some((None, rig))).unwrap();
         // The server goes away after 100 frames and comes back: the daemon reconnects.
         let tk = t.clone();
         let server = std::thread::spawn(move || {
@@ -268,8 +248,7 @@ mod served {
         });
         let sent = server.join().unwrap();
         std::thread::sleep(Duration::from_millis(100));
-        stop_tx.send(()).unwrap();
-        let s = rt.block_on(h).unwrap().unwrap();
+        let s = d.stop();
         eprintln!(
             "Vicon: {sent} frames served across a restart, {} received by the daemon, {} late",
             s.frames_in, s.late
@@ -299,7 +278,6 @@ mod served {
 
 mod passive {
     use expressd::live::config::Config;
-    use expressd::live::daemon::{serve, ServeOptions};
     use expressd::live::vicon_server::{frame_packet, OFFERED};
     use std::net::{Ipv4Addr, SocketAddrV4};
     use std::time::Duration;
@@ -331,29 +309,13 @@ mod passive {
         }
         cfg.control.listen = String::new();
         cfg.output.targets = vec!["127.0.0.1:9".into()];
-        let rt = tokio::runtime::Builder::new_multi_thread()
-            .worker_threads(1)
-            .enable_all()
-            .build()
-            .unwrap();
-        let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = ServeOptions {
-            ready: Some(ready_tx),
-            assets: Some((None, rig)),
-            ..Default::default()
+        let d = match super::common::Daemon::start(cfg, Some((None, rig))) {
+            Ok(d) => d,
+            Err(e) => {
+                eprintln!("skipped: {e}");
+                return None;
+            }
         };
-        let h = rt.spawn(serve(
-            cfg,
-            async {
-                let _ = stop_rx.await;
-            },
-            opts,
-        ));
-        if rt.block_on(ready_rx).is_err() {
-            eprintln!("skipped: {:?}", rt.block_on(h).unwrap().unwrap_err());
-            return None;
-        }
         let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::DGRAM, None).unwrap();
         s.set_multicast_if_v4(&Ipv4Addr::LOCALHOST).unwrap();
         s.set_multicast_loop_v4(true).unwrap();
@@ -382,8 +344,7 @@ mod passive {
             std::thread::sleep(Duration::from_micros(2500));
         }
         std::thread::sleep(Duration::from_millis(100));
-        stop_tx.send(()).unwrap();
-        let sum = rt.block_on(h).unwrap().unwrap();
+        let sum = d.stop();
         Some((sum.frames_in, take.frames() as u64))
     }
 
