@@ -46,13 +46,7 @@ fn extra_inspectors(path: &std::path::Path, bytes: &[u8]) -> Result<Option<inspe
     if head != b"{" {
         return Ok(None);
     }
-    let v: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| {
-        Error::input(
-            path,
-            format!("line {} column {}", e.line(), e.column()),
-            e.to_string(),
-        )
-    })?;
+    let v: serde_json::Value = error::parse_json(bytes).map_err(|e| e.in_file(path))?;
     match v.get("format").and_then(|f| f.as_str()) {
         Some(model::FORMAT) => {
             let m = model::Model::from_slice(bytes).map_err(|e| e.in_file(path))?;

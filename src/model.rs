@@ -1,6 +1,6 @@
 //! The model file (SPEC section 4): the PIEES basis and each emotion's trajectories per take.
 
-use crate::error::{Error, ParseError, Result};
+use crate::error::{ParseError, Result};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -144,26 +144,19 @@ impl Model {
 
     /// Reads and validates a model file.
     pub fn load(path: &Path) -> Result<Model> {
-        let bytes = std::fs::read(path).map_err(|e| Error::read(path, e))?;
-        Self::from_slice(&bytes).map_err(|e| e.in_file(path))
+        Self::from_slice(&crate::error::read_file(path)?).map_err(|e| e.in_file(path))
     }
 
     /// Parses and validates model JSON.
     pub fn from_slice(bytes: &[u8]) -> std::result::Result<Model, ParseError> {
-        let m: Model = serde_json::from_slice(bytes).map_err(|e| {
-            ParseError::new(
-                format!("line {} column {}", e.line(), e.column()),
-                e.to_string(),
-            )
-        })?;
+        let m: Model = crate::error::parse_json(bytes)?;
         m.validate()?;
         Ok(m)
     }
 
     /// Writes the model as JSON.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let s = serde_json::to_string(self).map_err(|e| Error::Other(e.to_string()))?;
-        std::fs::write(path, s).map_err(|e| Error::write(path, e))
+        crate::error::write_json(path, self)
     }
 
     /// A few lines for `expressd inspect`.

@@ -104,3 +104,20 @@ pub fn mm_per_unit(units: &str) -> Option<f64> {
         _ => None,
     }
 }
+
+/// Where each of `wanted` stands in `labels`; the labels of `wanted` that are missing otherwise.
+pub fn index_labels(wanted: &[String], labels: &[String]) -> Result<Vec<usize>, Vec<String>> {
+    let mut idx = Vec::with_capacity(wanted.len());
+    let mut missing = Vec::new();
+    for l in wanted {
+        match labels.iter().position(|x| x == l) {
+            Some(i) => idx.push(i),
+            None => missing.push(l.clone()),
+        }
+    }
+    if missing.is_empty() {
+        Ok(idx)
+    } else {
+        Err(missing)
+    }
+}

@@ -10,7 +10,7 @@ pub mod fit;
 pub mod naming;
 pub mod solve;
 
-use crate::error::{Error, ParseError, Result};
+use crate::error::{ParseError, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -112,44 +112,24 @@ impl Rig {
 
     /// Reads and validates a rig file.
     pub fn load(path: &Path) -> Result<Rig> {
-        let bytes = std::fs::read(path).map_err(|e| Error::read(path, e))?;
-        Self::from_slice(&bytes).map_err(|e| e.in_file(path))
+        Self::from_slice(&crate::error::read_file(path)?).map_err(|e| e.in_file(path))
     }
 
     /// Parses and validates rig JSON.
     pub fn from_slice(bytes: &[u8]) -> std::result::Result<Rig, ParseError> {
-        let r: Rig = serde_json::from_slice(bytes).map_err(|e| {
-            ParseError::new(
-                format!("line {} column {}", e.line(), e.column()),
-                e.to_string(),
-            )
-        })?;
+        let r: Rig = crate::error::parse_json(bytes)?;
         r.validate()?;
         Ok(r)
     }
 
     /// Writes the rig as JSON.
     pub fn save(&self, path: &Path) -> Result<()> {
-        let s = serde_json::to_string(self).map_err(|e| Error::Other(e.to_string()))?;
-        std::fs::write(path, s).map_err(|e| Error::write(path, e))
+        crate::error::write_json(path, self)
     }
 
     /// Indices of the rig's markers in a take's labels; the missing ones otherwise.
     pub fn marker_map(&self, labels: &[String]) -> std::result::Result<Vec<usize>, Vec<String>> {
-        let missing: Vec<String> = self
-            .markers
-            .iter()
-            .filter(|l| !labels.contains(l))
-            .cloned()
-            .collect();
-        if !missing.is_empty() {
-            return Err(missing);
-        }
-        Ok(self
-            .markers
-            .iter()
-            .map(|l| labels.iter().position(|x| x == l).unwrap_or(0))
-            .collect())
+        crate::formats::take::index_labels(&self.markers, labels)
     }
 
     /// A few lines for `expressd inspect`.

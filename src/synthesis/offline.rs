@@ -58,20 +58,7 @@ pub fn marker_map(
     model: &Model,
     labels: &[String],
 ) -> std::result::Result<Vec<usize>, Vec<String>> {
-    let missing: Vec<String> = model
-        .markers
-        .iter()
-        .filter(|l| !labels.contains(l))
-        .cloned()
-        .collect();
-    if !missing.is_empty() {
-        return Err(missing);
-    }
-    Ok(model
-        .markers
-        .iter()
-        .map(|l| labels.iter().position(|x| x == l).unwrap_or(0))
-        .collect())
+    crate::formats::take::index_labels(&model.markers, labels)
 }
 
 /// The stabiliser for takes with these labels: the model's stable markers, referenced to its
