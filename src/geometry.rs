@@ -38,7 +38,10 @@ impl Rigid {
 
     /// Rotation as a unit quaternion `[x, y, z, w]`.
     pub fn quaternion(&self) -> [f64; 4] {
-        let q = nalgebra::UnitQuaternion::from_matrix(&self.r);
+        // `r` is orthonormal (from the SVD): the closed form, not the iterative projection.
+        let q = nalgebra::UnitQuaternion::from_rotation_matrix(
+            &nalgebra::Rotation3::from_matrix_unchecked(self.r),
+        );
         [q.i, q.j, q.k, q.w]
     }
 }

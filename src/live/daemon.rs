@@ -372,7 +372,9 @@ pub async fn serve(
         stats.latency.snapshot(),
         stats.synth_cpu.snapshot(),
     );
-    let p = |c: &[u64; 84], q: f64, scale: f64| percentile(c, q).map_or(f64::NAN, |v| v / scale);
+    let p = |c: &[u64; super::stats::BINS], q: f64, scale: f64| {
+        percentile(c, q).map_or(f64::NAN, |v| v / scale)
+    };
     Ok(Summary {
         synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
         synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
@@ -1172,8 +1174,8 @@ async fn status_loop(stats: Arc<Stats>, every: f64, mut stop: tokio::sync::watch
             stats.frames_out.load(Ordering::Relaxed),
         );
         let (lat, syn) = (stats.latency.snapshot(), stats.synth.snapshot());
-        let dl: [u64; 84] = std::array::from_fn(|i| lat[i] - lat0[i]);
-        let ds: [u64; 84] = std::array::from_fn(|i| syn[i] - syn0[i]);
+        let dl: [u64; super::stats::BINS] = std::array::from_fn(|i| lat[i] - lat0[i]);
+        let ds: [u64; super::stats::BINS] = std::array::from_fn(|i| syn[i] - syn0[i]);
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
         eprintln!(

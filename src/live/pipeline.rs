@@ -223,6 +223,11 @@ impl Core {
         self.engine.as_ref().map_or(&[], |e| e.emotions())
     }
 
+    /// The solver (for its counters).
+    pub fn solver(&self) -> &Solver {
+        &self.solver
+    }
+
     /// Whether expression can be added (a model fits the rig's markers).
     pub fn expression_on(&self) -> bool {
         self.engine.is_some()
@@ -434,7 +439,6 @@ pub fn run(
     stop: Arc<AtomicBool>,
 ) {
     let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
-    let mut frame = InFrame::empty();
     let mut out = OutFrame {
         tick: 0,
         t_s: 0.0,
@@ -469,11 +473,13 @@ pub fn run(
         while let Ok(c) = control.try_recv() {
             core.command(c);
         }
-        while let Some(f) = input.try_pop() {
-            core.push(&f);
-            frame = f;
+        // Read the frames in place (a frame is 3 KB: no copies out of the ring).
+        let mut n_in = 0;
+        for f in input.iter() {
+            core.push(f);
+            n_in += 1;
         }
-        let _ = &frame;
+        input.skip(n_in);
         core.tick(tick, tick as f64 / core.timing.rate_hz, &mut out);
         let cost = t0.elapsed();
         stats.record_synth(cost.as_nanos() as u64);

@@ -3,8 +3,10 @@
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
-/// Bins of a histogram: 4 per octave from 1 microsecond to about 1 second.
-const BINS: usize = 84;
+/// Bins per octave (about 4.4% wide).
+const PER_OCTAVE: f64 = 16.0;
+/// Bins of a histogram: 16 per octave from 1 microsecond to about 1 second.
+pub const BINS: usize = 336;
 
 /// A fixed-bin histogram of durations (nanoseconds), updated with atomics.
 #[derive(Debug)]
@@ -22,11 +24,11 @@ impl Default for Histogram {
 
 fn bin(ns: u64) -> usize {
     let us = (ns as f64 / 1000.0).max(1.0);
-    ((us.log2() * 4.0) as usize).min(BINS - 1)
+    ((us.log2() * PER_OCTAVE) as usize).min(BINS - 1)
 }
 
 fn bin_upper_ns(b: usize) -> f64 {
-    2f64.powf((b + 1) as f64 / 4.0) * 1000.0
+    2f64.powf((b + 1) as f64 / PER_OCTAVE) * 1000.0
 }
 
 impl Histogram {

@@ -49,6 +49,8 @@ impl Default for SolverParams {
 const BLOCK_ITERATIONS: usize = 6;
 /// Primal-dual active-set steps tried before falling back to BVLS.
 const PDAS_ITERATIONS: usize = 8;
+/// Factor updates before the factor is computed afresh (bounds the rounding they accumulate).
+const MAX_FACTOR_UPDATES: usize = 64;
 
 const FREE: u8 = 0;
 const LOWER: u8 = 1;
@@ -71,6 +73,15 @@ pub struct Solver {
     p: SolverParams,
     /// B, row-major: row r (a marker coordinate) holds n shape entries.
     b: Vec<f64>,
+    /// B's nonzeros by row (most shapes move few markers): row r's are
+    /// `sp_col/sp_val[sp_start[r]..sp_start[r + 1]]`.
+    sp_start: Vec<usize>,
+    sp_col: Vec<usize>,
+    sp_val: Vec<f64>,
+    /// Whether `B^T d` runs over the nonzeros (B less than half full) or the dense rows.
+    sparse: bool,
+    /// Markers not visible in the current frame.
+    hidden: usize,
     neutral: Vec<f64>,
     /// Rig marker -> take marker index.
     idx: Vec<usize>,
@@ -84,9 +95,15 @@ pub struct Solver {
     w: Vec<f64>,
     state: Vec<u8>,
     chol: Vec<f64>,
+    /// Reciprocals of the factor's diagonal.
+    chol_inv: Vec<f64>,
     chol_free: Vec<usize>,
     chol_gen: u64,
     chol_valid: bool,
+    /// Deletions/insertions applied to the factor since it was last computed afresh.
+    chol_updates: usize,
+    factor_updates: u64,
+    upd: Vec<f64>,
     free: Vec<usize>,
     g: Vec<f64>,
     grad: Vec<f64>,
@@ -125,6 +142,18 @@ impl Solver {
                 b[r * n + k] = rig.basis[s][r];
             }
         }
+        let (mut sp_start, mut sp_col, mut sp_val) = (vec![0], Vec::new(), Vec::new());
+        for r in 0..rows {
+            for k in 0..n {
+                let v = b[r * n + k];
+                if v != 0.0 {
+                    sp_col.push(k);
+                    sp_val.push(v);
+                }
+            }
+            sp_start.push(sp_col.len());
+        }
+        let sparse = 2 * sp_col.len() < rows * n;
         let mut h_full = vec![0.0; n * n];
         for r in 0..rows {
             let row = &b[r * n..(r + 1) * n];
@@ -154,6 +183,11 @@ impl Solver {
             m,
             p,
             b,
+            sp_start,
+            sp_col,
+            sp_val,
+            sparse,
+            hidden: 0,
             neutral: rig.neutral.clone(),
             idx,
             h: h_full.clone(),
@@ -165,9 +199,13 @@ impl Solver {
             w: vec![0.0; n],
             state: vec![LOWER; n],
             chol: vec![0.0; n * n],
+            chol_inv: vec![1.0; n],
             chol_free: Vec::with_capacity(n),
             chol_gen: u64::MAX,
             chol_valid: false,
+            chol_updates: 0,
+            factor_updates: 0,
+            upd: vec![0.0; n],
             free: Vec::with_capacity(n),
             g: vec![0.0; n],
             grad: vec![0.0; n],
@@ -198,9 +236,14 @@ impl Solver {
         self.iterations
     }
 
-    /// Cholesky factorisations so far (the cache's misses).
+    /// Cholesky factorisations so far (the cache's misses that were not updates).
     pub fn refactors(&self) -> u64 {
         self.refactors
+    }
+
+    /// Times the cached factor was updated (variables deleted and inserted) instead.
+    pub fn factor_updates(&self) -> u64 {
+        self.factor_updates
     }
 
     /// Forgets the previous frame (the next frame starts from zero weights).
@@ -224,7 +267,7 @@ impl Solver {
             let p = [frame[3 * t], frame[3 * t + 1], frame[3 * t + 2]];
             let vis = p.iter().all(|v| v.is_finite());
             if vis != self.visible[k] {
-                self.visible[k] = vis;
+                self.set_visible(k, vis);
                 changed = true;
             }
             if vis {
@@ -237,7 +280,7 @@ impl Solver {
             }
         }
         if changed {
-            self.rebuild_h();
+            self.visibility_changed();
         }
         self.solve_displacement();
         FrameOutcome::Solved
@@ -256,7 +299,7 @@ impl Solver {
         for k in 0..self.m {
             let vis = disp[3 * k..3 * k + 3].iter().all(|v| v.is_finite());
             if vis != self.visible[k] {
-                self.visible[k] = vis;
+                self.set_visible(k, vis);
                 changed = true;
             }
             for a in 0..3 {
@@ -264,29 +307,39 @@ impl Solver {
             }
         }
         if changed {
-            self.rebuild_h();
+            self.visibility_changed();
         }
         self.solve_displacement();
     }
 
-    fn rebuild_h(&mut self) {
+    /// Marker `k` appears or vanishes: its rows' contribution to `B^T B` is added back or
+    /// taken out (a rank update over the rows' nonzeros, not a new product).
+    fn set_visible(&mut self, k: usize, vis: bool) {
         let n = self.n;
-        self.h.copy_from_slice(&self.h_full);
-        for k in 0..self.m {
-            if self.visible[k] {
-                continue;
-            }
-            for r in 3 * k..3 * k + 3 {
-                let row = &self.b[r * n..(r + 1) * n];
-                for i in 0..n {
-                    if row[i] == 0.0 {
-                        continue;
-                    }
-                    for j in 0..n {
-                        self.h[i * n + j] -= row[i] * row[j];
-                    }
+        self.visible[k] = vis;
+        if vis {
+            self.hidden -= 1;
+        } else {
+            self.hidden += 1;
+        }
+        let sign = if vis { 1.0 } else { -1.0 };
+        for r in 3 * k..3 * k + 3 {
+            let (a, z) = (self.sp_start[r], self.sp_start[r + 1]);
+            for x in a..z {
+                let (i, vi) = (self.sp_col[x], sign * self.sp_val[x]);
+                for y in a..z {
+                    self.h[i * n + self.sp_col[y]] += vi * self.sp_val[y];
                 }
             }
+        }
+    }
+
+    /// After the visible set changed: the per-shape regularisation follows what is seen.
+    fn visibility_changed(&mut self) {
+        let n = self.n;
+        if self.hidden == 0 {
+            // Everything visible: the exact full product (no drift from the updates).
+            self.h.copy_from_slice(&self.h_full);
         }
         for i in 0..n {
             let full = self.h_full[i * n + i];
@@ -305,12 +358,24 @@ impl Solver {
         let mu = self.p.mu;
         // g = B^T d + mu w_prev (missing rows of d are zero).
         self.g.fill(0.0);
-        for (row, &dr) in self.b.chunks_exact(n).zip(&self.d) {
-            if dr == 0.0 {
-                continue;
+        if self.sparse {
+            for (r, &dr) in self.d.iter().enumerate() {
+                if dr == 0.0 {
+                    continue;
+                }
+                let (a, z) = (self.sp_start[r], self.sp_start[r + 1]);
+                for (&c, &v) in self.sp_col[a..z].iter().zip(&self.sp_val[a..z]) {
+                    self.g[c] += v * dr;
+                }
             }
-            for (g, &b) in self.g.iter_mut().zip(row) {
-                *g += b * dr;
+        } else {
+            for (row, &dr) in self.b.chunks_exact(n).zip(&self.d) {
+                if dr == 0.0 {
+                    continue;
+                }
+                for (g, &b) in self.g.iter_mut().zip(row) {
+                    *g += b * dr;
+                }
             }
         }
         for i in 0..n {
@@ -541,6 +606,14 @@ impl Solver {
         } else {
             0
         };
+        if same_h && self.chol_updates < MAX_FACTOR_UPDATES && self.update_factor(keep) {
+            return;
+        }
+        self.refactor_from(keep);
+    }
+
+    /// Factors rows `keep..` of the free block, keeping the rows before.
+    fn refactor_from(&mut self, keep: usize) {
         let n = self.n;
         let f = self.free.len();
         for a in keep..f {
@@ -550,12 +623,13 @@ impl Solver {
                 if a == c {
                     v += self.diag[self.free[a]];
                 }
-                let (ra, rc) = (&self.chol[a * n..a * n + c], &self.chol[c * n..c * n + c]);
-                v -= ra.iter().zip(rc).map(|(x, y)| x * y).sum::<f64>();
+                v -= dot(&self.chol[a * n..a * n + c], &self.chol[c * n..c * n + c]);
                 if a == c {
-                    self.chol[a * n + a] = v.max(1e-300).sqrt();
+                    let d = v.max(1e-300).sqrt();
+                    self.chol[a * n + a] = d;
+                    self.chol_inv[a] = 1.0 / d;
                 } else {
-                    self.chol[a * n + c] = v / self.chol[c * n + c];
+                    self.chol[a * n + c] = v * self.chol_inv[c];
                 }
             }
         }
@@ -563,23 +637,189 @@ impl Solver {
         self.chol_free.extend_from_slice(&self.free);
         self.chol_gen = self.visible_gen;
         self.chol_valid = true;
+        self.chol_updates = 0;
         self.refactors += 1;
+    }
+
+    /// Turns the cached factor (of `chol_free`) into the factor of `free` by deleting and
+    /// inserting single variables (O(f^2) each), when that is cheaper than refactoring from the
+    /// first difference. Returns false (factor unusable, refactor) when it is not cheaper or a
+    /// downdate loses positive definiteness.
+    fn update_factor(&mut self, keep: usize) -> bool {
+        let (f_old, f_new) = (self.chol_free.len(), self.free.len());
+        // Cost, in multiply-adds, of refactoring rows keep..f_new.
+        let refactor = (f_new.pow(3) - keep.pow(3)) / 6;
+        let mut cost = 0;
+        let (mut a, mut b) = (0, 0);
+        let mut size = f_old;
+        while a < f_old || b < f_new {
+            let (x, y) = (
+                self.chol_free.get(a).copied().unwrap_or(usize::MAX),
+                self.free.get(b).copied().unwrap_or(usize::MAX),
+            );
+            if x == y {
+                a += 1;
+                b += 1;
+                continue;
+            }
+            // Position in the factor at this point of the merge.
+            let pos = b;
+            let m = size.saturating_sub(pos);
+            if x < y {
+                cost += 3 * m * m + m * pos;
+                size -= 1;
+                a += 1;
+            } else {
+                cost += pos * pos / 2 + 2 * m * pos + 3 * m * m;
+                size += 1;
+                b += 1;
+            }
+            if cost >= refactor {
+                return false;
+            }
+        }
+        // Deletions first (walking the old list), then insertions in ascending order, so each
+        // insertion's position is its index in the new list.
+        let mut k = 0;
+        while k < self.chol_free.len() {
+            let v = self.chol_free[k];
+            if self.free.binary_search(&v).is_err() {
+                self.chol_delete(k);
+            } else {
+                k += 1;
+            }
+        }
+        for b in 0..f_new {
+            if self.chol_free.get(b) != Some(&self.free[b]) && !self.chol_insert(b, self.free[b]) {
+                return false;
+            }
+        }
+        debug_assert_eq!(self.chol_free, self.free);
+        self.chol_updates += 1;
+        self.factor_updates += 1;
+        true
+    }
+
+    /// Deletes position `pos` from the factor: the rows below move up, and the trailing block
+    /// takes a rank-one update with the deleted column.
+    fn chol_delete(&mut self, pos: usize) {
+        let n = self.n;
+        let f = self.chol_free.len();
+        let m = f - pos - 1;
+        for i in 0..m {
+            self.upd[i] = self.chol[(pos + 1 + i) * n + pos];
+        }
+        for a in pos + 1..f {
+            let (src, dst) = (a * n, (a - 1) * n);
+            self.chol.copy_within(src..src + pos, dst);
+            self.chol.copy_within(src + pos + 1..src + a + 1, dst + pos);
+        }
+        for a in pos + 1..f {
+            self.chol_inv[a - 1] = self.chol_inv[a];
+        }
+        // L33 L33^T + x x^T, L33 at rows/columns pos.. of the shifted factor.
+        for k in 0..m {
+            let r0 = (pos + k) * n + pos + k;
+            let l = self.chol[r0];
+            let x = self.upd[k];
+            let r = (l * l + x * x).sqrt();
+            let (c, s) = (r / l, x / l);
+            self.chol[r0] = r;
+            self.chol_inv[pos + k] = 1.0 / r;
+            for i in k + 1..m {
+                let e = (pos + i) * n + pos + k;
+                let li = (self.chol[e] + s * self.upd[i]) / c;
+                self.chol[e] = li;
+                self.upd[i] = c * self.upd[i] - s * li;
+            }
+        }
+        self.chol_free.remove(pos);
+    }
+
+    /// Inserts variable `v` at position `pos`: a new row, a new column below it, and a rank-one
+    /// downdate of the trailing block. False when the downdate is not positive definite.
+    fn chol_insert(&mut self, pos: usize, v: usize) -> bool {
+        let n = self.n;
+        let f = self.chol_free.len();
+        // Rows pos.. move down one, opening column pos.
+        for a in (pos..f).rev() {
+            let (src, dst) = (a * n, (a + 1) * n);
+            self.chol.copy_within(src + pos..src + a + 1, dst + pos + 1);
+            self.chol.copy_within(src..src + pos, dst);
+            self.chol_inv[a + 1] = self.chol_inv[a];
+        }
+        // The new row: L[pos][c] for c < pos, then its diagonal.
+        let hv = v * n;
+        for c in 0..pos {
+            let val = self.h[hv + self.chol_free[c]]
+                - dot(
+                    &self.chol[pos * n..pos * n + c],
+                    &self.chol[c * n..c * n + c],
+                );
+            self.chol[pos * n + c] = val * self.chol_inv[c];
+        }
+        let d2 = self.h[hv + v] + self.diag[v]
+            - dot(
+                &self.chol[pos * n..pos * n + pos],
+                &self.chol[pos * n..pos * n + pos],
+            );
+        if d2.is_nan() || d2 <= 1e-12 * (self.h[hv + v] + self.diag[v]) {
+            self.chol_valid = false;
+            return false;
+        }
+        let d = d2.sqrt();
+        self.chol[pos * n + pos] = d;
+        self.chol_inv[pos] = 1.0 / d;
+        // The new column below: L[a][pos] for the moved rows.
+        let m = f - pos;
+        for i in 0..m {
+            let a = pos + 1 + i;
+            let u = self.chol_free[pos + i];
+            let val = self.h[u * n + v]
+                - dot(
+                    &self.chol[a * n..a * n + pos],
+                    &self.chol[pos * n..pos * n + pos],
+                );
+            let l = val / d;
+            self.chol[a * n + pos] = l;
+            self.upd[i] = l;
+        }
+        // L33 L33^T - x x^T, L33 at rows/columns pos+1...
+        for k in 0..m {
+            let q = pos + 1 + k;
+            let r0 = q * n + q;
+            let l = self.chol[r0];
+            let x = self.upd[k];
+            let r2 = l * l - x * x;
+            if r2.is_nan() || r2 <= 1e-12 * l * l {
+                self.chol_valid = false;
+                return false;
+            }
+            let r = r2.sqrt();
+            let (c, s) = (r / l, x / l);
+            self.chol[r0] = r;
+            self.chol_inv[q] = 1.0 / r;
+            for i in k + 1..m {
+                let e = (pos + 1 + i) * n + q;
+                let li = (self.chol[e] - s * self.upd[i]) / c;
+                self.chol[e] = li;
+                self.upd[i] = c * self.upd[i] - s * li;
+            }
+        }
+        self.chol_free.insert(pos, v);
+        true
     }
 
     fn chol_solve(&mut self) {
         let n = self.n;
         let f = self.free.len();
         for a in 0..f {
-            let dot: f64 = self.chol[a * n..a * n + a]
-                .iter()
-                .zip(&self.sol[..a])
-                .map(|(x, y)| x * y)
-                .sum();
-            self.sol[a] = (self.rhs[a] - dot) / self.chol[a * n + a];
+            let dt = dot(&self.chol[a * n..a * n + a], &self.sol[..a]);
+            self.sol[a] = (self.rhs[a] - dt) * self.chol_inv[a];
         }
         // L^T x = y, by rows of L (contiguous) rather than its columns.
         for k in (0..f).rev() {
-            let xk = self.sol[k] / self.chol[k * n + k];
+            let xk = self.sol[k] * self.chol_inv[k];
             self.sol[k] = xk;
             for (s, &l) in self.sol[..k].iter_mut().zip(&self.chol[k * n..k * n + k]) {
                 *s -= l * xk;
@@ -612,6 +852,27 @@ impl Solver {
     }
 }
 
+/// `a . b` with four independent sums (a single running sum is one long dependency chain).
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len().min(b.len());
+    let (a, b) = (&a[..n], &b[..n]);
+    let mut s = [0.0f64; 4];
+    let (ac, bc) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ar, br) = (ac.remainder(), bc.remainder());
+    for (x, y) in ac.zip(bc) {
+        s[0] += x[0] * y[0];
+        s[1] += x[1] * y[1];
+        s[2] += x[2] * y[2];
+        s[3] += x[3] * y[3];
+    }
+    let mut r = (s[0] + s[1]) + (s[2] + s[3]);
+    for (x, y) in ar.iter().zip(br) {
+        r += x * y;
+    }
+    r
+}
+
 /// Solves every frame of a take; weights per frame (rig shape order) and the frames held.
 pub fn solve_take(
     rig: &Rig,
@@ -628,4 +889,97 @@ pub fn solve_take(
         out.push(s.weights().to_vec());
     }
     Ok((out, held))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn random_solver(n: usize, m: usize, seed: u64) -> Solver {
+        let mut s = seed;
+        let mut r = || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let markers: Vec<String> = (0..m).map(|i| format!("M{i}")).collect();
+        let rig = Rig {
+            format: "expressd-rig".into(),
+            version: 1,
+            units: "mm".into(),
+            markers: markers.clone(),
+            neutral: vec![0.0; 3 * m],
+            shapes: (0..n).map(|k| format!("S{k}")).collect(),
+            // Sparse like a real rig: each shape moves about a third of the coordinates.
+            basis: (0..n)
+                .map(|_| {
+                    (0..3 * m)
+                        .map(|_| if r() < -0.17 { r() * 6.0 } else { 0.0 })
+                        .collect()
+                })
+                .collect(),
+            stable_markers: markers[..3].to_vec(),
+        };
+        Solver::new(&rig, &markers, SolverParams::default()).unwrap()
+    }
+
+    /// The factor after deletions and insertions equals a fresh factorisation of the same
+    /// free block, over hundreds of random changes (and visibility changes in between).
+    #[test]
+    fn factor_updates_match_fresh_factorisations() {
+        let (n, m) = (24, 30);
+        let mut s = random_solver(n, m, 5);
+        let mut fresh = s.clone();
+        let mut seed = 17u64;
+        let mut r = move || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 33) as usize
+        };
+        let mut free: Vec<usize> = (0..n).filter(|i| i % 2 == 0).collect();
+        for step in 0..600 {
+            // Flip one to four variables, sometimes a marker's visibility.
+            for _ in 0..1 + r() % 4 {
+                let v = r() % n;
+                match free.binary_search(&v) {
+                    Ok(p) => {
+                        free.remove(p);
+                    }
+                    Err(p) => free.insert(p, v),
+                }
+            }
+            if step % 97 == 96 {
+                let k = r() % m;
+                let vis = !s.visible[k];
+                s.set_visible(k, vis);
+                s.visibility_changed();
+                fresh.set_visible(k, vis);
+                fresh.visibility_changed();
+            }
+            s.free.clear();
+            s.free.extend_from_slice(&free);
+            s.factor_free();
+            fresh.free.clear();
+            fresh.free.extend_from_slice(&free);
+            fresh.refactor_from(0);
+            assert_eq!(s.chol_free, free);
+            for a in 0..free.len() {
+                for c in 0..=a {
+                    let (x, y) = (s.chol[a * n + c], fresh.chol[a * n + c]);
+                    assert!(
+                        (x - y).abs() <= 1e-9 * (1.0 + y.abs()),
+                        "step {step}: L[{a}][{c}] {x} vs {y}"
+                    );
+                }
+                assert!((s.chol_inv[a] * s.chol[a * n + a] - 1.0).abs() < 1e-12);
+            }
+        }
+        assert!(
+            s.factor_updates() > 100,
+            "updates used: {}",
+            s.factor_updates()
+        );
+    }
 }

@@ -1,0 +1,151 @@
+//! The whole per-frame path of the live daemon, without sockets: the synthesis thread's `Core`
+//! (resample, head fit, expression from the patch samplers, solve) driven tick by tick on a
+//! performer take with its occlusions, one 120 Hz input frame per tick. Prints the cost per
+//! tick p50/p99/p99.9/max as the thread's own CPU time and as wall time (target p99 under
+//! 50 us), and the solver's work.
+//!
+//! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000).
+
+use expressd::live::pipeline::{Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+use std::time::Instant;
+
+fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer to a local.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+fn pct(v: &mut [u64], q: f64) -> f64 {
+    v.sort_unstable();
+    v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1000.0
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        println!("tick_core_102_markers: bench");
+        return;
+    }
+    let frames: usize = std::env::var("EXPRESSD_TICK_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(72_000);
+    // Input frames per tick: 10 is a take replayed at 10x (the face moves ten frames a tick).
+    let speed: usize = std::env::var("EXPRESSD_TICK_SPEED")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(1);
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    expressd::performer::write_corpus_with(&corpus, 12, 1, false, false).unwrap();
+    let model = expressd::analysis::analyze(&corpus, &Default::default())
+        .unwrap()
+        .model;
+    let rig = expressd::rig::Rig::load(&corpus.join("rig.json")).unwrap();
+    let mut parts = Vec::new();
+    let mut names: Vec<_> = std::fs::read_dir(corpus.join("neutral"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "c3d"))
+        .collect();
+    names.sort();
+    for p in names {
+        parts.push(expressd::formats::read_c3d_file(&p).unwrap().take);
+    }
+    let map = rig.marker_map(&parts[0].labels).unwrap();
+    let timing = Timing {
+        rate_hz: 120.0,
+        delay_s: 0.010,
+        hold_s: 0.25,
+        ease_s: 0.5,
+        max_gap_s: 0.1,
+    };
+    let mut core = Core::new(&rig, Some(&model), "happy", 1.0, 7, timing).unwrap();
+    let mut out = OutFrame {
+        tick: 0,
+        t_s: 0.0,
+        frame_number: 0,
+        capture_us: 0,
+        recv_s: f64::NAN,
+        n: 0,
+        weights: [0.0; MAX_SHAPES],
+        head: None,
+        intensity: 0.0,
+        emotion: 0,
+        state: State::Neutral,
+    };
+    let (mut cpu, mut wall) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
+    let (mut part, mut row) = (0, 0);
+    let mut sink = 0.0f32;
+    let mut n_in = 0u64;
+    let mut batch = vec![InFrame::empty(); speed];
+    let (mut iters, mut refs, mut last_ref) = (Vec::new(), Vec::new(), 0);
+    let (mut upds, mut last_upd) = (Vec::new(), 0);
+    let paced = std::env::var_os("EXPRESSD_TICK_PACED").is_some();
+    let start = Instant::now();
+    for k in 0..frames {
+        let t = k as f64 / 120.0;
+        for (j, f) in batch.iter_mut().enumerate() {
+            let take = &parts[part];
+            for (r, &c) in map.iter().enumerate() {
+                f.xyz[3 * r..3 * r + 3].copy_from_slice(&take.frame(row)[3 * c..3 * c + 3]);
+            }
+            let tc = (k * speed + j) as f64 / (120.0 * speed as f64);
+            f.recv_s = t;
+            f.capture_us = (tc * 1e6) as u64 + 1;
+            f.frame_number = n_in as u32;
+            n_in += 1;
+            row += 1;
+            if row == take.frames() {
+                row = 0;
+                part = (part + 1) % parts.len();
+            }
+        }
+        if paced {
+            // As the daemon's thread does: sleep to the next 120 Hz deadline between ticks.
+            let deadline = start + std::time::Duration::from_secs_f64(t);
+            if let Some(d) = deadline.checked_duration_since(Instant::now()) {
+                std::thread::sleep(d);
+            }
+        }
+        let (w0, c0) = (Instant::now(), thread_cpu_ns());
+        for f in &batch {
+            core.push(f);
+        }
+        core.tick(k as u64, t + 0.0105, &mut out);
+        let c1 = thread_cpu_ns();
+        wall.push(w0.elapsed().as_nanos() as u64);
+        cpu.push(c1 - c0);
+        let r = core.solver().refactors();
+        let u = core.solver().factor_updates();
+        upds.push((u - last_upd) * 1000);
+        last_upd = u;
+        iters.push(core.solver().iterations() as u64 * 1000);
+        refs.push((r - last_ref) * 1000);
+        last_ref = r;
+        sink += out.weights[3];
+    }
+    assert!(sink.is_finite());
+    println!(
+        "per-frame path: {frames} ticks, {speed} input frame(s) per tick, 102 markers, 52 shapes, one emotion at intensity 1"
+    );
+    let mean = |v: &[u64]| v.iter().sum::<u64>() as f64 / v.len() as f64 / 1000.0;
+    println!(
+        "  solver per frame: iterations mean {:.2} p99 {:.0} max {:.0}; factorisations mean {:.2} p99 {:.0}; factor updates mean {:.2} p99 {:.0}",
+        mean(&iters), pct(&mut iters, 0.99), pct(&mut iters, 1.0),
+        mean(&refs), pct(&mut refs, 0.99),
+        mean(&upds), pct(&mut upds, 0.99)
+    );
+    for (name, v) in [("thread CPU", &mut cpu), ("wall", &mut wall)] {
+        println!(
+            "  {name:>10}: p50 {:.1} us  p99 {:.1} us  p99.9 {:.1} us  max {:.1} us",
+            pct(v, 0.5),
+            pct(v, 0.99),
+            pct(v, 0.999),
+            pct(v, 1.0)
+        );
+    }
+}
