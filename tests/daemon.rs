@@ -265,6 +265,11 @@ fn cfg(out_port: u16) -> Config {
 
 /// Reads OSC until `until`; returns (receive instant, frame time, weights) per VMC frame.
 fn collect_vmc(sock: &UdpSocket, until: Instant) -> Vec<(Instant, f32, Vec<f32>)> {
+    collect_vmc_n(sock, until, 52)
+}
+
+/// As [`collect_vmc`], for a rig of `shapes` shapes.
+fn collect_vmc_n(sock: &UdpSocket, until: Instant, shapes: usize) -> Vec<(Instant, f32, Vec<f32>)> {
     sock.set_read_timeout(Some(Duration::from_millis(20)))
         .unwrap();
     let mut frames = Vec::new();
@@ -297,7 +302,7 @@ fn collect_vmc(sock: &UdpSocket, until: Instant) -> Vec<(Instant, f32, Vec<f32>)
                 "/VMC/Ext/Blend/Apply" => {
                     // A collection that starts inside a frame sees its tail only: skip that one.
                     let w = std::mem::take(&mut cur);
-                    if !(frames.is_empty() && w.len() < 52) {
+                    if !(frames.is_empty() && w.len() < shapes) {
                         frames.push((Instant::now(), time, w));
                     }
                 }
@@ -608,4 +613,140 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
         "output reaches the target again after it comes back"
     );
     assert!(text.contains("stopped:"));
+}
+
+/// A rig for the facial capture's own 41 markers: neutral is its first complete frame, and one
+/// shape, the jaw, is the displacement (in the head frame) where the chin is farthest from it.
+fn facial_rig(take: &Take) -> Rig {
+    use expressd::stabilise::Stabiliser;
+    let stable = ["ForeHead_M", "ForeHead_L", "ForeHead_R", "NoseTop"];
+    let pos = |l: &str| take.labels.iter().position(|x| x == l).unwrap();
+    let f0 = (0..take.frames())
+        .find(|&f| take.frame(f).iter().all(|v| v.is_finite()))
+        .expect("a complete frame");
+    let first = take.frame(f0);
+    let idx: Vec<usize> = stable.iter().map(|l| pos(l)).collect();
+    let reference = idx
+        .iter()
+        .map(|&i| [first[3 * i], first[3 * i + 1], first[3 * i + 2]])
+        .collect();
+    let mut st = Stabiliser::new(idx, reference);
+    let chin = pos("Chin");
+    let mut best = (0.0f32, f0);
+    for f in 0..take.frames() {
+        let fr = take.frame(f);
+        if let (Some(t), true) = (st.fit(fr), fr[3 * chin].is_finite()) {
+            let q = t.apply([fr[3 * chin], fr[3 * chin + 1], fr[3 * chin + 2]]);
+            let d: f32 = (0..3).map(|a| (q[a] - first[3 * chin + a]).powi(2)).sum();
+            if d > best.0 {
+                best = (d, f);
+            }
+        }
+    }
+    let fm = take.frame(best.1);
+    let t = st.fit(fm).unwrap();
+    let mut basis = vec![0.0; 3 * take.markers()];
+    for k in 0..take.markers() {
+        if fm[3 * k].is_finite() {
+            let q = t.apply([fm[3 * k], fm[3 * k + 1], fm[3 * k + 2]]);
+            for a in 0..3 {
+                basis[3 * k + a] = (q[a] - first[3 * k + a]) as f64;
+            }
+        }
+    }
+    let rig = Rig {
+        format: "expressd-rig".into(),
+        version: 1,
+        units: "mm".into(),
+        markers: take.labels.clone(),
+        neutral: first.iter().map(|&v| v as f64).collect(),
+        shapes: vec!["jawOpen".into()],
+        basis: vec![basis],
+        stable_markers: stable.iter().map(|s| s.to_string()).collect(),
+    };
+    rig.validate().unwrap();
+    rig
+}
+
+#[test]
+fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
+    let Some(p) = common::shared("facial/AnimFace_JawMoCap.c3d") else {
+        return;
+    };
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let mut take = expressd::formats::read_c3d_file(&p).unwrap().take;
+    // The first 6 s (360 frames at 60 Hz).
+    let frames = 360;
+    take.data.truncate(frames * take.markers() * 3);
+    let rig = facial_rig(&take);
+    // The same frames solved offline at their own 60 Hz.
+    let (want, held) = expressd::rig::solve::solve_take(&rig, &take, Default::default()).unwrap();
+    assert_eq!(held, 0);
+    let jaw: Vec<f32> = want.iter().map(|w| w[0] as f32).collect();
+    let top = jaw.iter().cloned().fold(0.0, f32::max);
+    assert!(top > 0.5, "the jaw opens in these 6 s (peak weight {top})");
+
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut c = cfg(osc.local_addr().unwrap().port());
+    c.control.listen = String::new();
+    c.output.rate_hz = 120.0;
+    // One input period plus jitter, so 120 Hz instants between 60 Hz frames interpolate.
+    c.resample.delay_ms = 25.0;
+    // No expression model has these markers: expression is off, the face is solved as captured.
+    let d = common::Daemon::start(c, Some((None, rig))).unwrap();
+    let to = d.bound.input;
+    let sender = std::thread::spawn(move || {
+        let opts = ReplayOptions {
+            to,
+            ..Default::default()
+        };
+        replay(&take, &opts, &AtomicBool::new(false)).unwrap()
+    });
+    let got = collect_vmc_n(&osc, Instant::now() + Duration::from_secs_f64(6.8), 1);
+    let sent = sender.join().unwrap();
+    let s = d.stop();
+    assert_eq!(sent, frames as u64);
+    assert_eq!(s.frames_in, frames as u64);
+    assert_eq!((s.ring_drops, s.late, s.bad), (0, 0, 0));
+    // Output frames while the capture played: from the first moving weight to the last.
+    let w: Vec<f32> = got.iter().map(|f| f.2[0]).collect();
+    let on: Vec<usize> = (0..w.len()).filter(|&i| w[i] != 0.0).collect();
+    let (a, b) = (on[0], *on.last().unwrap());
+    let span = got[b].1 - got[a].1;
+    let count = b - a + 1;
+    assert!(
+        (count as f64 - span as f64 * 120.0).abs() <= 2.0,
+        "{count} frames over {span:.3} s"
+    );
+    // At the instants both share, the daemon's 120 Hz weights are the 60 Hz solve's; between
+    // them, they lie between their neighbours. The lag is the resampling delay.
+    let mut best = (f32::INFINITY, 0usize);
+    for lag in 0..w.len().saturating_sub(2 * frames - 3) {
+        let err = (0..frames - 1)
+            .map(|f| (w[lag + 2 * f] - jaw[f]).abs())
+            .fold(0.0, f32::max);
+        if err < best.0 {
+            best = (err, lag);
+        }
+    }
+    let lag = best.1;
+    eprintln!(
+        "facial capture through the daemon: {count} frames at 120 Hz over {span:.3} s, shared instants agree to {:.4}",
+        best.0
+    );
+    assert!(
+        best.0 < 0.02,
+        "largest difference at shared instants {}",
+        best.0
+    );
+    for f in 0..frames - 2 {
+        let Some(&mid) = w.get(lag + 2 * f + 1) else {
+            break;
+        };
+        let (lo, hi) = (jaw[f].min(jaw[f + 1]), jaw[f].max(jaw[f + 1]));
+        assert!(
+            mid >= lo - 0.02 && mid <= hi + 0.02,
+            "frame {f}+1/2: {mid} outside {lo}..{hi}"
+        );
+    }
 }
