@@ -181,3 +181,16 @@ fn utf16_little_and_big_endian_textgrids_read_alike() {
         .to_string()
         .contains("odd number of bytes"));
 }
+
+/// Found by the c3d fuzz target: a file whose POINT:USED is 0 (analog only) made the point
+/// decoder split frames into chunks of zero.
+#[test]
+fn a_c3d_with_no_points_reads_as_an_empty_take() {
+    let bytes = c3d::write(&Take::new(Vec::new(), 120.0, 10));
+    if let Ok(c) = c3d::read(&bytes) {
+        assert_eq!(c.take.markers(), 0);
+    }
+    for cut in (0..bytes.len()).step_by(7) {
+        let _ = c3d::read(&bytes[..cut]);
+    }
+}

@@ -586,6 +586,10 @@ fn decode_points(
     out: &mut [f32],
 ) {
     let m = info.labels.len();
+    if m == 0 {
+        // A file of analog channels only (or none): no points to decode.
+        return;
+    }
     let fb = info.frame_bytes();
     let proc = info.processor;
     let scale = info.scale.abs();

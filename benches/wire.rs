@@ -1,0 +1,52 @@
+//! The wire formats on the per-frame path: an MKF1 frame of 102 markers decoded, and an output
+//! frame of 52 weights encoded as OSC (VMC bundled, VMC unbundled, compact) into reused
+//! buffers. Target: a few microseconds each, so neither matters beside the synthesis tick.
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use expressd::live::mkf1::{self, FrameHeader};
+use expressd::live::osc::{Encoder, FrameInfo};
+use std::hint::black_box;
+
+fn bench(c: &mut Criterion) {
+    let labels: Vec<String> = (0..102).map(|i| format!("M{i:03}")).collect();
+    let xyz: Vec<f32> = (0..306).map(|i| (i as f32 * 0.37).sin() * 90.0).collect();
+    let h = FrameHeader {
+        stream_id: 1,
+        frame_number: 7,
+        capture_time_us: 123_456,
+        marker_set_id: mkf1::marker_set_id(&labels),
+        marker_count: 102,
+    };
+    let mut datagram = Vec::new();
+    mkf1::encode_frame(&h, &xyz, &mut datagram);
+    let mut out = vec![0f32; 306];
+    c.bench_function("mkf1_decode_102_markers", |b| {
+        b.iter(|| mkf1::decode_frame(black_box(&datagram), &mut out).unwrap())
+    });
+    let names: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let weights: Vec<f32> = (0..52).map(|i| i as f32 / 52.0).collect();
+    let frame = FrameInfo {
+        weights: &weights,
+        time_s: 1.5,
+        head: Some([0.0, 1.6, 0.1, 0.0, 0.0, 0.0, 1.0]),
+        stream_id: 1,
+        frame_number: 7,
+        capture_time_us: 123_456,
+    };
+    for (name, vmc, bundle) in [
+        ("osc_encode_vmc_bundled_52", true, true),
+        ("osc_encode_vmc_unbundled_52", true, false),
+        ("osc_encode_compact_52", false, true),
+    ] {
+        let mut e = Encoder::new(&names, vmc, bundle, true, 1400);
+        c.bench_function(name, |b| {
+            b.iter(|| e.encode(black_box(&frame)).iter().map(|d| d.len()).sum::<usize>())
+        });
+    }
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
