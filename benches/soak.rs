@@ -7,7 +7,8 @@
 //! injected faults, and the daemon is alive and exits 0 on SIGTERM.
 //!
 //! Run: `cargo bench --bench soak` (EXPRESSD_SOAK_FRAMES, default 10,368,000;
-//! EXPRESSD_SOAK_SPEED, default 100 = 12,000 frames a second).
+//! EXPRESSD_SOAK_SPEED, default 100 = 12,000 frames a second; EXPRESSD_SOAK_FAULT_EVERY, frames
+//! between faults, default 432,000 = an hour).
 
 use expressd::live::mkf1::{self, FrameHeader};
 use std::io::Write;
@@ -85,7 +86,8 @@ fn main() {
     }
     let total = env("EXPRESSD_SOAK_FRAMES", 10_368_000.0) as u64;
     let speed = env("EXPRESSD_SOAK_SPEED", 100.0);
-    let hour = 120 * 3600u64;
+    // Frames between faults: a simulated hour unless EXPRESSD_SOAK_FAULT_EVERY says otherwise.
+    let hour = env("EXPRESSD_SOAK_FAULT_EVERY", 432_000.0) as u64;
     let bin = env!("CARGO_BIN_EXE_expressd");
     let dir = tempfile::tempdir().unwrap();
     let corpus = dir.path().join("corpus");
@@ -119,12 +121,13 @@ fn main() {
         println!("note: socat not found; the fader-unplug fault is skipped");
     }
     let (inp, outp) = (free_port(), free_port());
+    let has_fader = pty.is_some();
     let write_cfg = |emotion: &str| {
         let cfg = format!(
             "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[fader]\ndevice = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 10.0\n",
             model.to_str().unwrap(),
             corpus.join("rig.json").to_str().unwrap(),
-            if pty.is_some() { fader_dev.to_str().unwrap() } else { "" },
+            if has_fader { fader_dev.to_str().unwrap() } else { "" },
         );
         std::fs::write(dir.path().join("expressd.toml"), cfg).unwrap();
     };
@@ -207,14 +210,15 @@ fn main() {
         rng
     };
     let (mut bad_sent, mut paused_s, mut faults_done) = (0u64, 0.0f64, Vec::new());
+    let mut bad_left = 0u64;
     let mut rss: Vec<(f64, u64)> = Vec::new();
     let start = Instant::now();
     let mut last_desc = -1.0;
     let mut last_rss = -10.0;
     let mut shift = 0.0f64; // seconds of pauses, to keep deadlines absolute after a pause
     println!(
-        "soak: {total} frames ({:.1} h at 120 Hz) at {speed}x, 102 markers, faults every simulated hour",
-        total as f64 / hour as f64
+        "soak: {total} frames ({:.1} h at 120 Hz) at {speed}x, 102 markers, a fault every {hour} frames",
+        total as f64 / 432_000.0
     );
     for k in 0..total {
         let due = k as f64 * period + shift;
@@ -234,17 +238,8 @@ fn main() {
         if k > 0 && k % hour == hour / 2 {
             let f = FAULTS[((k / hour) as usize) % FAULTS.len()];
             match f {
-                Fault::BadDatagrams => {
-                    for j in 0..10_000u64 {
-                        let mut d = vec![0u8; (next() % 1500) as usize];
-                        d.iter_mut().for_each(|b| *b = next() as u8);
-                        if j % 3 == 0 && d.len() >= 4 {
-                            d[..4].copy_from_slice(b"MKF1");
-                        }
-                        let _ = sock.send_to(&d, &to);
-                        bad_sent += 1;
-                    }
-                }
+                // 10,000 malformed datagrams, one beside each good frame that follows.
+                Fault::BadDatagrams => bad_left = 10_000,
                 Fault::InputPause => {
                     std::thread::sleep(Duration::from_secs(2));
                     paused_s += 2.0;
@@ -279,6 +274,16 @@ fn main() {
                 "  {:>6.1} s  frame {k:>9}  fault: {f:?}",
                 start.elapsed().as_secs_f64()
             );
+        }
+        if bad_left > 0 {
+            let mut d = vec![0u8; (next() % 1500) as usize];
+            d.iter_mut().for_each(|b| *b = next() as u8);
+            if bad_left % 3 == 0 && d.len() >= 4 {
+                d[..4].copy_from_slice(b"MKF1");
+            }
+            let _ = sock.send_to(&d, &to);
+            bad_sent += 1;
+            bad_left -= 1;
         }
         let f = (k % take.frames() as u64) as usize;
         let h = FrameHeader {
@@ -329,7 +334,10 @@ fn main() {
     );
     println!("soak: {total} frames sent in {wall:.0} s ({:.0} frames/s), {paused_s:.0} s of input pauses", total as f64 / wall);
     println!("  {summary}");
-    println!("  OSC datagrams received: {}", received.load(Ordering::Relaxed));
+    println!(
+        "  OSC datagrams received: {}",
+        received.load(Ordering::Relaxed)
+    );
     println!(
         "  faults injected: {} ({} malformed datagrams)",
         faults_done.len(),

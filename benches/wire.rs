@@ -43,7 +43,12 @@ fn bench(c: &mut Criterion) {
     ] {
         let mut e = Encoder::new(&names, vmc, bundle, true, 1400);
         c.bench_function(name, |b| {
-            b.iter(|| e.encode(black_box(&frame)).iter().map(|d| d.len()).sum::<usize>())
+            b.iter(|| {
+                e.encode(black_box(&frame))
+                    .iter()
+                    .map(|d| d.len())
+                    .sum::<usize>()
+            })
         });
     }
 }

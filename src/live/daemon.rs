@@ -21,8 +21,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// Frames the input ring holds (about a second at 240 Hz).
-const INPUT_RING: usize = 256;
+/// Frames the input ring holds (about 4 s at 240 Hz; 3 MB): room for a stream replayed at
+/// 100x while the synthesis thread is preempted for a few ticks.
+const INPUT_RING: usize = 1024;
 /// Frames the output ring holds.
 const OUTPUT_RING: usize = 256;
 

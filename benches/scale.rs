@@ -1,0 +1,275 @@
+//! Scale: how many 120 Hz actors this machine carries. Each actor is its own daemon process
+//! (its own ports, the same model and rig) fed its own MKF1 stream at 120 Hz; all send VMC at
+//! 60 Hz to one receiver. The actor count doubles until a trial fails, then the last gap is
+//! halved. A trial passes when every daemon took every frame, dropped none, was late on none,
+//! sent at least 99% of its output frames and kept latency beyond the delay p99 under 1 ms.
+//!
+//! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
+//! EXPRESSD_SCALE_MAX, default 512).
+
+use expressd::live::mkf1::{self, FrameHeader};
+use std::net::UdpSocket;
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+struct Outcome {
+    ok: bool,
+    worst_latency_ms: f64,
+    worst_synth_us: f64,
+    failures: Vec<String>,
+    rss_mb: f64,
+}
+
+fn field(summary: &str, key: &str) -> f64 {
+    summary
+        .split([',', ';', ':'])
+        .find(|p| p.trim().ends_with(key))
+        .and_then(|p| p.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+fn after(summary: &str, key: &str, nth: usize) -> f64 {
+    summary
+        .split(key)
+        .nth(1)
+        .and_then(|r| r.split_whitespace().nth(nth))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(f64::NAN)
+}
+
+fn rss_kb(pid: u32) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn trial(
+    n: usize,
+    seconds: f64,
+    bin: &str,
+    dir: &std::path::Path,
+    model: &std::path::Path,
+    rig: &std::path::Path,
+    take: &expressd::formats::Take,
+) -> Outcome {
+    let recv = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let out = recv.local_addr().unwrap();
+    let mut daemons: Vec<(Child, u16, std::path::PathBuf)> = Vec::new();
+    for i in 0..n {
+        let port = free_port();
+        let cfg = format!(
+            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n",
+            model.to_str().unwrap(),
+            rig.to_str().unwrap()
+        );
+        let path = dir.join(format!("actor{i}.toml"));
+        std::fs::write(&path, cfg).unwrap();
+        let log = dir.join(format!("actor{i}.log"));
+        let child = Command::new(bin)
+            .args(["serve", "--config"])
+            .arg(&path)
+            .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
+            .spawn()
+            .unwrap();
+        daemons.push((child, port, log));
+    }
+    std::thread::sleep(Duration::from_millis(1000 + 20 * n as u64));
+    let done = Arc::new(AtomicBool::new(false));
+    let got = Arc::new(AtomicU64::new(0));
+    let counter = {
+        let (done, got) = (done.clone(), got.clone());
+        recv.set_read_timeout(Some(Duration::from_millis(100)))
+            .unwrap();
+        std::thread::spawn(move || {
+            let mut buf = vec![0u8; 65536];
+            while !done.load(Ordering::Relaxed) {
+                if recv.recv(&mut buf).is_ok() {
+                    got.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        })
+    };
+    // Every actor's stream at 120 Hz on absolute deadlines, descriptions every second.
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let desc = mkf1::encode_description(1, &take.labels);
+    let set = mkf1::marker_set_id(&take.labels);
+    let frames = (seconds * 120.0) as u64;
+    let wall0 = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64;
+    let start = Instant::now();
+    let mut buf = Vec::new();
+    let mut rss_peak = 0u64;
+    for k in 0..frames {
+        let due = Duration::from_secs_f64(k as f64 / 120.0);
+        if let Some(w) = due.checked_sub(start.elapsed()) {
+            std::thread::sleep(w);
+        }
+        let f = (k % take.frames() as u64) as usize;
+        for (a, (_, port, _)) in daemons.iter().enumerate() {
+            if k % 120 == 0 {
+                let _ = sock.send_to(&desc, ("127.0.0.1", *port));
+            }
+            let h = FrameHeader {
+                stream_id: a as u32,
+                frame_number: k as u32,
+                capture_time_us: wall0 + k * 1_000_000 / 120,
+                marker_set_id: set,
+                marker_count: take.markers(),
+            };
+            mkf1::encode_frame(&h, take.frame((f + 97 * a) % take.frames()), &mut buf);
+            let _ = sock.send_to(&buf, ("127.0.0.1", *port));
+        }
+        if k % 600 == 300 {
+            rss_peak = rss_peak.max(daemons.iter().map(|d| rss_kb(d.0.id())).sum());
+        }
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let mut o = Outcome {
+        ok: true,
+        worst_latency_ms: 0.0,
+        worst_synth_us: 0.0,
+        failures: Vec::new(),
+        rss_mb: rss_peak as f64 / 1024.0,
+    };
+    for (child, _, _) in &daemons {
+        let _ = Command::new("kill")
+            .args(["-TERM", &child.id().to_string()])
+            .status();
+    }
+    for (i, (mut child, _, log)) in daemons.into_iter().enumerate() {
+        let status = child.wait().unwrap();
+        let text = std::fs::read_to_string(&log).unwrap_or_default();
+        let s = text
+            .lines()
+            .rfind(|l| l.contains("stopped:"))
+            .unwrap_or("")
+            .to_string();
+        let (fin, fout, drop, late) = (
+            field(&s, "frames in"),
+            after(&s, "frames in,", 0),
+            field(&s, "dropped"),
+            field(&s, "late"),
+        );
+        let lat = after(&s, "latency beyond delay p50", 2);
+        let syn = after(&s, "synth per tick CPU p50", 2);
+        o.worst_latency_ms = o.worst_latency_ms.max(lat);
+        o.worst_synth_us = o.worst_synth_us.max(syn);
+        let want_out = seconds * 60.0;
+        let fine = status.success()
+            && fin == frames as f64
+            && drop == 0.0
+            && late == 0.0
+            && fout >= 0.99 * want_out
+            && lat < 1.0;
+        if !fine {
+            o.ok = false;
+            if o.failures.len() < 3 {
+                o.failures.push(format!("actor {i}: {status}; {s}"));
+            }
+        }
+    }
+    done.store(true, Ordering::Relaxed);
+    counter.join().unwrap();
+    o
+}
+
+fn main() {
+    if std::env::args().any(|a| a == "--list") {
+        println!("scale_actors: bench");
+        return;
+    }
+    let seconds: f64 = std::env::var("EXPRESSD_SCALE_SECONDS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20.0);
+    let max: usize = std::env::var("EXPRESSD_SCALE_MAX")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(512);
+    let bin = env!("CARGO_BIN_EXE_expressd");
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    expressd::performer::write_corpus_with(&corpus, 6, 1, false, false).unwrap();
+    let model = dir.path().join("model.json");
+    expressd::analysis::analyze(&corpus, &Default::default())
+        .unwrap()
+        .model
+        .save(&model)
+        .unwrap();
+    let mut take: Option<expressd::formats::Take> = None;
+    for e in std::fs::read_dir(corpus.join("neutral")).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_some_and(|x| x == "c3d") {
+            let t = expressd::formats::read_c3d_file(&p).unwrap().take;
+            match &mut take {
+                None => take = Some(t),
+                Some(all) => all.data.extend_from_slice(&t.data),
+            }
+        }
+    }
+    let take = take.unwrap();
+    let rig = corpus.join("rig.json");
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!("scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores");
+    let (mut good, mut bad) = (0usize, usize::MAX);
+    let mut n = 1;
+    loop {
+        let o = trial(n, seconds, bin, dir.path(), &model, &rig, &take);
+        println!(
+            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB",
+            if o.ok { "sustained" } else { "NOT sustained" },
+            o.worst_latency_ms,
+            o.worst_synth_us,
+            o.rss_mb
+        );
+        for f in &o.failures {
+            println!("        {f}");
+        }
+        if o.ok {
+            good = n;
+        } else {
+            bad = n;
+        }
+        let next = if bad == usize::MAX {
+            (n * 2).min(max)
+        } else {
+            (good + bad) / 2
+        };
+        if next == n
+            || next <= good
+            || next >= bad
+            || (bad != usize::MAX && bad - good <= (good / 8).max(1))
+        {
+            break;
+        }
+        n = next;
+    }
+    println!(
+        "scale: {good} actors at 120 Hz sustained with no drops on {cores} cores{}",
+        if bad == usize::MAX {
+            format!(" (the largest tried; EXPRESSD_SCALE_MAX={max})")
+        } else {
+            format!(" ({bad} were not)")
+        }
+    );
+}
