@@ -37,6 +37,19 @@ fn rss_kb(pid: u32) -> u64 {
         .unwrap_or(0)
 }
 
+/// Datagrams the kernel dropped on the UDP socket bound to `port` (a full receive buffer), from
+/// /proc/net/udp.
+fn kernel_drops(port: u16) -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/net/udp").ok()?;
+    let want = format!(":{port:04X}");
+    text.lines().skip(1).find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        (f.len() > 12 && f[1].ends_with(&want))
+            .then(|| f.last().and_then(|d| d.parse().ok()))
+            .flatten()
+    })
+}
+
 fn free_port() -> u16 {
     UdpSocket::bind("127.0.0.1:0")
         .unwrap()
@@ -298,6 +311,7 @@ fn main() {
     }
     let wall = start.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(500));
+    let socket_drops = kernel_drops(inp);
     rss.push((start.elapsed().as_secs_f64(), rss_kb(pid)));
     let alive = daemon.try_wait().unwrap().is_none();
     let _ = Command::new("kill")
@@ -379,6 +393,10 @@ fn main() {
     );
     println!(
         "  frames in {frames_in} of {total}; drops {dropped} (target 0); late {late}; malformed {malformed} counted of {bad_sent} sent"
+    );
+    println!(
+        "  datagrams the kernel dropped at the daemon's input socket (buffer full): {}",
+        socket_drops.map_or("unknown".to_string(), |d| d.to_string())
     );
     println!("  daemon alive at the end: {alive}; exit on SIGTERM: {status}");
     let ok = alive
