@@ -6,57 +6,25 @@
 //!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take).
 
+mod common;
+
+use common::{free_port, status_kb};
 use std::net::UdpSocket;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn rss_kb(pid: u32, key: &str) -> u64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with(key))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse().ok())
-        })
-        .unwrap_or(0)
-}
 
 fn main() {
     if std::env::args().any(|a| a == "--list") {
         println!("live_10min_at_10x: bench");
         return;
     }
-    let minutes: f64 = std::env::var("EXPRESSD_LIVE_MINUTES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(10.0);
+    let minutes: f64 = common::env_or("EXPRESSD_LIVE_MINUTES", 10.0);
     let bin = env!("CARGO_BIN_EXE_expressd");
-    let dir = tempfile::tempdir().unwrap();
-    let corpus = dir.path().join("corpus");
-    expressd::performer::write_corpus_with(&corpus, 12, 1, false, false).unwrap();
-    let model = dir.path().join("model.json");
-    expressd::analysis::analyze(&corpus, &Default::default())
-        .unwrap()
-        .model
-        .save(&model)
-        .unwrap();
+    let a = common::assets(12);
+    let dir = &a.dir;
+    let (model, corpus) = (&a.model, &a.corpus);
     // The take: the performer's neutral speech, over and over, for `minutes`.
-    let mut parts = Vec::new();
-    for e in std::fs::read_dir(corpus.join("neutral")).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "c3d") {
-            parts.push(expressd::formats::read_c3d_file(&p).unwrap().take);
-        }
-    }
+    let parts = common::neutral_takes(corpus);
     let frames = (minutes * 60.0 * 120.0) as usize;
     let mut take = parts[0].clone();
     take.data.clear();
@@ -114,23 +82,19 @@ fn main() {
         .unwrap();
     let mut peak = 0;
     while replay.try_wait().unwrap().is_none() {
-        peak = peak.max(rss_kb(pid, "VmHWM:"));
+        peak = peak.max(status_kb(pid, "VmHWM:"));
         std::thread::sleep(Duration::from_millis(250));
     }
     let wall = t0.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(300));
-    peak = peak.max(rss_kb(pid, "VmHWM:"));
+    peak = peak.max(status_kb(pid, "VmHWM:"));
     let _ = Command::new("kill")
         .args(["-TERM", &pid.to_string()])
         .status();
     let status = daemon.wait().unwrap();
     let datagrams = counter.join().unwrap();
     let text = std::fs::read_to_string(&log).unwrap();
-    let last = text
-        .lines()
-        .rfind(|l| l.contains("stopped:"))
-        .unwrap_or("(no summary)")
-        .to_string();
+    let last = common::summary_line(&text);
     println!(
         "live pipeline: {minutes} min take ({} frames, 102 markers) replayed at 10x in {wall:.1} s",
         take.frames()

@@ -7,20 +7,15 @@
 //! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
 //! EXPRESSD_SCALE_MAX, default 512).
 
+mod common;
+
+use common::{free_port, status_kb, summary_count, summary_line};
 use expressd::live::mkf1::{self, FrameHeader};
 use std::net::UdpSocket;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 struct Outcome {
     ok: bool,
@@ -31,12 +26,7 @@ struct Outcome {
 }
 
 fn field(summary: &str, key: &str) -> f64 {
-    summary
-        .split([',', ';', ':'])
-        .find(|p| p.trim().ends_with(key))
-        .and_then(|p| p.split_whitespace().next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(f64::NAN)
+    summary_count(summary, key).map_or(f64::NAN, |v| v as f64)
 }
 
 fn after(summary: &str, key: &str, nth: usize) -> f64 {
@@ -46,18 +36,6 @@ fn after(summary: &str, key: &str, nth: usize) -> f64 {
         .and_then(|r| r.split_whitespace().nth(nth))
         .and_then(|v| v.parse().ok())
         .unwrap_or(f64::NAN)
-}
-
-fn rss_kb(pid: u32) -> u64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse().ok())
-        })
-        .unwrap_or(0)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -140,7 +118,7 @@ fn trial(
             let _ = sock.send_to(&buf, ("127.0.0.1", *port));
         }
         if k % 600 == 300 {
-            rss_peak = rss_peak.max(daemons.iter().map(|d| rss_kb(d.0.id())).sum());
+            rss_peak = rss_peak.max(daemons.iter().map(|d| status_kb(d.0.id(), "VmRSS:")).sum());
         }
     }
     std::thread::sleep(Duration::from_millis(300));
@@ -159,11 +137,7 @@ fn trial(
     for (i, (mut child, _, log)) in daemons.into_iter().enumerate() {
         let status = child.wait().unwrap();
         let text = std::fs::read_to_string(&log).unwrap_or_default();
-        let s = text
-            .lines()
-            .rfind(|l| l.contains("stopped:"))
-            .unwrap_or("")
-            .to_string();
+        let s = summary_line(&text);
         let (fin, fout, drop, late) = (
             field(&s, "frames in"),
             after(&s, "frames in,", 0),
@@ -198,43 +172,18 @@ fn main() {
         println!("scale_actors: bench");
         return;
     }
-    let seconds: f64 = std::env::var("EXPRESSD_SCALE_SECONDS")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(20.0);
-    let max: usize = std::env::var("EXPRESSD_SCALE_MAX")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(512);
+    let seconds: f64 = common::env_or("EXPRESSD_SCALE_SECONDS", 20.0);
+    let max: usize = common::env_or("EXPRESSD_SCALE_MAX", 512);
     let bin = env!("CARGO_BIN_EXE_expressd");
-    let dir = tempfile::tempdir().unwrap();
-    let corpus = dir.path().join("corpus");
-    expressd::performer::write_corpus_with(&corpus, 6, 1, false, false).unwrap();
-    let model = dir.path().join("model.json");
-    expressd::analysis::analyze(&corpus, &Default::default())
-        .unwrap()
-        .model
-        .save(&model)
-        .unwrap();
-    let mut take: Option<expressd::formats::Take> = None;
-    for e in std::fs::read_dir(corpus.join("neutral")).unwrap() {
-        let p = e.unwrap().path();
-        if p.extension().is_some_and(|x| x == "c3d") {
-            let t = expressd::formats::read_c3d_file(&p).unwrap().take;
-            match &mut take {
-                None => take = Some(t),
-                Some(all) => all.data.extend_from_slice(&t.data),
-            }
-        }
-    }
-    let take = take.unwrap();
-    let rig = corpus.join("rig.json");
+    let a = common::assets(6);
+    let (dir, model, rig) = (&a.dir, &a.model, &a.rig);
+    let take = common::neutral_take(&a.corpus);
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores");
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = 1;
     loop {
-        let o = trial(n, seconds, bin, dir.path(), &model, &rig, &take);
+        let o = trial(n, seconds, bin, dir.path(), model, rig, &take);
         println!(
             "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB",
             if o.ok { "sustained" } else { "NOT sustained" },

@@ -10,6 +10,9 @@
 //! EXPRESSD_SOAK_SPEED, default 100 = 12,000 frames a second; EXPRESSD_SOAK_FAULT_EVERY, frames
 //! between faults, default 432,000 = an hour).
 
+mod common;
+
+use common::{free_port, status_kb, summary_count, summary_line};
 use expressd::live::mkf1::{self, FrameHeader};
 use std::io::Write;
 use std::net::UdpSocket;
@@ -17,25 +20,6 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
-
-fn env(name: &str, default: f64) -> f64 {
-    std::env::var(name)
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(default)
-}
-
-fn rss_kb(pid: u32) -> u64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1))
-                .and_then(|v| v.parse().ok())
-        })
-        .unwrap_or(0)
-}
 
 /// Datagrams the kernel dropped on the UDP socket bound to `port` (a full receive buffer), from
 /// /proc/net/udp.
@@ -48,14 +32,6 @@ fn kernel_drops(port: u16) -> Option<u64> {
             .then(|| f.last().and_then(|d| d.parse().ok()))
             .flatten()
     })
-}
-
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
 }
 
 /// Faults, one per simulated hour in this order.
@@ -97,35 +73,14 @@ fn main() {
         println!("soak_one_day: bench");
         return;
     }
-    let total = env("EXPRESSD_SOAK_FRAMES", 10_368_000.0) as u64;
-    let speed = env("EXPRESSD_SOAK_SPEED", 100.0);
+    let total = common::env_or::<f64>("EXPRESSD_SOAK_FRAMES", 10_368_000.0) as u64;
+    let speed = common::env_or::<f64>("EXPRESSD_SOAK_SPEED", 100.0);
     // Frames between faults: a simulated hour unless EXPRESSD_SOAK_FAULT_EVERY says otherwise.
-    let hour = env("EXPRESSD_SOAK_FAULT_EVERY", 432_000.0) as u64;
+    let hour = common::env_or::<f64>("EXPRESSD_SOAK_FAULT_EVERY", 432_000.0) as u64;
     let bin = env!("CARGO_BIN_EXE_expressd");
-    let dir = tempfile::tempdir().unwrap();
-    let corpus = dir.path().join("corpus");
-    expressd::performer::write_corpus_with(&corpus, 12, 1, false, false).unwrap();
-    let model = dir.path().join("model.json");
-    expressd::analysis::analyze(&corpus, &Default::default())
-        .unwrap()
-        .model
-        .save(&model)
-        .unwrap();
-    let mut take: Option<expressd::formats::Take> = None;
-    let mut names: Vec<_> = std::fs::read_dir(corpus.join("neutral"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "c3d"))
-        .collect();
-    names.sort();
-    for p in names {
-        let t = expressd::formats::read_c3d_file(&p).unwrap().take;
-        match &mut take {
-            None => take = Some(t),
-            Some(all) => all.data.extend_from_slice(&t.data),
-        }
-    }
-    let take = take.unwrap();
+    let a = common::assets(12);
+    let (dir, model, corpus) = (&a.dir, &a.model, &a.corpus);
+    let take = common::neutral_take(corpus);
 
     let socat = Command::new("socat").arg("-V").output().is_ok();
     let fader_dev = dir.path().join("ttyFader");
@@ -245,7 +200,7 @@ fn main() {
             last_desc = t;
         }
         if t - last_rss >= 5.0 {
-            rss.push((t, rss_kb(pid)));
+            rss.push((t, status_kb(pid, "VmRSS:")));
             last_rss = t;
         }
         if k > 0 && k % hour == hour / 2 {
@@ -312,7 +267,7 @@ fn main() {
     let wall = start.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(500));
     let socket_drops = kernel_drops(inp);
-    rss.push((start.elapsed().as_secs_f64(), rss_kb(pid)));
+    rss.push((start.elapsed().as_secs_f64(), status_kb(pid, "VmRSS:")));
     let alive = daemon.try_wait().unwrap().is_none();
     let _ = Command::new("kill")
         .args(["-TERM", &pid.to_string()])
@@ -327,19 +282,8 @@ fn main() {
         let _ = c.kill();
     }
     let text = std::fs::read_to_string(&log).unwrap();
-    let summary = text
-        .lines()
-        .rfind(|l| l.contains("stopped:"))
-        .unwrap_or("(no summary)")
-        .to_string();
-    let num = |key: &str| -> u64 {
-        summary
-            .split([',', ';', ':'])
-            .find(|p| p.trim().ends_with(key))
-            .and_then(|p| p.split_whitespace().next())
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(u64::MAX)
-    };
+    let summary = summary_line(&text);
+    let num = |key: &str| summary_count(&summary, key).unwrap_or(u64::MAX);
     let (frames_in, dropped, malformed, late) = (
         num("frames in"),
         num("dropped"),

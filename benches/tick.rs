@@ -6,7 +6,9 @@
 //!
 //! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000).
 
-use expressd::live::pipeline::{Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+mod common;
+
+use expressd::live::pipeline::{Core, InFrame, OutFrame, Timing};
 use std::time::Instant;
 
 fn thread_cpu_ns() -> u64 {
@@ -29,54 +31,17 @@ fn main() {
         println!("tick_core_102_markers: bench");
         return;
     }
-    let frames: usize = std::env::var("EXPRESSD_TICK_FRAMES")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(72_000);
+    let frames: usize = common::env_or("EXPRESSD_TICK_FRAMES", 72_000);
     // Input frames per tick: 10 is a take replayed at 10x (the face moves ten frames a tick).
-    let speed: usize = std::env::var("EXPRESSD_TICK_SPEED")
-        .ok()
-        .and_then(|v| v.parse().ok())
-        .unwrap_or(1);
-    let dir = tempfile::tempdir().unwrap();
-    let corpus = dir.path().join("corpus");
-    expressd::performer::write_corpus_with(&corpus, 12, 1, false, false).unwrap();
-    let model = expressd::analysis::analyze(&corpus, &Default::default())
-        .unwrap()
-        .model;
-    let rig = expressd::rig::Rig::load(&corpus.join("rig.json")).unwrap();
-    let mut parts = Vec::new();
-    let mut names: Vec<_> = std::fs::read_dir(corpus.join("neutral"))
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "c3d"))
-        .collect();
-    names.sort();
-    for p in names {
-        parts.push(expressd::formats::read_c3d_file(&p).unwrap().take);
-    }
+    let speed: usize = common::env_or("EXPRESSD_TICK_SPEED", 1);
+    let a = common::assets(12);
+    let model = expressd::model::Model::load(&a.model).unwrap();
+    let rig = expressd::rig::Rig::load(&a.rig).unwrap();
+    let parts = common::neutral_takes(&a.corpus);
     let map = rig.marker_map(&parts[0].labels).unwrap();
-    let timing = Timing {
-        rate_hz: 120.0,
-        delay_s: 0.010,
-        hold_s: 0.25,
-        ease_s: 0.5,
-        max_gap_s: 0.1,
-    };
+    let timing = Timing::default();
     let mut core = Core::new(&rig, Some(&model), "happy", 1.0, 7, timing).unwrap();
-    let mut out = OutFrame {
-        tick: 0,
-        t_s: 0.0,
-        frame_number: 0,
-        capture_us: 0,
-        recv_s: f64::NAN,
-        n: 0,
-        weights: [0.0; MAX_SHAPES],
-        head: None,
-        intensity: 0.0,
-        emotion: 0,
-        state: State::Neutral,
-    };
+    let mut out = OutFrame::empty();
     let (mut cpu, mut wall) = (Vec::with_capacity(frames), Vec::with_capacity(frames));
     let (mut part, mut row) = (0, 0);
     let mut sink = 0.0f32;

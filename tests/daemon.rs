@@ -8,7 +8,7 @@ mod common;
 use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
-use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing};
 use expressd::live::replay::{replay, ReplayOptions};
 use expressd::live::resample::{ResampleParams, Resampler};
 use expressd::model::Model;
@@ -49,29 +49,11 @@ fn assets() -> &'static Assets {
     })
 }
 
-fn out_frame() -> OutFrame {
-    OutFrame {
-        tick: 0,
-        t_s: 0.0,
-        frame_number: 0,
-        capture_us: 0,
-        recv_s: 0.0,
-        n: 0,
-        weights: [0.0; MAX_SHAPES],
-        head: None,
-        intensity: 0.0,
-        emotion: 0,
-        state: State::Neutral,
-    }
-}
-
 fn timing() -> Timing {
+    // No delay: the tests drive the core on the capture grid itself.
     Timing {
-        rate_hz: 120.0,
         delay_s: 0.0,
-        hold_s: 0.25,
-        ease_s: 0.5,
-        max_gap_s: 0.1,
+        ..Timing::default()
     }
 }
 
@@ -81,7 +63,7 @@ fn run_core(
     take: &Take,
     mut on_tick: impl FnMut(usize, &mut Core),
 ) -> Vec<Vec<f64>> {
-    let mut out = out_frame();
+    let mut out = OutFrame::empty();
     let mut res = Vec::new();
     let mut f = InFrame::empty();
     for k in 0..take.frames() {
@@ -148,7 +130,7 @@ fn a_stalled_stream_holds_then_eases_to_neutral_and_resumes() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let mut core = Core::new(&a.rig, Some(&a.model), "angry", 1.0, 1, timing()).unwrap();
-    let mut out = out_frame();
+    let mut out = OutFrame::empty();
     let mut f = InFrame::empty();
     let take = &a.neutral;
     let brow = a

@@ -105,7 +105,7 @@ fn solver_frame_allocates_nothing() {
 
 #[test]
 fn synthesis_thread_tick_allocates_nothing() {
-    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing, MAX_SHAPES};
+    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Timing};
     let dir = tempfile::tempdir().unwrap();
     expressd::performer::write_corpus_with(dir.path(), 8, 4, false, false).unwrap();
     let model = expressd::analysis::analyze(dir.path(), &Default::default())
@@ -115,27 +115,9 @@ fn synthesis_thread_tick_allocates_nothing() {
     let take = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt001.c3d"))
         .unwrap()
         .take;
-    let timing = Timing {
-        rate_hz: 120.0,
-        delay_s: 0.01,
-        hold_s: 0.25,
-        ease_s: 0.5,
-        max_gap_s: 0.1,
-    };
+    let timing = Timing::default();
     let mut core = Core::new(&rig, Some(&model), "sad", 0.8, 3, timing).unwrap();
-    let mut out = OutFrame {
-        tick: 0,
-        t_s: 0.0,
-        frame_number: 0,
-        capture_us: 0,
-        recv_s: 0.0,
-        n: 0,
-        weights: [0.0; MAX_SHAPES],
-        head: None,
-        intensity: 0.0,
-        emotion: 0,
-        state: State::Neutral,
-    };
+    let mut out = OutFrame::empty();
     let mut frame = Box::new(InFrame::empty());
     let step = |core: &mut Core, k: u64, frame: &mut InFrame, out: &mut OutFrame| {
         let t = k as f64 / 120.0;

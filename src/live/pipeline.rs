@@ -82,6 +82,25 @@ pub struct OutFrame {
     pub state: State,
 }
 
+impl OutFrame {
+    /// A neutral frame with no weights yet (what the synthesis thread fills in).
+    pub fn empty() -> Self {
+        OutFrame {
+            tick: 0,
+            t_s: 0.0,
+            frame_number: 0,
+            capture_us: 0,
+            recv_s: f64::NAN,
+            n: 0,
+            weights: [0.0; MAX_SHAPES],
+            head: None,
+            intensity: 0.0,
+            emotion: 0,
+            state: State::Neutral,
+        }
+    }
+}
+
 /// Input state of an output frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum State {
@@ -106,7 +125,8 @@ pub enum Command {
     Calibrate,
 }
 
-/// Timing of stalls.
+/// Timing of stalls (the default is config/expressd.toml's: 120 Hz, 10 ms delay, 250 ms hold,
+/// 500 ms ease, gaps bridged up to 100 ms).
 #[derive(Debug, Clone, Copy)]
 pub struct Timing {
     /// Synthesis rate, Hz.
@@ -119,6 +139,18 @@ pub struct Timing {
     pub ease_s: f64,
     /// Marker gaps bridged up to this, seconds.
     pub max_gap_s: f64,
+}
+
+impl Default for Timing {
+    fn default() -> Self {
+        Timing {
+            rate_hz: 120.0,
+            delay_s: 0.010,
+            hold_s: 0.25,
+            ease_s: 0.5,
+            max_gap_s: 0.1,
+        }
+    }
 }
 
 /// Everything one tick needs, preallocated. Deterministic: the same inputs and commands give
@@ -439,19 +471,7 @@ pub fn run(
     stop: Arc<AtomicBool>,
 ) {
     let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
-    let mut out = OutFrame {
-        tick: 0,
-        t_s: 0.0,
-        frame_number: 0,
-        capture_us: 0,
-        recv_s: f64::NAN,
-        n: 0,
-        weights: [0.0; MAX_SHAPES],
-        head: None,
-        intensity: 0.0,
-        emotion: 0,
-        state: State::Neutral,
-    };
+    let mut out = OutFrame::empty();
     let mut k: u64 = 0;
     let first = Instant::now().duration_since(start).as_secs_f64();
     let k0 = (first * core.timing.rate_hz).ceil() as u64;

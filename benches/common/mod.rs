@@ -1,0 +1,110 @@
+//! What the harness benches share: a performer corpus with its model, the performer's neutral
+//! speech as one take, free ports, and a process's memory.
+#![allow(dead_code)]
+
+use expressd::formats::Take;
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+
+/// A performer corpus of `utterances` per emotion (seed 1) in a temporary folder, analysed.
+pub struct Assets {
+    /// The folder (removed on drop).
+    pub dir: tempfile::TempDir,
+    /// The corpus.
+    pub corpus: PathBuf,
+    /// Its model file.
+    pub model: PathBuf,
+    /// Its rig file.
+    pub rig: PathBuf,
+}
+
+/// Writes and analyses the corpus.
+pub fn assets(utterances: usize) -> Assets {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    expressd::performer::write_corpus_with(&corpus, utterances, 1, false, false).unwrap();
+    let model = dir.path().join("model.json");
+    expressd::analysis::analyze(&corpus, &Default::default())
+        .unwrap()
+        .model
+        .save(&model)
+        .unwrap();
+    let rig = corpus.join("rig.json");
+    Assets {
+        dir,
+        corpus,
+        model,
+        rig,
+    }
+}
+
+/// The corpus' neutral takes, in name order.
+pub fn neutral_takes(corpus: &Path) -> Vec<Take> {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(corpus.join("neutral"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "c3d"))
+        .collect();
+    names.sort();
+    names
+        .iter()
+        .map(|p| expressd::formats::read_c3d_file(p).unwrap().take)
+        .collect()
+}
+
+/// The corpus' neutral takes one after another, as one take.
+pub fn neutral_take(corpus: &Path) -> Take {
+    let mut parts = neutral_takes(corpus).into_iter();
+    let mut all = parts.next().unwrap();
+    for p in parts {
+        all.data.extend_from_slice(&p.data);
+    }
+    all
+}
+
+/// A UDP port free on loopback just now.
+pub fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A `/proc/PID/status` figure in kB (`VmRSS:`, `VmHWM:`), 0 when unreadable.
+pub fn status_kb(pid: u32, key: &str) -> u64 {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with(key))
+                .and_then(|l| l.split_whitespace().nth(1))
+                .and_then(|v| v.parse().ok())
+        })
+        .unwrap_or(0)
+}
+
+/// The daemon's closing summary line ("stopped: ...") from its log, or "(no summary)".
+pub fn summary_line(log: &str) -> String {
+    log.lines()
+        .rfind(|l| l.contains("stopped:"))
+        .unwrap_or("(no summary)")
+        .to_string()
+}
+
+/// A count from the summary: the number before `key` ("frames in", "dropped", ...).
+pub fn summary_count(summary: &str, key: &str) -> Option<u64> {
+    summary
+        .split([',', ';', ':'])
+        .find(|p| p.trim().ends_with(key))
+        .and_then(|p| p.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+}
+
+/// An environment variable parsed, or `default` when unset or unreadable.
+pub fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(default)
+}
