@@ -95,6 +95,10 @@ fn main() {
     let datagrams = counter.join().unwrap();
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
+    println!("  the daemon's status lines during the run:");
+    for l in text.lines().filter(|l| l.contains("| synth p99")) {
+        println!("    {l}");
+    }
     println!(
         "live pipeline: {minutes} min take ({} frames, 102 markers) replayed at 10x in {wall:.1} s",
         take.frames()

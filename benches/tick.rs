@@ -95,6 +95,10 @@ fn main() {
     }
     assert!(sink.is_finite());
     println!(
+        "visibility changes: {} in {frames} ticks",
+        core.solver().visibility_changes()
+    );
+    println!(
         "per-frame path: {frames} ticks, {speed} input frame(s) per tick, 102 markers, 52 shapes, one emotion at intensity 1"
     );
     let mean = |v: &[u64]| v.iter().sum::<u64>() as f64 / v.len() as f64 / 1000.0;

@@ -174,6 +174,8 @@ pub struct Core {
     /// (mapped capture time, receive time) of recent frames, newest last, fixed size.
     arrivals: [(f64, f64); super::resample::HISTORY],
     n_arrivals: usize,
+    /// Index of the oldest of `arrivals` (a ring: no shifting per frame).
+    arrivals_head: usize,
     calibrate: bool,
     rig_neutral: Vec<f64>,
     n_shapes: usize,
@@ -244,6 +246,7 @@ impl Core {
             last_weights: vec![0.0; rig.shapes.len()],
             arrivals: [(0.0, 0.0); super::resample::HISTORY],
             n_arrivals: 0,
+            arrivals_head: 0,
             calibrate: false,
             rig_neutral: rig.neutral.clone(),
             n_shapes: rig.shapes.len(),
@@ -283,11 +286,12 @@ impl Core {
         let m3 = self.frame.len();
         if self.resampler.push(cap + off, &f.xyz[..m3]) {
             self.newest = (f.frame_number, f.capture_us, f.recv_s);
-            if self.n_arrivals == self.arrivals.len() {
-                self.arrivals.copy_within(1.., 0);
+            let h = self.arrivals.len();
+            if self.n_arrivals == h {
+                self.arrivals_head = (self.arrivals_head + 1) % h;
                 self.n_arrivals -= 1;
             }
-            self.arrivals[self.n_arrivals] = (cap + off, f.recv_s);
+            self.arrivals[(self.arrivals_head + self.n_arrivals) % h] = (cap + off, f.recv_s);
             self.n_arrivals += 1;
         }
     }
@@ -429,7 +433,9 @@ impl Core {
         let ts = t - self.timing.delay_s;
         out.recv_s = f64::NAN;
         if st == State::Live {
-            for &(m, r) in &self.arrivals[..self.n_arrivals] {
+            let h = self.arrivals.len();
+            for k in 0..self.n_arrivals {
+                let (m, r) = self.arrivals[(self.arrivals_head + k) % h];
                 if m >= ts - 1e-9 {
                     out.recv_s = r;
                     break;

@@ -66,6 +66,12 @@ impl Rig {
                 format!("{} values (want {n3}, all finite)", self.neutral.len()),
             );
         }
+        if self.shapes.len() > u16::MAX as usize {
+            return bad(
+                "shapes",
+                format!("{} shapes (at most 65,535)", self.shapes.len()),
+            );
+        }
         if self.shapes.is_empty() || self.shapes.len() != self.basis.len() {
             return bad(
                 "basis",

@@ -75,8 +75,8 @@ pub struct Solver {
     b: Vec<f64>,
     /// B's nonzeros by row (most shapes move few markers): row r's are
     /// `sp_col/sp_val[sp_start[r]..sp_start[r + 1]]`.
-    sp_start: Vec<usize>,
-    sp_col: Vec<usize>,
+    sp_start: Vec<u32>,
+    sp_col: Vec<u16>,
     sp_val: Vec<f64>,
     /// Whether `B^T d` runs over the nonzeros (B less than half full) or the dense rows.
     sparse: bool,
@@ -89,6 +89,8 @@ pub struct Solver {
     h: Vec<f64>,
     /// Per-shape `lambda_i + mu` on the diagonal.
     diag: Vec<f64>,
+    /// `1 / (H_ii + diag_i)`, for the primal-dual set choice.
+    inv_hd: Vec<f64>,
     visible: Vec<bool>,
     visible_gen: u64,
     stab: Stabiliser,
@@ -104,6 +106,12 @@ pub struct Solver {
     chol_updates: usize,
     factor_updates: u64,
     upd: Vec<f64>,
+    /// Per variable: in the cached factor; in the wanted free set (scratch).
+    in_chol: Vec<bool>,
+    target: Vec<u32>,
+    stamp: u32,
+    /// Scratch for the factor's new order.
+    order_buf: Vec<usize>,
     free: Vec<usize>,
     g: Vec<f64>,
     grad: Vec<f64>,
@@ -147,12 +155,13 @@ impl Solver {
             for k in 0..n {
                 let v = b[r * n + k];
                 if v != 0.0 {
-                    sp_col.push(k);
+                    sp_col.push(k as u16);
                     sp_val.push(v);
                 }
             }
-            sp_start.push(sp_col.len());
+            sp_start.push(sp_col.len() as u32);
         }
+        // (Column indices are u16: rigs hold at most 65,535 shapes, see `Rig::validate`.)
         let sparse = 2 * sp_col.len() < rows * n;
         let mut h_full = vec![0.0; n * n];
         for r in 0..rows {
@@ -192,6 +201,9 @@ impl Solver {
             idx,
             h: h_full.clone(),
             diag: vec![p.lambda + p.mu; n],
+            inv_hd: (0..n)
+                .map(|i| 1.0 / (h_full[i * n + i] + p.lambda + p.mu))
+                .collect(),
             h_full,
             visible: vec![true; m],
             visible_gen: 0,
@@ -206,6 +218,10 @@ impl Solver {
             chol_updates: 0,
             factor_updates: 0,
             upd: vec![0.0; n],
+            in_chol: vec![false; n],
+            target: vec![0; n],
+            stamp: 0,
+            order_buf: Vec::with_capacity(n),
             free: Vec::with_capacity(n),
             g: vec![0.0; n],
             grad: vec![0.0; n],
@@ -239,6 +255,11 @@ impl Solver {
     /// Cholesky factorisations so far (the cache's misses that were not updates).
     pub fn refactors(&self) -> u64 {
         self.refactors
+    }
+
+    /// Frames on which the set of visible markers changed.
+    pub fn visibility_changes(&self) -> u64 {
+        self.visible_gen
     }
 
     /// Times the cached factor was updated (variables deleted and inserted) instead.
@@ -324,11 +345,11 @@ impl Solver {
         }
         let sign = if vis { 1.0 } else { -1.0 };
         for r in 3 * k..3 * k + 3 {
-            let (a, z) = (self.sp_start[r], self.sp_start[r + 1]);
+            let (a, z) = (self.sp_start[r] as usize, self.sp_start[r + 1] as usize);
             for x in a..z {
-                let (i, vi) = (self.sp_col[x], sign * self.sp_val[x]);
+                let (i, vi) = (self.sp_col[x] as usize, sign * self.sp_val[x]);
                 for y in a..z {
-                    self.h[i * n + self.sp_col[y]] += vi * self.sp_val[y];
+                    self.h[i * n + self.sp_col[y] as usize] += vi * self.sp_val[y];
                 }
             }
         }
@@ -349,6 +370,7 @@ impl Solver {
                 1.0
             };
             self.diag[i] = self.p.lambda * seen + self.p.mu;
+            self.inv_hd[i] = 1.0 / (self.h[i * n + i] + self.diag[i]);
         }
         self.visible_gen += 1;
     }
@@ -363,9 +385,9 @@ impl Solver {
                 if dr == 0.0 {
                     continue;
                 }
-                let (a, z) = (self.sp_start[r], self.sp_start[r + 1]);
+                let (a, z) = (self.sp_start[r] as usize, self.sp_start[r + 1] as usize);
                 for (&c, &v) in self.sp_col[a..z].iter().zip(&self.sp_val[a..z]) {
-                    self.g[c] += v * dr;
+                    self.g[c as usize] += v * dr;
                 }
             }
         } else {
@@ -534,7 +556,7 @@ impl Solver {
             self.gradient();
             let mut changed = false;
             for i in 0..n {
-                let z = self.w[i] - self.grad[i] / (self.h[i * n + i] + self.diag[i]);
+                let z = self.w[i] - self.grad[i] * self.inv_hd[i];
                 let s = if z < 0.0 {
                     LOWER
                 } else if z > 1.0 {
@@ -590,29 +612,85 @@ impl Solver {
         }
     }
 
+    /// Makes `chol` the factor of the free block for the free set in `free`, and puts `free` in
+    /// the factor's order (the solves pair `free[a]` with row `a`). The factor keeps variables
+    /// in the order they became free: a variable freed now goes last, so the ones that stay
+    /// free frame after frame settle at the front and the ones that come and go at the back,
+    /// where deleting and appending them is cheap.
     fn factor_free(&mut self) {
         let same_h = self.chol_valid && self.chol_gen == self.visible_gen;
-        if same_h && self.chol_free == self.free {
+        // `target[v] == stamp`: v is in the wanted set (no clearing between calls).
+        self.stamp = self.stamp.wrapping_add(1);
+        if self.stamp == 0 {
+            self.target.fill(0);
+            self.stamp = 1;
+        }
+        let stamp = self.stamp;
+        for &v in &self.free {
+            self.target[v] = stamp;
+        }
+        // The new order: the factor's survivors in their order, then the newly free.
+        let f_old = self.chol_free.len();
+        let (mut first_del, mut deletions, mut cost_update) = (f_old, 0, 0usize);
+        self.order_buf.clear();
+        for (k, &v) in self.chol_free.iter().enumerate() {
+            if self.target[v] == stamp {
+                self.order_buf.push(v);
+            } else {
+                first_del = first_del.min(k);
+                deletions += 1;
+                let m = f_old - k - 1;
+                cost_update += 3 * m * m + k;
+            }
+        }
+        let mut insertions = 0;
+        for &v in &self.free {
+            if !self.in_chol[v] {
+                self.order_buf.push(v);
+                insertions += 1;
+            }
+        }
+        self.free.clear();
+        self.free.extend_from_slice(&self.order_buf);
+        if same_h && deletions == 0 && insertions == 0 {
             return;
         }
-        // Rows of the factor depend only on the free variables up to their own: the rows of a
-        // shared leading run of the (sorted) free list are kept.
-        let keep = if same_h {
-            self.free
-                .iter()
-                .zip(&self.chol_free)
-                .take_while(|(a, b)| a == b)
-                .count()
-        } else {
-            0
-        };
-        if same_h && self.chol_updates < MAX_FACTOR_UPDATES && self.update_factor(keep) {
+        if !same_h {
+            self.refactor_from(0);
+            return;
+        }
+        let f_new = self.free.len();
+        cost_update += insertions * f_new * f_new / 2;
+        let keep = first_del.min(f_old);
+        let cost_refactor = (f_new.pow(3) - keep.pow(3)) / 6;
+        if self.chol_updates < MAX_FACTOR_UPDATES && cost_update < cost_refactor {
+            // Deletions from the back, so the positions of the earlier ones stay put.
+            for k in (0..f_old).rev() {
+                let v = self.chol_free[k];
+                if self.target[v] != stamp {
+                    self.chol_delete(k);
+                }
+            }
+            let mut ok = true;
+            for a in f_new - insertions..f_new {
+                if !self.chol_insert(a, self.free[a]) {
+                    ok = false;
+                    break;
+                }
+            }
+            if ok {
+                debug_assert_eq!(self.chol_free, self.free);
+                self.chol_updates += 1;
+                self.factor_updates += 1;
+                return;
+            }
+            self.refactor_from(0);
             return;
         }
         self.refactor_from(keep);
     }
 
-    /// Factors rows `keep..` of the free block, keeping the rows before.
+    /// Factors rows `keep..` of the free block in `free`'s order, keeping the rows before.
     fn refactor_from(&mut self, keep: usize) {
         let n = self.n;
         let f = self.free.len();
@@ -633,71 +711,18 @@ impl Solver {
                 }
             }
         }
+        for &v in &self.chol_free {
+            self.in_chol[v] = false;
+        }
         self.chol_free.clear();
         self.chol_free.extend_from_slice(&self.free);
+        for &v in &self.chol_free {
+            self.in_chol[v] = true;
+        }
         self.chol_gen = self.visible_gen;
         self.chol_valid = true;
         self.chol_updates = 0;
         self.refactors += 1;
-    }
-
-    /// Turns the cached factor (of `chol_free`) into the factor of `free` by deleting and
-    /// inserting single variables (O(f^2) each), when that is cheaper than refactoring from the
-    /// first difference. Returns false (factor unusable, refactor) when it is not cheaper or a
-    /// downdate loses positive definiteness.
-    fn update_factor(&mut self, keep: usize) -> bool {
-        let (f_old, f_new) = (self.chol_free.len(), self.free.len());
-        // Cost, in multiply-adds, of refactoring rows keep..f_new.
-        let refactor = (f_new.pow(3) - keep.pow(3)) / 6;
-        let mut cost = 0;
-        let (mut a, mut b) = (0, 0);
-        let mut size = f_old;
-        while a < f_old || b < f_new {
-            let (x, y) = (
-                self.chol_free.get(a).copied().unwrap_or(usize::MAX),
-                self.free.get(b).copied().unwrap_or(usize::MAX),
-            );
-            if x == y {
-                a += 1;
-                b += 1;
-                continue;
-            }
-            // Position in the factor at this point of the merge.
-            let pos = b;
-            let m = size.saturating_sub(pos);
-            if x < y {
-                cost += 3 * m * m + m * pos;
-                size -= 1;
-                a += 1;
-            } else {
-                cost += pos * pos / 2 + 2 * m * pos + 3 * m * m;
-                size += 1;
-                b += 1;
-            }
-            if cost >= refactor {
-                return false;
-            }
-        }
-        // Deletions first (walking the old list), then insertions in ascending order, so each
-        // insertion's position is its index in the new list.
-        let mut k = 0;
-        while k < self.chol_free.len() {
-            let v = self.chol_free[k];
-            if self.free.binary_search(&v).is_err() {
-                self.chol_delete(k);
-            } else {
-                k += 1;
-            }
-        }
-        for b in 0..f_new {
-            if self.chol_free.get(b) != Some(&self.free[b]) && !self.chol_insert(b, self.free[b]) {
-                return false;
-            }
-        }
-        debug_assert_eq!(self.chol_free, self.free);
-        self.chol_updates += 1;
-        self.factor_updates += 1;
-        true
     }
 
     /// Deletes position `pos` from the factor: the rows below move up, and the trailing block
@@ -733,7 +758,8 @@ impl Solver {
                 self.upd[i] = c * self.upd[i] - s * li;
             }
         }
-        self.chol_free.remove(pos);
+        let v = self.chol_free.remove(pos);
+        self.in_chol[v] = false;
     }
 
     /// Inserts variable `v` at position `pos`: a new row, a new column below it, and a rank-one
@@ -807,6 +833,7 @@ impl Solver {
             }
         }
         self.chol_free.insert(pos, v);
+        self.in_chol[v] = true;
         true
     }
 
@@ -961,10 +988,14 @@ mod tests {
             s.free.clear();
             s.free.extend_from_slice(&free);
             s.factor_free();
+            // The factor keeps its own order of the same set; factor afresh in that order.
+            assert_eq!(s.chol_free, s.free);
+            let mut set = s.free.clone();
+            set.sort();
+            assert_eq!(set, free);
             fresh.free.clear();
-            fresh.free.extend_from_slice(&free);
+            fresh.free.extend_from_slice(&s.free);
             fresh.refactor_from(0);
-            assert_eq!(s.chol_free, free);
             for a in 0..free.len() {
                 for c in 0..=a {
                     let (x, y) = (s.chol[a * n + c], fresh.chol[a * n + c]);
