@@ -477,6 +477,26 @@ fn reload(
     sd_notify("READY=1");
 }
 
+/// Frame-number ordering: true, and remembered, when frame `n` is newer than the last one
+/// taken (wrapping); a late or repeated frame is counted and refused.
+fn take_newer(last: &mut Option<u32>, n: u32, stats: &Stats) -> bool {
+    if last.is_some_and(|l| n.wrapping_sub(l) as i32 <= 0) {
+        stats.late.fetch_add(1, Ordering::Relaxed);
+        return false;
+    }
+    *last = Some(n);
+    true
+}
+
+/// Hands a frame to the synthesis thread: counted in; a full ring drops it and counts it, and
+/// never waits.
+fn deliver(ring: &mut impl Producer<Item = InFrame>, frame: &InFrame, stats: &Stats) {
+    stats.frames_in.fetch_add(1, Ordering::Relaxed);
+    if ring.try_push(*frame).is_err() {
+        stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 async fn ingest_loop(
     sock: tokio::net::UdpSocket,
     cfg: Config,
@@ -593,13 +613,9 @@ async fn ingest_loop(
             continue;
         };
         let _ = set;
-        if let Some(l) = last {
-            if (h.frame_number.wrapping_sub(l) as i32) <= 0 {
-                stats.late.fetch_add(1, Ordering::Relaxed);
-                continue;
-            }
+        if !take_newer(&mut last, h.frame_number, &stats) {
+            continue;
         }
-        last = Some(h.frame_number);
         frame.xyz[..rig_labels.len() * 3].fill(f32::NAN);
         for (k, r) in idx.iter().enumerate().take(h.marker_count) {
             if let Some(r) = r {
@@ -609,10 +625,7 @@ async fn ingest_loop(
         frame.recv_s = start.elapsed().as_secs_f64();
         frame.capture_us = h.capture_time_us;
         frame.frame_number = h.frame_number;
-        stats.frames_in.fetch_add(1, Ordering::Relaxed);
-        if ring.try_push(*frame).is_err() {
-            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
-        }
+        deliver(&mut ring, &frame, &stats);
     }
 }
 
@@ -695,7 +708,7 @@ async fn natnet_loop(
     let y_up = cfg.input.up_axis == "y";
     let mut buf = vec![0u8; 65_536];
     let mut frame = Box::new(InFrame::empty());
-    let mut last: Option<i32> = None;
+    let mut last: Option<u32> = None;
     let (mut said_bad, mut said_unknown) = (false, false);
     loop {
         let (n, src) = tokio::select! {
@@ -736,13 +749,9 @@ async fn natnet_loop(
                 continue;
             }
         };
-        if let Some(l) = last {
-            if f.frame.wrapping_sub(l) <= 0 {
-                stats.late.fetch_add(1, Ordering::Relaxed);
-                continue;
-            }
+        if !take_newer(&mut last, f.frame as u32, &stats) {
+            continue;
         }
-        last = Some(f.frame);
         frame.xyz[..markers * 3].fill(f32::NAN);
         for m in &f.labeled_markers {
             match map.get(&(m.model_id, m.marker_id)) {
@@ -767,10 +776,7 @@ async fn natnet_loop(
         frame.recv_s = start.elapsed().as_secs_f64();
         frame.capture_us = (f.timestamp.max(0.0) * 1e6) as u64;
         frame.frame_number = f.frame as u32;
-        stats.frames_in.fetch_add(1, Ordering::Relaxed);
-        if ring.try_push(*frame).is_err() {
-            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
-        }
+        deliver(&mut ring, &frame, &stats);
     }
 }
 
@@ -940,16 +946,11 @@ async fn vicon_loop(
                     once(6, "Vicon: waiting for subject table".to_string());
                     continue;
                 }
-                if last.is_some_and(|l| f.frame_id.wrapping_sub(l) as i32 <= 0) {
-                    stats.late.fetch_add(1, Ordering::Relaxed);
+                if !take_newer(&mut last, f.frame_id, &stats) {
                     continue;
                 }
-                last = Some(f.frame_id);
                 vicon_frame(&f, &map, rig.len(), start, &mut frame);
-                stats.frames_in.fetch_add(1, Ordering::Relaxed);
-                if ring.try_push(*frame).is_err() {
-                    stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
-                }
+                deliver(&mut ring, &frame, &stats);
             }
         }
     }
@@ -1033,16 +1034,11 @@ async fn vicon_udp_loop(
             }
             continue;
         }
-        if last.is_some_and(|l| f.frame_id.wrapping_sub(l) as i32 <= 0) {
-            stats.late.fetch_add(1, Ordering::Relaxed);
+        if !take_newer(&mut last, f.frame_id, &stats) {
             continue;
         }
-        last = Some(f.frame_id);
         vicon_frame(&f, &map, markers, start, &mut frame);
-        stats.frames_in.fetch_add(1, Ordering::Relaxed);
-        if ring.try_push(*frame).is_err() {
-            stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
-        }
+        deliver(&mut ring, &frame, &stats);
     }
 }
 
