@@ -4,7 +4,9 @@
 //! receive-to-send latency beyond the resampler delay p99 (target under 1 ms) and the daemon's
 //! peak RSS (target under 64 MB).
 //!
-//! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take).
+//! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
+//! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
+//! `cpu_dma_latency_us`) or EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) say otherwise.
 
 mod common;
 
@@ -40,8 +42,10 @@ fn main() {
     let take_path = dir.path().join("take.c3d");
     expressd::formats::write_c3d_file(&take_path, &take).unwrap();
     let (inp, outp) = (free_port(), free_port());
+    let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
+    let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );
@@ -95,6 +99,20 @@ fn main() {
     let datagrams = counter.join().unwrap();
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
+    println!(
+        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}{}",
+        if latency_us < 0 && synth_cpu < 0 {
+            " (the defaults)"
+        } else {
+            ""
+        }
+    );
+    for l in text
+        .lines()
+        .filter(|l| l.contains("realtime.") || l.contains("holding") || l.contains("pinned"))
+    {
+        println!("    {l}");
+    }
     println!("  the daemon's status lines during the run:");
     for l in text.lines().filter(|l| l.contains("| synth p99")) {
         println!("    {l}");

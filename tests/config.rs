@@ -31,6 +31,19 @@ fn unknown_keys_and_bad_values_are_errors_naming_the_line() {
         .unwrap_err()
         .to_string()
         .contains("output.rate_hz"));
+    for (from, to, key) in [
+        (
+            "cpu_dma_latency_us = -1",
+            "cpu_dma_latency_us = -5",
+            "realtime.cpu_dma_latency_us",
+        ),
+        ("synth_cpu = -1", "synth_cpu = 4096", "realtime.synth_cpu"),
+    ] {
+        let e = Config::parse(&documented().replace(from, to), Path::new("x.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(key), "{e}");
+    }
 }
 
 #[test]

@@ -732,3 +732,80 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
         );
     }
 }
+
+/// The synthesis thread of this process, by name: its `/proc` status.
+fn synth_thread_status() -> Option<String> {
+    for e in std::fs::read_dir("/proc/self/task").ok()? {
+        let p = e.ok()?.path();
+        if std::fs::read_to_string(p.join("comm")).ok()?.trim() == "expressd-synth" {
+            return std::fs::read_to_string(p.join("status")).ok();
+        }
+    }
+    None
+}
+
+#[test]
+fn realtime_settings_pin_the_synthesis_thread_and_hold_the_latency_request_while_running() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut c = cfg(osc.local_addr().unwrap().port());
+    // A processor this test may use (the first one it is allowed on).
+    let mine = std::fs::read_to_string("/proc/thread-self/status").unwrap();
+    let allowed = mine
+        .lines()
+        .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+        .unwrap()
+        .trim()
+        .to_string();
+    let cpu: i64 = allowed
+        .split(|ch: char| !ch.is_ascii_digit())
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    c.realtime.synth_cpu = cpu;
+    let writable = std::fs::OpenOptions::new()
+        .write(true)
+        .open(expressd::live::realtime::CPU_DMA_LATENCY)
+        .is_ok();
+    let before = expressd::live::realtime::current_cpu_latency();
+    if writable {
+        c.realtime.cpu_dma_latency_us = 123;
+    } else {
+        println!(
+            "skipping the latency request part: {} is not writable here (needs root)",
+            expressd::live::realtime::CPU_DMA_LATENCY
+        );
+    }
+    let daemon = common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
+    let t0 = Instant::now();
+    let mut pinned = String::new();
+    while t0.elapsed() < Duration::from_secs(2) {
+        if let Some(s) = synth_thread_status() {
+            pinned = s
+                .lines()
+                .find_map(|l| l.strip_prefix("Cpus_allowed_list:"))
+                .unwrap_or("")
+                .trim()
+                .to_string();
+            if pinned == cpu.to_string() {
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(pinned, cpu.to_string(), "the synthesis thread's processors");
+    if writable {
+        let held = expressd::live::realtime::current_cpu_latency().unwrap();
+        assert!(held <= 123, "latency limit while running: {held} us");
+    }
+    daemon.stop();
+    if writable {
+        assert_eq!(
+            expressd::live::realtime::current_cpu_latency(),
+            before,
+            "the request is dropped when the daemon stops"
+        );
+    }
+}

@@ -28,6 +28,8 @@ pub struct Config {
     pub output: Output,
     /// Logging.
     pub log: Log,
+    /// How the synthesis thread asks the machine for steady timing.
+    pub realtime: Realtime,
 }
 
 /// `[input]`
@@ -245,6 +247,27 @@ impl Default for Log {
     }
 }
 
+/// `[realtime]`
+#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Realtime {
+    /// Hold the kernel's PM QoS request `/dev/cpu_dma_latency` at this many microseconds while
+    /// the daemon runs, keeping processors out of idle states slower to leave (-1 = leave the
+    /// system's setting alone).
+    pub cpu_dma_latency_us: i64,
+    /// Pin the synthesis thread to this processor (-1 = wherever the scheduler puts it).
+    pub synth_cpu: i64,
+}
+
+impl Default for Realtime {
+    fn default() -> Self {
+        Realtime {
+            cpu_dma_latency_us: -1,
+            synth_cpu: -1,
+        }
+    }
+}
+
 impl Config {
     /// Parses TOML text; `source` names it in errors.
     pub fn parse(text: &str, source: &Path) -> Result<Config> {
@@ -405,6 +428,25 @@ impl Config {
                 != Some(std::cmp::Ordering::Greater)
         {
             return err("fader.raw_max", "must be above fader.raw_min".into());
+        }
+        let rt = &self.realtime;
+        if !(-1..=i32::MAX as i64).contains(&rt.cpu_dma_latency_us) {
+            return err(
+                "realtime.cpu_dma_latency_us",
+                format!(
+                    "{}: use -1 (leave alone) or microseconds from 0",
+                    rt.cpu_dma_latency_us
+                ),
+            );
+        }
+        if !(-1..1024).contains(&rt.synth_cpu) {
+            return err(
+                "realtime.synth_cpu",
+                format!(
+                    "{}: use -1 (any) or a processor number from 0",
+                    rt.synth_cpu
+                ),
+            );
         }
         Ok(())
     }

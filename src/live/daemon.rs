@@ -245,12 +245,35 @@ pub async fn serve(
         control: control.as_ref().and_then(|c| c.local_addr().ok()),
     };
 
+    // Held until serve returns (the kernel drops the request when the file closes).
+    let _latency = match cfg.realtime.cpu_dma_latency_us {
+        us if us >= 0 => match super::realtime::hold_cpu_latency(us as i32) {
+            Ok(r) => {
+                eprintln!("expressd: holding {} at {us} us while running (processors stay out of slower idle states)", super::realtime::CPU_DMA_LATENCY);
+                Some(r)
+            }
+            Err(e) => {
+                eprintln!("expressd: realtime.cpu_dma_latency_us: {e}; idle states stay as the system sets them");
+                None
+            }
+        },
+        _ => None,
+    };
     // The synthesis thread.
     let synth = {
         let (stats, stop) = (stats.clone(), stop.clone());
+        let cpu = cfg.realtime.synth_cpu;
         std::thread::Builder::new()
             .name("expressd-synth".into())
-            .spawn(move || pipeline::run(core, in_cons, ctl_rx, out_prod, stats, start, stop))
+            .spawn(move || {
+                if cpu >= 0 {
+                    match super::realtime::pin_current_thread(cpu as usize) {
+                        Ok(()) => eprintln!("expressd: synthesis thread pinned to processor {cpu}"),
+                        Err(e) => eprintln!("expressd: realtime.synth_cpu: {e}; it runs unpinned"),
+                    }
+                }
+                pipeline::run(core, in_cons, ctl_rx, out_prod, stats, start, stop)
+            })
             .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
     };
     // The OSC sender thread.
@@ -385,7 +408,7 @@ pub async fn serve(
             _ = &mut shutdown => break,
             _ = async { match term.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => break,
             _ = async { match hup.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => {
-                reload(&opts.config_path, &emotions, &ctl_tx, &targets);
+                reload(&opts.config_path, &emotions, &ctl_tx, &targets, &cfg.realtime);
             }
             _ = tick.tick() => {
                 if watchdog.is_some() && !synth.is_finished() {
@@ -444,12 +467,14 @@ fn parse_targets(t: &[String]) -> Result<Vec<SocketAddr>> {
 }
 
 /// SIGHUP: re-read the configuration; apply what can change live (expression, intensity,
-/// targets); keep running on the old one if the new one is bad.
+/// targets; `[realtime]` waits for a restart); keep running on the old one if the new one is
+/// bad.
 fn reload(
     path: &Option<PathBuf>,
     emotions: &[String],
     ctl: &crossbeam_channel::Sender<Command>,
     targets: &Arc<Mutex<Vec<SocketAddr>>>,
+    running: &super::config::Realtime,
 ) {
     let Some(path) = path else {
         eprintln!("expressd: SIGHUP: started without a configuration file; nothing to reload");
@@ -469,6 +494,9 @@ fn reload(
                     }
                 }
                 Err(e) => eprintln!("expressd: reload: {e}"),
+            }
+            if c.realtime != *running {
+                eprintln!("expressd: reload: [realtime] is read at start; its changes take effect when the daemon restarts");
             }
             eprintln!("expressd: reloaded {}", path.display());
         }

@@ -8,7 +8,7 @@
 //! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
 //! - [`config`]: the configuration file, `config/expressd.toml`;
 //! - [`daemon`]: `expressd serve`; [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
-//!   [`record`]: `expressd record`;
+//!   [`record`]: `expressd record`; [`realtime`]: idle-state and processor requests;
 //! - [`builtin`]: the built-in model and rig.
 
 pub mod builtin;
@@ -20,6 +20,7 @@ pub mod mkf1;
 pub mod natnet;
 pub mod osc;
 pub mod pipeline;
+pub mod realtime;
 pub mod record;
 pub mod replay;
 pub mod resample;

@@ -322,6 +322,9 @@ impl Core {
 
     /// One output frame at time `t` (seconds since start). Allocates nothing.
     pub fn tick(&mut self, tick: u64, t: f64, out: &mut OutFrame) {
+        // The solve comes last and reads the most memory: start bringing it in now, while the
+        // resampler, the samplers and the head fit run.
+        self.solver.prefetch();
         let state = self
             .resampler
             .sample(t - self.timing.delay_s, &mut self.frame);

@@ -78,6 +78,11 @@ pub struct Solver {
     sp_start: Vec<u32>,
     sp_col: Vec<u16>,
     sp_val: Vec<f64>,
+    /// The same nonzeros by column (shape), for `B^T d` as one running sum per shape:
+    /// column k's are `cs_row/cs_val[cs_start[k]..cs_start[k + 1]]`.
+    cs_start: Vec<u32>,
+    cs_row: Vec<u32>,
+    cs_val: Vec<f64>,
     /// Whether `B^T d` runs over the nonzeros (B less than half full) or the dense rows.
     sparse: bool,
     /// Markers not visible in the current frame.
@@ -162,6 +167,17 @@ impl Solver {
             sp_start.push(sp_col.len() as u32);
         }
         // (Column indices are u16: rigs hold at most 65,535 shapes, see `Rig::validate`.)
+        let (mut cs_start, mut cs_row, mut cs_val) = (vec![0], Vec::new(), Vec::new());
+        for k in 0..n {
+            for r in 0..rows {
+                let v = b[r * n + k];
+                if v != 0.0 {
+                    cs_row.push(r as u32);
+                    cs_val.push(v);
+                }
+            }
+            cs_start.push(cs_row.len() as u32);
+        }
         let sparse = 2 * sp_col.len() < rows * n;
         let mut h_full = vec![0.0; n * n];
         for r in 0..rows {
@@ -195,6 +211,9 @@ impl Solver {
             sp_start,
             sp_col,
             sp_val,
+            cs_start,
+            cs_row,
+            cs_val,
             sparse,
             hidden: 0,
             neutral: rig.neutral.clone(),
@@ -235,6 +254,17 @@ impl Solver {
             order,
             w_rig: vec![0.0; n],
         })
+    }
+
+    /// Asks the processor to bring the memory the next frame's solve reads into cache (the
+    /// factor, `B^T B` and B's nonzeros), so that after an idle period the solve does not wait
+    /// on one cache miss at a time. Has no effect on results; allocates nothing.
+    pub fn prefetch(&self) {
+        prefetch_slice(&self.h);
+        prefetch_slice(&self.chol[..self.chol_free.len() * self.n]);
+        prefetch_slice(&self.cs_val);
+        prefetch_slice(&self.cs_row);
+        prefetch_slice(&self.cs_start);
     }
 
     /// The current weights (rig shape order).
@@ -379,18 +409,28 @@ impl Solver {
         let n = self.n;
         let mu = self.p.mu;
         // g = B^T d + mu w_prev (missing rows of d are zero).
-        self.g.fill(0.0);
         if self.sparse {
-            for (r, &dr) in self.d.iter().enumerate() {
-                if dr == 0.0 {
-                    continue;
+            // By columns: each shape's sum stays in registers (by rows, every nonzero would be a
+            // load and a store of g).
+            let d = &self.d[..];
+            for (k, g) in self.g.iter_mut().enumerate() {
+                let (a, z) = (self.cs_start[k] as usize, self.cs_start[k + 1] as usize);
+                let (rows, vals) = (&self.cs_row[a..z], &self.cs_val[a..z]);
+                let mut s = [0.0f64; 2];
+                let (rc, vc) = (rows.chunks_exact(2), vals.chunks_exact(2));
+                let (rr, vr) = (rc.remainder(), vc.remainder());
+                for (r, v) in rc.zip(vc) {
+                    s[0] += v[0] * d.get(r[0] as usize).copied().unwrap_or(0.0);
+                    s[1] += v[1] * d.get(r[1] as usize).copied().unwrap_or(0.0);
                 }
-                let (a, z) = (self.sp_start[r] as usize, self.sp_start[r + 1] as usize);
-                for (&c, &v) in self.sp_col[a..z].iter().zip(&self.sp_val[a..z]) {
-                    self.g[c as usize] += v * dr;
+                let mut t = s[0] + s[1];
+                for (&r, &v) in rr.iter().zip(vr) {
+                    t += v * d.get(r as usize).copied().unwrap_or(0.0);
                 }
+                *g = t;
             }
         } else {
+            self.g.fill(0.0);
             for (row, &dr) in self.b.chunks_exact(n).zip(&self.d) {
                 if dr == 0.0 {
                     continue;
@@ -486,7 +526,7 @@ impl Solver {
             // sign. All of them at once while that makes progress (most frames then need two or
             // three solves); after `BLOCK_ITERATIONS`, one at a time, as BVLS does, which
             // cannot cycle.
-            self.gradient();
+            self.bound_gradient();
             let block = it <= BLOCK_ITERATIONS;
             let mut worst = 1e-12;
             let mut release = usize::MAX;
@@ -553,7 +593,7 @@ impl Solver {
             for (a, &i) in self.free.iter().enumerate() {
                 self.w[i] = self.sol[a];
             }
-            self.gradient();
+            self.bound_gradient();
             let mut changed = false;
             for i in 0..n {
                 let z = self.w[i] - self.grad[i] * self.inv_hd[i];
@@ -591,6 +631,21 @@ impl Solver {
             for (a, &i) in self.free.iter().enumerate() {
                 self.rhs[a] -= self.h[i * n + j];
             }
+        }
+    }
+
+    /// `grad = H w - g` on the bound variables (the set choices need no more: after an exact
+    /// free-block solve the gradient on the free ones is zero up to rounding, and it is set to
+    /// zero there).
+    fn bound_gradient(&mut self) {
+        let n = self.n;
+        for i in 0..n {
+            self.grad[i] = if self.state[i] == FREE {
+                0.0
+            } else {
+                // H is symmetric: row i is column i.
+                dot(&self.h[i * n..(i + 1) * n], &self.w) + self.diag[i] * self.w[i] - self.g[i]
+            };
         }
     }
 
@@ -877,6 +932,24 @@ impl Solver {
         }
         worst
     }
+}
+
+/// Prefetches every cache line of `v` (a hint: no effect on results).
+fn prefetch_slice<T>(v: &[T]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let p = v.as_ptr() as *const i8;
+        let bytes = std::mem::size_of_val(v);
+        let mut o = 0;
+        while o < bytes {
+            // SAFETY: a prefetch is a hint that never faults; the address is inside `v`.
+            unsafe { _mm_prefetch(p.add(o), _MM_HINT_T0) };
+            o += 64;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = v;
 }
 
 /// `a . b` with four independent sums (a single running sum is one long dependency chain).
