@@ -28,6 +28,7 @@ pub mod live;
 pub mod model;
 pub mod performer;
 pub mod plot;
+mod prefetch;
 pub mod rig;
 pub mod shapes;
 pub mod stabilise;

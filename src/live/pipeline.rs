@@ -510,9 +510,11 @@ pub fn run(
         }
         input.skip(n_in);
         core.tick(tick, tick as f64 / core.timing.rate_hz, &mut out);
+        // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
+        let cpu = thread_cpu_ns().saturating_sub(c0);
         stats.record_synth(cost.as_nanos() as u64);
-        stats.synth_cpu.record(thread_cpu_ns().saturating_sub(c0));
+        stats.synth_cpu.record(cpu);
         stats.ticks.fetch_add(1, Ordering::Relaxed);
         if output.try_push(out).is_err() {
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);

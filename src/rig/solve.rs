@@ -20,6 +20,7 @@
 
 use super::Rig;
 use crate::geometry::Rigid;
+use crate::prefetch::prefetch_slice;
 use crate::stabilise::Stabiliser;
 
 /// Regularisation and iteration settings.
@@ -416,14 +417,18 @@ impl Solver {
             for (k, g) in self.g.iter_mut().enumerate() {
                 let (a, z) = (self.cs_start[k] as usize, self.cs_start[k + 1] as usize);
                 let (rows, vals) = (&self.cs_row[a..z], &self.cs_val[a..z]);
-                let mut s = [0.0f64; 2];
-                let (rc, vc) = (rows.chunks_exact(2), vals.chunks_exact(2));
+                // Four sums: one would be a chain of dependent additions.
+                let mut s = [0.0f64; 4];
+                let (rc, vc) = (rows.chunks_exact(4), vals.chunks_exact(4));
                 let (rr, vr) = (rc.remainder(), vc.remainder());
+                let at = |r: u32| d.get(r as usize).copied().unwrap_or(0.0);
                 for (r, v) in rc.zip(vc) {
-                    s[0] += v[0] * d.get(r[0] as usize).copied().unwrap_or(0.0);
-                    s[1] += v[1] * d.get(r[1] as usize).copied().unwrap_or(0.0);
+                    s[0] += v[0] * at(r[0]);
+                    s[1] += v[1] * at(r[1]);
+                    s[2] += v[2] * at(r[2]);
+                    s[3] += v[3] * at(r[3]);
                 }
-                let mut t = s[0] + s[1];
+                let mut t = (s[0] + s[1]) + (s[2] + s[3]);
                 for (&r, &v) in rr.iter().zip(vr) {
                     t += v * d.get(r as usize).copied().unwrap_or(0.0);
                 }
@@ -932,24 +937,6 @@ impl Solver {
         }
         worst
     }
-}
-
-/// Prefetches every cache line of `v` (a hint: no effect on results).
-fn prefetch_slice<T>(v: &[T]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-        let p = v.as_ptr() as *const i8;
-        let bytes = std::mem::size_of_val(v);
-        let mut o = 0;
-        while o < bytes {
-            // SAFETY: a prefetch is a hint that never faults; the address is inside `v`.
-            unsafe { _mm_prefetch(p.add(o), _MM_HINT_T0) };
-            o += 64;
-        }
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    let _ = v;
 }
 
 /// `a . b` with four independent sums (a single running sum is one long dependency chain).
