@@ -6,7 +6,8 @@
 //!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
-//! `cpu_dma_latency_us`) or EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) say otherwise.
+//! `cpu_dma_latency_us`) or EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) say otherwise;
+//! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
 
 mod common;
 
@@ -21,6 +22,7 @@ fn main() {
         return;
     }
     let minutes: f64 = common::env_or("EXPRESSD_LIVE_MINUTES", 10.0);
+    let speed: f64 = common::env_or("EXPRESSD_LIVE_SPEED", 10.0);
     let bin = env!("CARGO_BIN_EXE_expressd");
     let a = common::assets(12);
     let dir = &a.dir;
@@ -80,7 +82,12 @@ fn main() {
     let mut replay = Command::new(bin)
         .arg("replay")
         .arg(&take_path)
-        .args(["--to", &format!("127.0.0.1:{inp}"), "--speed", "10"])
+        .args([
+            "--to",
+            &format!("127.0.0.1:{inp}"),
+            "--speed",
+            &speed.to_string(),
+        ])
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -118,7 +125,7 @@ fn main() {
         println!("    {l}");
     }
     println!(
-        "live pipeline: {minutes} min take ({} frames, 102 markers) replayed at 10x in {wall:.1} s",
+        "live pipeline: {minutes} min take ({} frames, 102 markers) replayed at {speed}x in {wall:.1} s",
         take.frames()
     );
     println!("  daemon exit: {status}");

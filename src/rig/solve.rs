@@ -156,29 +156,10 @@ impl Solver {
                 b[r * n + k] = rig.basis[s][r];
             }
         }
-        let (mut sp_start, mut sp_col, mut sp_val) = (vec![0], Vec::new(), Vec::new());
-        for r in 0..rows {
-            for k in 0..n {
-                let v = b[r * n + k];
-                if v != 0.0 {
-                    sp_col.push(k as u16);
-                    sp_val.push(v);
-                }
-            }
-            sp_start.push(sp_col.len() as u32);
-        }
+        let (sp_start, sp_col, sp_val) = nonzeros(rows, n, |r, k| b[r * n + k]);
         // (Column indices are u16: rigs hold at most 65,535 shapes, see `Rig::validate`.)
-        let (mut cs_start, mut cs_row, mut cs_val) = (vec![0], Vec::new(), Vec::new());
-        for k in 0..n {
-            for r in 0..rows {
-                let v = b[r * n + k];
-                if v != 0.0 {
-                    cs_row.push(r as u32);
-                    cs_val.push(v);
-                }
-            }
-            cs_start.push(cs_row.len() as u32);
-        }
+        let sp_col: Vec<u16> = sp_col.into_iter().map(|k| k as u16).collect();
+        let (cs_start, cs_row, cs_val) = nonzeros(n, rows, |k, r| b[r * n + k]);
         let sparse = 2 * sp_col.len() < rows * n;
         let mut h_full = vec![0.0; n * n];
         for r in 0..rows {
@@ -937,6 +918,27 @@ impl Solver {
         }
         worst
     }
+}
+
+/// The nonzeros of an `outer x inner` matrix, outer index by outer index: where each outer
+/// index's start, their inner indices and their values.
+fn nonzeros(
+    outer: usize,
+    inner: usize,
+    at: impl Fn(usize, usize) -> f64,
+) -> (Vec<u32>, Vec<u32>, Vec<f64>) {
+    let (mut start, mut idx, mut val) = (vec![0], Vec::new(), Vec::new());
+    for o in 0..outer {
+        for i in 0..inner {
+            let v = at(o, i);
+            if v != 0.0 {
+                idx.push(i as u32);
+                val.push(v);
+            }
+        }
+        start.push(idx.len() as u32);
+    }
+    (start, idx, val)
 }
 
 /// `a . b` with four independent sums (a single running sum is one long dependency chain).
