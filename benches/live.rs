@@ -17,8 +17,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 fn main() {
-    if std::env::args().any(|a| a == "--list") {
-        println!("live_10min_at_10x: bench");
+    if common::listing("live_10min_at_10x") {
         return;
     }
     let minutes: f64 = common::env_or("EXPRESSD_LIVE_MINUTES", 10.0);

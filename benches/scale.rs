@@ -168,8 +168,7 @@ fn trial(
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--list") {
-        println!("scale_actors: bench");
+    if common::listing("scale_actors") {
         return;
     }
     let seconds: f64 = common::env_or("EXPRESSD_SCALE_SECONDS", 20.0);

@@ -69,8 +69,7 @@ fn socat_pair(dir: &std::path::Path) -> Option<(std::process::Child, std::path::
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--list") {
-        println!("soak_one_day: bench");
+    if common::listing("soak_one_day") {
         return;
     }
     let total = common::env_or::<f64>("EXPRESSD_SOAK_FRAMES", 10_368_000.0) as u64;

@@ -8,18 +8,8 @@
 
 mod common;
 
-use expressd::live::pipeline::{Core, InFrame, OutFrame, Timing};
+use expressd::live::pipeline::{thread_cpu_ns, Core, InFrame, OutFrame, Timing};
 use std::time::Instant;
-
-fn thread_cpu_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: clock_gettime writes one timespec through a valid pointer to a local.
-    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
 
 fn pct(v: &mut [u64], q: f64) -> f64 {
     v.sort_unstable();
@@ -27,8 +17,7 @@ fn pct(v: &mut [u64], q: f64) -> f64 {
 }
 
 fn main() {
-    if std::env::args().any(|a| a == "--list") {
-        println!("tick_core_102_markers: bench");
+    if common::listing("tick_core_102_markers") {
         return;
     }
     let frames: usize = common::env_or("EXPRESSD_TICK_FRAMES", 72_000);

@@ -101,6 +101,16 @@ pub fn summary_count(summary: &str, key: &str) -> Option<u64> {
         .and_then(|v| v.parse().ok())
 }
 
+/// For the harness benches (no criterion): when cargo asks for the list of benchmarks
+/// (`--list`), prints this one's name and returns true, and the bench then does nothing else.
+pub fn listing(name: &str) -> bool {
+    let asked = std::env::args().any(|a| a == "--list");
+    if asked {
+        println!("{name}: bench");
+    }
+    asked
+}
+
 /// An environment variable parsed, or `default` when unset or unreadable.
 pub fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name)

@@ -451,9 +451,10 @@ impl Core {
     }
 }
 
-/// CPU time this thread has used, nanoseconds (the clock the cost figures use: time the thread
-/// was preempted by other work on the machine is not the synthesis' cost).
-fn thread_cpu_ns() -> u64 {
+/// CPU time the calling thread has used, nanoseconds (the clock the cost figures use: time the
+/// thread was preempted by other work on the machine is not the synthesis' cost); 0 when the
+/// clock cannot be read.
+pub fn thread_cpu_ns() -> u64 {
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,

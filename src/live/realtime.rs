@@ -13,8 +13,6 @@ pub const CPU_DMA_LATENCY: &str = "/dev/cpu_dma_latency";
 #[derive(Debug)]
 pub struct LatencyRequest {
     _file: std::fs::File,
-    /// The latency asked for, microseconds.
-    pub us: i32,
 }
 
 /// Asks the kernel to keep every processor's wake-up latency at or under `us` microseconds
@@ -27,7 +25,7 @@ pub fn hold_cpu_latency(us: i32) -> Result<LatencyRequest, String> {
     // The request is the value as a native 32-bit integer, written once.
     f.write_all(&us.to_ne_bytes())
         .map_err(|e| format!("cannot write {CPU_DMA_LATENCY}: {e}"))?;
-    Ok(LatencyRequest { _file: f, us })
+    Ok(LatencyRequest { _file: f })
 }
 
 /// The system's current CPU latency limit, microseconds (the smallest request held), if the

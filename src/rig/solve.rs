@@ -72,9 +72,8 @@ pub struct Solver {
     n: usize,
     m: usize,
     p: SolverParams,
-    /// B, row-major: row r (a marker coordinate) holds n shape entries.
-    b: Vec<f64>,
-    /// B's nonzeros by row (most shapes move few markers): row r's are
+    /// B's nonzeros (rows are marker coordinates, columns shapes) by row, for the updates of
+    /// `B^T B` as markers come and go: row r's are
     /// `sp_col/sp_val[sp_start[r]..sp_start[r + 1]]`.
     sp_start: Vec<u32>,
     sp_col: Vec<u16>,
@@ -84,8 +83,6 @@ pub struct Solver {
     cs_start: Vec<u32>,
     cs_row: Vec<u32>,
     cs_val: Vec<f64>,
-    /// Whether `B^T d` runs over the nonzeros (B less than half full) or the dense rows.
-    sparse: bool,
     /// Markers not visible in the current frame.
     hidden: usize,
     neutral: Vec<f64>,
@@ -160,7 +157,6 @@ impl Solver {
         // (Column indices are u16: rigs hold at most 65,535 shapes, see `Rig::validate`.)
         let sp_col: Vec<u16> = sp_col.into_iter().map(|k| k as u16).collect();
         let (cs_start, cs_row, cs_val) = nonzeros(n, rows, |k, r| b[r * n + k]);
-        let sparse = 2 * sp_col.len() < rows * n;
         let mut h_full = vec![0.0; n * n];
         for r in 0..rows {
             let row = &b[r * n..(r + 1) * n];
@@ -189,14 +185,12 @@ impl Solver {
             n,
             m,
             p,
-            b,
             sp_start,
             sp_col,
             sp_val,
             cs_start,
             cs_row,
             cs_val,
-            sparse,
             hidden: 0,
             neutral: rig.neutral.clone(),
             idx,
@@ -390,41 +384,28 @@ impl Solver {
     fn solve_displacement(&mut self) {
         let n = self.n;
         let mu = self.p.mu;
-        // g = B^T d + mu w_prev (missing rows of d are zero).
-        if self.sparse {
-            // By columns: each shape's sum stays in registers (by rows, every nonzero would be a
-            // load and a store of g).
-            let d = &self.d[..];
-            for (k, g) in self.g.iter_mut().enumerate() {
-                let (a, z) = (self.cs_start[k] as usize, self.cs_start[k + 1] as usize);
-                let (rows, vals) = (&self.cs_row[a..z], &self.cs_val[a..z]);
-                // Four sums: one would be a chain of dependent additions.
-                let mut s = [0.0f64; 4];
-                let (rc, vc) = (rows.chunks_exact(4), vals.chunks_exact(4));
-                let (rr, vr) = (rc.remainder(), vc.remainder());
-                let at = |r: u32| d.get(r as usize).copied().unwrap_or(0.0);
-                for (r, v) in rc.zip(vc) {
-                    s[0] += v[0] * at(r[0]);
-                    s[1] += v[1] * at(r[1]);
-                    s[2] += v[2] * at(r[2]);
-                    s[3] += v[3] * at(r[3]);
-                }
-                let mut t = (s[0] + s[1]) + (s[2] + s[3]);
-                for (&r, &v) in rr.iter().zip(vr) {
-                    t += v * d.get(r as usize).copied().unwrap_or(0.0);
-                }
-                *g = t;
+        // g = B^T d + mu w_prev (missing rows of d are zero). By B's columns: each shape's sum
+        // stays in registers (by rows, every nonzero would be a load and a store of g), and
+        // four sums, since one would be a chain of dependent additions.
+        let d = &self.d[..];
+        let at = |r: u32| d.get(r as usize).copied().unwrap_or(0.0);
+        for (k, g) in self.g.iter_mut().enumerate() {
+            let (a, z) = (self.cs_start[k] as usize, self.cs_start[k + 1] as usize);
+            let (rows, vals) = (&self.cs_row[a..z], &self.cs_val[a..z]);
+            let mut s = [0.0f64; 4];
+            let (rc, vc) = (rows.chunks_exact(4), vals.chunks_exact(4));
+            let (rr, vr) = (rc.remainder(), vc.remainder());
+            for (r, v) in rc.zip(vc) {
+                s[0] += v[0] * at(r[0]);
+                s[1] += v[1] * at(r[1]);
+                s[2] += v[2] * at(r[2]);
+                s[3] += v[3] * at(r[3]);
             }
-        } else {
-            self.g.fill(0.0);
-            for (row, &dr) in self.b.chunks_exact(n).zip(&self.d) {
-                if dr == 0.0 {
-                    continue;
-                }
-                for (g, &b) in self.g.iter_mut().zip(row) {
-                    *g += b * dr;
-                }
+            let mut t = (s[0] + s[1]) + (s[2] + s[3]);
+            for (&r, &v) in rr.iter().zip(vr) {
+                t += v * at(r);
             }
+            *g = t;
         }
         for i in 0..n {
             self.g[i] += mu * self.w[i];
