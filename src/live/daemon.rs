@@ -27,42 +27,6 @@ const INPUT_RING: usize = 1024;
 /// Frames the output ring holds.
 const OUTPUT_RING: usize = 256;
 
-/// Receive buffer asked for on the input socket: about 2 s of a 102-marker stream at 1,200
-/// frames/s, so a busy machine that delays the ingest task does not lose frames in the kernel.
-const INPUT_SOCKET_BUFFER: usize = 4 << 20;
-
-/// Asks for a larger receive buffer; returns what the kernel granted (bytes of payload room).
-fn grow_receive_buffer(sock: &tokio::net::UdpSocket, bytes: usize) -> usize {
-    use std::os::fd::AsRawFd;
-    let fd = sock.as_raw_fd();
-    let want = bytes as libc::c_int;
-    // SAFETY: setsockopt/getsockopt on a socket this process owns, with pointers to locals of
-    // the option's size.
-    unsafe {
-        libc::setsockopt(
-            fd,
-            libc::SOL_SOCKET,
-            libc::SO_RCVBUF,
-            (&want as *const libc::c_int).cast(),
-            std::mem::size_of::<libc::c_int>() as libc::socklen_t,
-        );
-        let mut got: libc::c_int = 0;
-        let mut len = std::mem::size_of::<libc::c_int>() as libc::socklen_t;
-        if libc::getsockopt(
-            fd,
-            libc::SOL_SOCKET,
-            libc::SO_RCVBUF,
-            (&mut got as *mut libc::c_int).cast(),
-            &mut len,
-        ) != 0
-        {
-            return 0;
-        }
-        // Linux reports twice what it grants to payload (the rest is bookkeeping).
-        got.max(0) as usize / 2
-    }
-}
-
 /// Where the daemon listens, once it does.
 #[derive(Debug, Clone, Copy)]
 pub struct Bound {
@@ -206,14 +170,7 @@ pub async fn serve(
     let input = tokio::net::UdpSocket::bind(&cfg.input.bind)
         .await
         .map_err(|e| Error::Usage(format!("input.bind {}: {e}", cfg.input.bind)))?;
-    let granted = grow_receive_buffer(&input, INPUT_SOCKET_BUFFER);
-    if granted < INPUT_SOCKET_BUFFER / 4 {
-        eprintln!(
-            "expressd: the input socket buffers {} KB (net.core.rmem_max); for streams of more than about 1,000 frames/s raise it, e.g. sysctl -w net.core.rmem_max={}",
-            granted / 1024,
-            INPUT_SOCKET_BUFFER
-        );
-    }
+    super::grow_input_buffer(&input);
     if !cfg.input.multicast.is_empty() {
         let group: std::net::Ipv4Addr = cfg
             .input

@@ -67,6 +67,8 @@ pub fn record_as(
 ) -> Result<RecordSummary> {
     sock.set_read_timeout(Some(Duration::from_millis(50)))
         .map_err(|e| Error::Other(e.to_string()))?;
+    // A fast stream must not overflow the kernel's buffer while a header is rewritten.
+    super::grow_input_buffer(sock);
     let mut buf = vec![0u8; 65_536];
     let mut xyz = vec![0f32; 3 * 4096];
     let mut s = RecordSummary::default();
