@@ -4,6 +4,11 @@
 //! receive-to-send latency beyond the resampler delay p99 (target under 1 ms) and the daemon's
 //! peak RSS (target under 64 MB).
 //!
+//! The per-tick figure depends on the machine as much as on the code, so the harness also
+//! measures the machine's noise floor just before and just after the run: a fixed amount of
+//! arithmetic as long as the per-frame path's warm median (EXPRESSD_LIVE_FLOOR_US, 14 us),
+//! paced at 120 Hz with sleeps as the synthesis thread is (`common::noise_floor`).
+//!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
 //! `cpu_dma_latency_us`) or EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) say otherwise;
@@ -11,7 +16,7 @@
 
 mod common;
 
-use common::{free_port, status_kb};
+use common::{free_port, noise_floor, status_kb};
 use std::net::UdpSocket;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -42,6 +47,8 @@ fn main() {
     take.data.truncate(frames * take.markers() * 3);
     let take_path = dir.path().join("take.c3d");
     expressd::formats::write_c3d_file(&take_path, &take).unwrap();
+    let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
+    let floor_before = noise_floor(floor_us, 10.0);
     let (inp, outp) = (free_port(), free_port());
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
@@ -103,6 +110,7 @@ fn main() {
         .status();
     let status = daemon.wait().unwrap();
     let datagrams = counter.join().unwrap();
+    let floor_after = noise_floor(floor_us, 10.0);
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
     println!(
@@ -133,4 +141,9 @@ fn main() {
         "  OSC datagrams received: {datagrams} (60 Hz output, bundles of 2 datagrams per frame)"
     );
     println!("  peak RSS of the daemon: {:.1} MB", peak as f64 / 1024.0);
+    for (when, (work, p50, p99)) in [("before", floor_before), ("after", floor_after)] {
+        println!(
+            "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s: CPU p50 {p50:.1} p99 {p99:.1} us"
+        );
+    }
 }

@@ -118,3 +118,58 @@ pub fn env_or<T: std::str::FromStr>(name: &str, default: T) -> T {
         .and_then(|v| v.parse().ok())
         .unwrap_or(default)
 }
+
+/// Arithmetic with a fixed amount of work and no memory to speak of: a chain of dependent
+/// multiply-adds over a 4 KB array (always in cache).
+fn fixed_work(rounds: u64, buf: &mut [f64; 512]) -> f64 {
+    let mut x = 1.0f64;
+    for i in 0..rounds {
+        x = x * 1.000_000_1 + 1e-9;
+        buf[(i as usize * 7) & 511] += x;
+    }
+    x
+}
+
+/// The machine's noise floor for the per-tick figures: the thread CPU time of a fixed
+/// amount of arithmetic that takes `target_us` on a warm, quiet processor (its fastest of
+/// 200 runs back to back), run `seconds` long paced at 120 Hz with sleeps in between, as the
+/// synthesis thread is. Returns (work in µs at its fastest, p50, p99, in µs). The work never
+/// changes, so everything above its fastest time is the machine: caches and processors the
+/// sleep gave to others, interrupts, the host.
+pub fn noise_floor(target_us: f64, seconds: f64) -> (f64, f64, f64) {
+    use expressd::live::pipeline::thread_cpu_ns;
+    use std::time::{Duration, Instant};
+    let mut buf = [0.0f64; 512];
+    let mut sink = 0.0;
+    let fastest = |rounds: u64, buf: &mut [f64; 512], sink: &mut f64| {
+        (0..200)
+            .map(|_| {
+                let c0 = thread_cpu_ns();
+                *sink += fixed_work(std::hint::black_box(rounds), buf);
+                thread_cpu_ns() - c0
+            })
+            .min()
+            .unwrap_or(1)
+            .max(1)
+    };
+    let probe = 10_000;
+    let ns = fastest(probe, &mut buf, &mut sink);
+    let rounds = ((probe as f64) * target_us * 1e3 / ns as f64).max(1.0) as u64;
+    let work_us = fastest(rounds, &mut buf, &mut sink) as f64 / 1e3;
+    let n = (seconds * 120.0).max(1.0) as usize;
+    let mut v = Vec::with_capacity(n);
+    let start = Instant::now();
+    for k in 0..n {
+        let deadline = start + Duration::from_secs_f64((k + 1) as f64 / 120.0);
+        if let Some(d) = deadline.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+        let c0 = thread_cpu_ns();
+        sink += fixed_work(std::hint::black_box(rounds), &mut buf);
+        v.push(thread_cpu_ns() - c0);
+    }
+    std::hint::black_box(sink);
+    v.sort_unstable();
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
+    (work_us, at(0.5), at(0.99))
+}
