@@ -4,7 +4,12 @@
 //! tick p50/p99/p99.9/max as the thread's own CPU time and as wall time (target p99 under
 //! 50 us), and the solver's work.
 //!
-//! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000).
+//! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000;
+//! EXPRESSD_TICK_SPEED input frames per tick, default 1). Back to back, every tick finds its
+//! memory in cache. To see what the daemon's pacing costs: EXPRESSD_TICK_PACED=1 sleeps to each
+//! 120 Hz deadline as the daemon's thread does, EXPRESSD_TICK_PACED=spin waits for it without
+//! letting the processor idle, and EXPRESSD_TICK_EVICT_KB=N writes N KB of other memory before
+//! each tick, as other work on the processor would (4096 empties a 2 MB second-level cache).
 
 mod common;
 
@@ -38,7 +43,9 @@ fn main() {
     let mut batch = vec![InFrame::empty(); speed];
     let (mut iters, mut refs, mut last_ref) = (Vec::new(), Vec::new(), 0);
     let (mut upds, mut last_upd) = (Vec::new(), 0);
-    let paced = std::env::var_os("EXPRESSD_TICK_PACED").is_some();
+    let paced = std::env::var("EXPRESSD_TICK_PACED").ok();
+    let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
+    let mut other = vec![0u64; evict_kb * 128];
     let start = Instant::now();
     for k in 0..frames {
         let t = k as f64 / 120.0;
@@ -58,13 +65,22 @@ fn main() {
                 part = (part + 1) % parts.len();
             }
         }
-        if paced {
-            // As the daemon's thread does: sleep to the next 120 Hz deadline between ticks.
+        if let Some(how) = &paced {
             let deadline = start + std::time::Duration::from_secs_f64(t);
-            if let Some(d) = deadline.checked_duration_since(Instant::now()) {
+            if how == "spin" {
+                while Instant::now() < deadline {
+                    std::hint::spin_loop();
+                }
+            } else if let Some(d) = deadline.checked_duration_since(Instant::now()) {
+                // As the daemon's thread does: sleep to the next 120 Hz deadline between ticks.
                 std::thread::sleep(d);
             }
         }
+        // One store per cache line of the other memory.
+        for v in other.iter_mut().step_by(8) {
+            *v = v.wrapping_add(1);
+        }
+        std::hint::black_box(&mut other);
         let (w0, c0) = (Instant::now(), thread_cpu_ns());
         for f in &batch {
             core.push(f);
@@ -88,7 +104,13 @@ fn main() {
         core.solver().visibility_changes()
     );
     println!(
-        "per-frame path: {frames} ticks, {speed} input frame(s) per tick, 102 markers, 52 shapes, one emotion at intensity 1"
+        "per-frame path: {frames} ticks, {speed} input frame(s) per tick, 102 markers, 52 shapes, one emotion at intensity 1; {}{}",
+        match paced.as_deref() {
+            None => "back to back".to_string(),
+            Some("spin") => "paced at 120 Hz, spinning".to_string(),
+            Some(_) => "paced at 120 Hz, sleeping".to_string(),
+        },
+        if evict_kb > 0 { format!(", {evict_kb} KB of other memory written before each tick") } else { String::new() }
     );
     let mean = |v: &[u64]| v.iter().sum::<u64>() as f64 / v.len() as f64 / 1000.0;
     println!(
