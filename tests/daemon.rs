@@ -400,10 +400,18 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
         .filter(|f| f.0.duration_since(t_start).as_secs_f64() <= dur)
         .count();
     let want = dur * 60.0;
-    eprintln!("{in_window} VMC frames in {dur:.3} s (want {want:.1}); {} frames in all; {} bad datagrams counted", frames.len(), summary.bad);
+    let skipped = summary.skipped_ticks;
+    eprintln!("{in_window} VMC frames in {dur:.3} s (want {want:.1}); {} frames in all; {} bad datagrams counted; {skipped} ticks skipped", frames.len(), summary.bad);
+    // Ticks the machine stalled the synthesis thread past are skipped and counted (two 120 Hz
+    // ticks per 60 Hz frame).
     assert!(
-        (in_window as f64 - want).abs() <= 3.0,
-        "{in_window} frames for {want}"
+        (skipped as f64) < 0.05 * dur * 120.0,
+        "the clock keeps up: {skipped} ticks skipped"
+    );
+    assert!(
+        in_window as f64 <= want + 3.0
+            && (in_window as u64 + skipped.div_ceil(2)) as f64 >= want - 3.0,
+        "{in_window} frames for {want} ({skipped} ticks skipped)"
     );
     for (_, _, w) in &frames {
         assert_eq!(w.len(), 52);
@@ -690,24 +698,51 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
     assert_eq!(sent, frames as u64);
     assert_eq!(s.frames_in, frames as u64);
     assert_eq!((s.ring_drops, s.late, s.bad), (0, 0, 0));
-    // Output frames while the capture played: from the first moving weight to the last.
+    // Output frames while the capture played: from the first moving weight to the last. A
+    // machine that stalls the synthesis thread for more than four periods makes it skip to the
+    // present; those ticks are counted, and the frames are matched by their tick time.
     let w: Vec<f32> = got.iter().map(|f| f.2[0]).collect();
     let on: Vec<usize> = (0..w.len()).filter(|&i| w[i] != 0.0).collect();
     let (a, b) = (on[0], *on.last().unwrap());
     let span = got[b].1 - got[a].1;
     let count = b - a + 1;
-    assert!(
-        (count as f64 - span as f64 * 120.0).abs() <= 2.0,
-        "{count} frames over {span:.3} s"
+    let want_count = span as f64 * 120.0;
+    eprintln!(
+        "{count} frames over {span:.3} s; {} ticks skipped",
+        s.skipped_ticks
     );
+    assert!(
+        (s.skipped_ticks as f64) < 0.05 * want_count,
+        "the clock keeps up: {} ticks skipped",
+        s.skipped_ticks
+    );
+    assert!(
+        count as f64 <= want_count + 2.0
+            && (count + s.skipped_ticks as usize) as f64 >= want_count - 2.0,
+        "{count} frames over {span:.3} s ({} ticks skipped)",
+        s.skipped_ticks
+    );
+    // The weights by tick (tick times are exact multiples of 1/120 s).
+    let t0 = (got[0].1 as f64 * 120.0).round() as i64;
+    let ticks = (got.last().unwrap().1 as f64 * 120.0).round() as i64 - t0 + 1;
+    let mut by_tick: Vec<Option<f32>> = vec![None; ticks.max(0) as usize];
+    for f in &got {
+        let k = (f.1 as f64 * 120.0).round() as i64 - t0;
+        by_tick[k as usize] = Some(f.2[0]);
+    }
     // At the instants both share, the daemon's 120 Hz weights are the 60 Hz solve's; between
     // them, they lie between their neighbours. The lag is the resampling delay.
     let mut best = (f32::INFINITY, 0usize);
-    for lag in 0..w.len().saturating_sub(2 * frames - 3) {
-        let err = (0..frames - 1)
-            .map(|f| (w[lag + 2 * f] - jaw[f]).abs())
-            .fold(0.0, f32::max);
-        if err < best.0 {
+    for lag in 0..by_tick.len().saturating_sub(2 * frames - 3) {
+        let mut err = 0.0f32;
+        let mut missing = 0;
+        for f in 0..frames - 1 {
+            match by_tick[lag + 2 * f] {
+                Some(v) => err = err.max((v - jaw[f]).abs()),
+                None => missing += 1,
+            }
+        }
+        if missing <= s.skipped_ticks as usize && err < best.0 {
             best = (err, lag);
         }
     }
@@ -722,8 +757,8 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
         best.0
     );
     for f in 0..frames - 2 {
-        let Some(&mid) = w.get(lag + 2 * f + 1) else {
-            break;
+        let Some(&Some(mid)) = by_tick.get(lag + 2 * f + 1) else {
+            continue;
         };
         let (lo, hi) = (jaw[f].min(jaw[f + 1]), jaw[f].max(jaw[f + 1]));
         assert!(

@@ -33,6 +33,9 @@ reader=$!
 sleep 0.5
 "$bin" demo --seconds 6 --osc 127.0.0.1:39601 2>"$work/demo.log" || { cat "$work/demo.log" >&2; exit 1; }
 wait "$reader"
+# The demo's status line names the expression and the intensity its control messages set.
+grep -Eq 'expressd: in [0-9]+/s out [0-9]+/s \| drops in-ring 0 out-ring 0 .*\| expression happy [01]\.[0-9]{2}$' "$work/demo.log" \
+  || { echo "interop: no status line with the expression in the demo's log" >&2; cat "$work/demo.log" >&2; exit 1; }
 oscdump 39602 >"$work/oscdump.txt" 2>&1 &
 dumper=$!
 sleep 0.5

@@ -72,6 +72,9 @@ pub struct Summary {
     pub latency_ms: (f64, f64),
     /// Datagrams a target refused.
     pub send_errors: u64,
+    /// Output ticks skipped because the machine stalled the synthesis thread for more than
+    /// four periods (it goes on from the present rather than bursting the backlog).
+    pub skipped_ticks: u64,
 }
 
 /// Loads the configured model and rig, or the built-in ones.
@@ -331,6 +334,7 @@ pub async fn serve(
     let status_task = if opts.status && cfg.log.status_interval_s > 0.0 {
         Some(tokio::spawn(status_loop(
             stats.clone(),
+            emotions.clone(),
             cfg.log.status_interval_s,
             stop_rx.clone(),
         )))
@@ -405,6 +409,7 @@ pub async fn serve(
         synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
         latency_ms: (p(&lat, 0.5, 1e6), p(&lat, 0.99, 1e6)),
         send_errors: stats.send_errors.load(Ordering::Relaxed),
+        skipped_ticks: stats.overruns.load(Ordering::Relaxed),
         frames_in: stats.frames_in.load(Ordering::Relaxed),
         frames_out: stats.frames_out.load(Ordering::Relaxed),
         bad: stats.bad_total(),
@@ -1186,7 +1191,12 @@ fn enc_is_vmc(e: &Encoder) -> bool {
     e.names().is_empty() || e.is_vmc()
 }
 
-async fn status_loop(stats: Arc<Stats>, every: f64, mut stop: tokio::sync::watch::Receiver<bool>) {
+async fn status_loop(
+    stats: Arc<Stats>,
+    emotions: Vec<String>,
+    every: f64,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
     let period = Duration::from_secs_f64(every);
     let (mut fin, mut fout) = (0u64, 0u64);
     let (mut lat0, mut syn0) = (stats.latency.snapshot(), stats.synth.snapshot());
@@ -1204,17 +1214,25 @@ async fn status_loop(stats: Arc<Stats>, every: f64, mut stop: tokio::sync::watch
         let ds: [u64; super::stats::BINS] = std::array::from_fn(|i| syn[i] - syn0[i]);
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
+        let (e, v) = stats.expression();
+        let expression = match emotions.get(e) {
+            Some(name) => format!("{name} {v:.2}"),
+            None => "off".to_string(),
+        };
         eprintln!(
-            "expressd: in {:.0}/s out {:.0}/s | drops ring {} late {} bad {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {}",
+            "expressd: in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | expression {}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
-            stats.drop_input_ring.load(Ordering::Relaxed) + stats.drop_output_ring.load(Ordering::Relaxed),
+            stats.drop_input_ring.load(Ordering::Relaxed),
+            stats.drop_output_ring.load(Ordering::Relaxed),
             stats.late.load(Ordering::Relaxed),
             stats.bad_total(),
             ms(percentile(&dl, 0.5)),
             ms(percentile(&dl, 0.99)),
             us(percentile(&ds, 0.99)),
             stats.send_errors.load(Ordering::Relaxed),
+            stats.overruns.load(Ordering::Relaxed),
+            expression,
         );
         fin = a;
         fout = b;

@@ -1,7 +1,7 @@
 //! Counters and latency histograms shared by the daemon's threads (atomics only: the
 //! synthesis thread updates them without locking).
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 
 /// Bins per octave (about 4.4% wide).
 const PER_OCTAVE: f64 = 16.0;
@@ -97,12 +97,24 @@ pub struct Stats {
     pub synth_cpu: Histogram,
     /// Receive-to-send latency.
     pub latency: Histogram,
+    /// The current emotion (index into the engine's emotions), for the status line.
+    pub emotion: AtomicUsize,
+    /// The current emotion's intensity (`f32` bits), for the status line.
+    pub intensity: AtomicU32,
 }
 
 impl Stats {
     /// Records a tick's synthesis cost.
     pub fn record_synth(&self, ns: u64) {
         self.synth.record(ns);
+    }
+
+    /// The current emotion's index and intensity, as the synthesis thread last set them.
+    pub fn expression(&self) -> (usize, f32) {
+        (
+            self.emotion.load(Ordering::Relaxed),
+            f32::from_bits(self.intensity.load(Ordering::Relaxed)),
+        )
     }
 
     /// All malformed datagrams.
