@@ -11,7 +11,8 @@
 //!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
-//! `cpu_dma_latency_us`) or EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) say otherwise;
+//! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) or EXPRESSD_LIVE_WAIT
+//! (its `wait`, "sleep" or "spin") say otherwise;
 //! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
 
 mod common;
@@ -52,8 +53,9 @@ fn main() {
     let (inp, outp) = (free_port(), free_port());
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
+    let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );
@@ -114,8 +116,8 @@ fn main() {
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
     println!(
-        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}{}",
-        if latency_us < 0 && synth_cpu < 0 {
+        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}{}",
+        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" {
             " (the defaults)"
         } else {
             ""

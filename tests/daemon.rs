@@ -768,15 +768,91 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
     }
 }
 
-/// The synthesis thread of this process, by name: its `/proc` status.
-fn synth_thread_status() -> Option<String> {
+/// The synthesis thread of this process, by name: its `/proc` directory.
+fn synth_thread_dir() -> Option<std::path::PathBuf> {
     for e in std::fs::read_dir("/proc/self/task").ok()? {
         let p = e.ok()?.path();
         if std::fs::read_to_string(p.join("comm")).ok()?.trim() == "expressd-synth" {
-            return std::fs::read_to_string(p.join("status")).ok();
+            return Some(p);
         }
     }
     None
+}
+
+/// The synthesis thread of this process, by name: its `/proc` status.
+fn synth_thread_status() -> Option<String> {
+    std::fs::read_to_string(synth_thread_dir()?.join("status")).ok()
+}
+
+/// Processor time the synthesis thread uses per second of wall time, over `over`.
+fn synth_thread_busy(over: Duration) -> f64 {
+    let on_cpu = |d: &std::path::Path| -> u64 {
+        std::fs::read_to_string(d.join("schedstat"))
+            .ok()
+            .and_then(|s| s.split_whitespace().next()?.parse().ok())
+            .unwrap_or(0)
+    };
+    let d = synth_thread_dir().expect("the synthesis thread");
+    let (c0, t0) = (on_cpu(&d), Instant::now());
+    std::thread::sleep(over);
+    (on_cpu(&d) - c0) as f64 * 1e-9 / t0.elapsed().as_secs_f64()
+}
+
+#[test]
+fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    for wait in ["sleep", "spin"] {
+        let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let mut c = cfg(osc.local_addr().unwrap().port());
+        c.output.rate_hz = 120.0;
+        c.realtime.wait = wait.into();
+        let daemon =
+            common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
+        let to = daemon.bound.input;
+        let take = a.neutral.clone();
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let player = std::thread::spawn(move || {
+            let opts = ReplayOptions {
+                to,
+                looping: true,
+                ..Default::default()
+            };
+            replay(&take, &opts, &st).unwrap()
+        });
+        let meter = std::thread::spawn(|| synth_thread_busy(Duration::from_millis(1500)));
+        let frames = collect_vmc(&osc, Instant::now() + Duration::from_secs(2));
+        let busy = meter.join().unwrap();
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        player.join().unwrap();
+        let s = daemon.stop();
+        eprintln!(
+            "wait = {wait:?}: synthesis thread busy {:.0}% of the time; {} frames in 2 s at 120 Hz; {} ticks skipped",
+            busy * 100.0,
+            frames.len(),
+            s.skipped_ticks
+        );
+        if wait == "spin" {
+            assert!(busy > 0.5, "spinning: busy {busy:.2} of the time");
+        } else {
+            assert!(busy < 0.2, "sleeping: busy {busy:.2} of the time");
+        }
+        assert_eq!((s.ring_drops, s.bad), (0, 0));
+        assert!(
+            frames.len() as f64 + s.skipped_ticks as f64 >= 240.0 - 4.0 && frames.len() <= 244,
+            "{} frames in 2 s",
+            frames.len()
+        );
+        let times: Vec<f32> = frames.iter().map(|f| f.1).collect();
+        assert!(
+            times.windows(2).all(|w| w[1] > w[0]),
+            "frame times increase"
+        );
+        assert!(frames
+            .iter()
+            .all(|f| f.2.len() == 52 && f.2.iter().all(|v| (0.0..=1.0).contains(v))));
+    }
 }
 
 #[test]

@@ -257,6 +257,9 @@ pub struct Realtime {
     pub cpu_dma_latency_us: i64,
     /// Pin the synthesis thread to this processor (-1 = wherever the scheduler puts it).
     pub synth_cpu: i64,
+    /// How the synthesis thread waits between ticks: "sleep", or "spin" (polls the clock, so
+    /// its processor never idles; costs that processor's whole time).
+    pub wait: String,
 }
 
 impl Default for Realtime {
@@ -264,6 +267,7 @@ impl Default for Realtime {
         Realtime {
             cpu_dma_latency_us: -1,
             synth_cpu: -1,
+            wait: "sleep".into(),
         }
     }
 }
@@ -438,6 +442,9 @@ impl Config {
                     rt.cpu_dma_latency_us
                 ),
             );
+        }
+        if let Err(e) = rt.wait.parse::<super::pipeline::Wait>() {
+            return err("realtime.wait", e);
         }
         if !(-1..1024).contains(&rt.synth_cpu) {
             return err(

@@ -223,6 +223,14 @@ pub async fn serve(
     let synth = {
         let (stats, stop) = (stats.clone(), stop.clone());
         let cpu = cfg.realtime.synth_cpu;
+        let wait: pipeline::Wait = cfg
+            .realtime
+            .wait
+            .parse()
+            .map_err(|e| Error::Usage(format!("realtime.wait: {e}")))?;
+        if wait == pipeline::Wait::Spin {
+            eprintln!("expressd: the synthesis thread polls the clock between ticks (realtime.wait = \"spin\"): its processor stays busy");
+        }
         std::thread::Builder::new()
             .name("expressd-synth".into())
             .spawn(move || {
@@ -232,7 +240,7 @@ pub async fn serve(
                         Err(e) => eprintln!("expressd: realtime.synth_cpu: {e}; it runs unpinned"),
                     }
                 }
-                pipeline::run(core, in_cons, ctl_rx, out_prod, stats, start, stop)
+                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop)
             })
             .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
     };
@@ -250,9 +258,14 @@ pub async fn serve(
         );
         let step = (cfg.resample.rate_hz / cfg.output.rate_hz).round().max(1.0) as u64;
         let delay = cfg.resample.delay_ms * 1e-3;
+        let tick = Duration::from_secs_f64(1.0 / cfg.resample.rate_hz);
         std::thread::Builder::new()
             .name("expressd-osc".into())
-            .spawn(move || send_loop(out_cons, enc, step, delay, targets, stats, start, stop))
+            .spawn(move || {
+                send_loop(
+                    out_cons, enc, step, tick, delay, targets, stats, start, stop,
+                )
+            })
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
 
@@ -1088,6 +1101,7 @@ fn send_loop(
     mut ring: impl Consumer<Item = OutFrame>,
     mut enc: Encoder,
     step: u64,
+    tick: Duration,
     delay: f64,
     targets: Arc<Mutex<Vec<SocketAddr>>>,
     stats: Arc<Stats>,
@@ -1183,9 +1197,27 @@ fn send_loop(
         if stop.load(Ordering::Relaxed) && !any {
             break;
         }
-        std::thread::sleep(Duration::from_micros(200));
+        // The synthesis thread writes a frame per tick on the grid `start + k * tick`: having
+        // sent one, wait until the next tick has had time to finish; poll only for a frame that
+        // is late. (Polling all the time woke this thread thousands of times a second, and each
+        // wake-up is a timer interrupt that may land on the synthesis thread's processor
+        // mid-tick.)
+        let now = Instant::now();
+        let wait = if any {
+            let k = (now.duration_since(start).as_secs_f64() / tick.as_secs_f64()) as u32 + 1;
+            (start + tick * k + SEND_SETTLE).saturating_duration_since(now)
+        } else {
+            SEND_POLL
+        };
+        std::thread::sleep(wait);
     }
 }
+
+/// How long after a tick's deadline the sender looks for its frame (the tick's cost is tens of
+/// microseconds).
+const SEND_SETTLE: Duration = Duration::from_micros(150);
+/// How often the sender looks again for a frame that is late.
+const SEND_POLL: Duration = Duration::from_micros(200);
 
 fn enc_is_vmc(e: &Encoder) -> bool {
     e.names().is_empty() || e.is_vmc()

@@ -1,7 +1,8 @@
 //! The synthesis thread.
 //!
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
-//! only system calls are the clocks and the sleep to the next absolute deadline. Input frames
+//! only system calls are the clocks and the sleep to the next absolute deadline (or, with
+//! `[realtime] wait = "spin"`, polling the clock to it). Input frames
 //! arrive through a `ringbuf` SPSC ring and control messages through a bounded
 //! `crossbeam-channel`, both read with non-blocking `try_` calls; weights leave through a second
 //! SPSC ring, and a full ring drops the frame and counts it (it never waits). A test proves the
@@ -476,10 +477,33 @@ pub fn thread_cpu_ns() -> u64 {
     }
 }
 
+/// How the synthesis thread waits for its next tick (`[realtime] wait`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Wait {
+    /// Sleep to the deadline: the processor may idle between ticks.
+    #[default]
+    Sleep,
+    /// Poll the clock until the deadline: the thread's processor never idles, so its caches
+    /// and the thread's place on it are kept; costs that processor's whole time.
+    Spin,
+}
+
+impl std::str::FromStr for Wait {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "sleep" => Ok(Wait::Sleep),
+            "spin" => Ok(Wait::Spin),
+            other => Err(format!("{other:?}: use \"sleep\" or \"spin\"")),
+        }
+    }
+}
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
+    wait: Wait,
     mut core: Core,
     mut input: impl Consumer<Item = InFrame>,
     control: crossbeam_channel::Receiver<Command>,
@@ -498,7 +522,14 @@ pub fn run(
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
         if deadline > now {
-            std::thread::sleep(deadline - now);
+            match wait {
+                Wait::Sleep => std::thread::sleep(deadline - now),
+                Wait::Spin => {
+                    while Instant::now() < deadline {
+                        std::hint::spin_loop();
+                    }
+                }
+            }
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
             let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;
