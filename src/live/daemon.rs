@@ -1120,6 +1120,10 @@ fn send_loop(
         let mut any = false;
         while let Some(f) = ring.try_pop() {
             any = true;
+            stats.emotion.store(f.emotion, Ordering::Relaxed);
+            stats
+                .intensity
+                .store(f.intensity.to_bits(), Ordering::Relaxed);
             // Lower output rates average the frames in between (a causal low-pass), then decimate.
             for k in 0..f.n {
                 acc[k] += f.weights[k];
@@ -1204,8 +1208,8 @@ fn send_loop(
         // mid-tick.)
         let now = Instant::now();
         let wait = if any {
-            let k = (now.duration_since(start).as_secs_f64() / tick.as_secs_f64()) as u32 + 1;
-            (start + tick * k + SEND_SETTLE).saturating_duration_since(now)
+            let k = (now.duration_since(start).as_secs_f64() / tick.as_secs_f64()).floor() + 1.0;
+            (start + tick.mul_f64(k) + SEND_SETTLE).saturating_duration_since(now)
         } else {
             SEND_POLL
         };

@@ -259,14 +259,6 @@ impl Core {
         self.engine.as_ref().map_or(&[], |e| e.emotions())
     }
 
-    /// The current emotion (index into [`Core::emotions`]) and its intensity.
-    pub fn expression(&self) -> (usize, f32) {
-        (
-            self.emotion,
-            self.intensities.get(self.emotion).copied().unwrap_or(0.0),
-        )
-    }
-
     /// The solver (for its counters).
     pub fn solver(&self) -> &Solver {
         &self.solver
@@ -542,9 +534,6 @@ pub fn run(
         while let Ok(c) = control.try_recv() {
             core.command(c);
         }
-        let (e, v) = core.expression();
-        stats.emotion.store(e, Ordering::Relaxed);
-        stats.intensity.store(v.to_bits(), Ordering::Relaxed);
         // Read the frames in place (a frame is 3 KB: no copies out of the ring).
         let mut n_in = 0;
         for f in input.iter() {

@@ -109,7 +109,7 @@ impl Stats {
         self.synth.record(ns);
     }
 
-    /// The current emotion's index and intensity, as the synthesis thread last set them.
+    /// The current emotion's index and intensity, as of the last frame the sender took.
     pub fn expression(&self) -> (usize, f32) {
         (
             self.emotion.load(Ordering::Relaxed),
