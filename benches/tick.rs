@@ -2,7 +2,8 @@
 //! (resample, head fit, expression from the patch samplers, solve) driven tick by tick on a
 //! performer take with its occlusions, one 120 Hz input frame per tick. Prints the cost per
 //! tick p50/p99/p99.9/max as the thread's own CPU time and as wall time (target p99 under
-//! 50 us), and the solver's work.
+//! 50 us), the same by kind of tick (the visible marker set changed, a solve of 5+ iterations,
+//! the rest), and the solver's work.
 //!
 //! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000;
 //! EXPRESSD_TICK_SPEED input frames per tick, default 1). Back to back, every tick finds its
@@ -43,6 +44,10 @@ fn main() {
     let mut batch = vec![InFrame::empty(); speed];
     let (mut iters, mut refs, mut last_ref) = (Vec::new(), Vec::new(), 0);
     let (mut upds, mut last_upd) = (Vec::new(), 0);
+    // Cost by kind of tick: the visible marker set changed (B^T B updated, the factor made
+    // afresh), the solve took 5 or more iterations, or neither.
+    let mut kinds: [Vec<u64>; 3] = std::array::from_fn(|_| Vec::with_capacity(frames));
+    let mut last_vis = 0;
     let paced = std::env::var("EXPRESSD_TICK_PACED").ok();
     let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
     let mut other = vec![0u64; evict_kb * 128];
@@ -89,6 +94,16 @@ fn main() {
         let c1 = thread_cpu_ns();
         wall.push(w0.elapsed().as_nanos() as u64);
         cpu.push(c1 - c0);
+        let vis = core.solver().visibility_changes();
+        let kind = if vis != last_vis {
+            0
+        } else if core.solver().iterations() >= 5 {
+            1
+        } else {
+            2
+        };
+        kinds[kind].push(c1 - c0);
+        last_vis = vis;
         let r = core.solver().refactors();
         let u = core.solver().factor_updates();
         upds.push((u - last_upd) * 1000);
@@ -119,6 +134,21 @@ fn main() {
         mean(&refs), pct(&mut refs, 0.99),
         mean(&upds), pct(&mut upds, 0.99)
     );
+    let by_kind: Vec<String> = ["visible set changed", "5+ solver iterations", "the rest"]
+        .iter()
+        .zip(kinds.iter_mut())
+        .filter(|(_, v)| !v.is_empty())
+        .map(|(name, v)| {
+            format!(
+                "{name}: n {}, p50 {:.1} p99 {:.1} max {:.1} us",
+                v.len(),
+                pct(v, 0.5),
+                pct(v, 0.99),
+                pct(v, 1.0)
+            )
+        })
+        .collect();
+    println!("  by kind of tick (thread CPU): {}", by_kind.join("; "));
     for (name, v) in [("thread CPU", &mut cpu), ("wall", &mut wall)] {
         println!(
             "  {name:>10}: p50 {:.1} us  p99 {:.1} us  p99.9 {:.1} us  max {:.1} us",
