@@ -1,4 +1,4 @@
-//! Rigid transforms and the Kabsch/Umeyama fit used to stabilise heads.
+//! Rigid transforms and the least-squares rigid fit used to stabilise heads.
 
 use nalgebra::{Matrix3, Vector3};
 
@@ -38,7 +38,7 @@ impl Rigid {
 
     /// Rotation as a unit quaternion `[x, y, z, w]`.
     pub fn quaternion(&self) -> [f64; 4] {
-        // `r` is orthonormal (from the SVD): the closed form, not the iterative projection.
+        // `r` is orthonormal (from the fit): the closed form, not the iterative projection.
         let q = nalgebra::UnitQuaternion::from_rotation_matrix(
             &nalgebra::Rotation3::from_matrix_unchecked(self.r),
         );
@@ -84,20 +84,126 @@ pub fn kabsch(from: &[[f32; 3]], to: &[[f32; 3]], weights: Option<&[f64]>) -> Op
     if !h.iter().all(|v| v.is_finite()) {
         return None;
     }
-    let svd = nalgebra::linalg::SVD::try_new(h, true, true, 1e-12, 200)?;
-    let (u, vt) = (svd.u?, svd.v_t?);
-    // Degenerate (collinear) point sets leave the rotation undetermined.
-    let s = svd.singular_values;
-    if s[1] <= 1e-9 * s[0].max(1e-300) {
+    // Horn's closed form: the rotation is the unit quaternion that is the eigenvector of the
+    // largest eigenvalue of this symmetric 4x4 matrix (always a proper rotation, so no
+    // reflection case), found by Jacobi rotations: a few hundred instructions on the stack,
+    // where a general SVD is an iterative solver many times the size.
+    let s = |r: usize, c: usize| h[(r, c)];
+    let n = [
+        [
+            s(0, 0) + s(1, 1) + s(2, 2),
+            s(1, 2) - s(2, 1),
+            s(2, 0) - s(0, 2),
+            s(0, 1) - s(1, 0),
+        ],
+        [
+            s(1, 2) - s(2, 1),
+            s(0, 0) - s(1, 1) - s(2, 2),
+            s(0, 1) + s(1, 0),
+            s(2, 0) + s(0, 2),
+        ],
+        [
+            s(2, 0) - s(0, 2),
+            s(0, 1) + s(1, 0),
+            -s(0, 0) + s(1, 1) - s(2, 2),
+            s(1, 2) + s(2, 1),
+        ],
+        [
+            s(0, 1) - s(1, 0),
+            s(2, 0) + s(0, 2),
+            s(1, 2) + s(2, 1),
+            -s(0, 0) - s(1, 1) + s(2, 2),
+        ],
+    ];
+    let (vals, vecs) = symmetric_eigen4(n);
+    let mut order = [0usize, 1, 2, 3];
+    order.sort_unstable_by(|&a, &b| vals[b].total_cmp(&vals[a]));
+    // With singular values s0 >= s1 >= s2 of `h`, the two largest eigenvalues differ by
+    // 2 (s1 + s2): when that is nothing beside the largest, the points are collinear and the
+    // rotation about their line is undetermined.
+    let (l0, l1) = (vals[order[0]], vals[order[1]]);
+    if l0 - l1 <= 2e-9 * l0.abs() {
         return None;
     }
-    let mut d = Matrix3::identity();
-    if (vt.transpose() * u.transpose()).determinant() < 0.0 {
-        d[(2, 2)] = -1.0;
+    let k = order[0];
+    let q = [vecs[0][k], vecs[1][k], vecs[2][k], vecs[3][k]];
+    let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    if norm <= 0.5 {
+        return None;
     }
-    let r = vt.transpose() * d * u.transpose();
+    let [w, x, y, z] = q.map(|v| v / norm);
+    let r = Matrix3::new(
+        1.0 - 2.0 * (y * y + z * z),
+        2.0 * (x * y - w * z),
+        2.0 * (x * z + w * y),
+        2.0 * (x * y + w * z),
+        1.0 - 2.0 * (x * x + z * z),
+        2.0 * (y * z - w * x),
+        2.0 * (x * z - w * y),
+        2.0 * (y * z + w * x),
+        1.0 - 2.0 * (x * x + y * y),
+    );
     let t = cb - r * ca;
     Some(Rigid { r, t })
+}
+
+/// Eigenvalues and eigenvectors (the columns of the second value) of a symmetric 4x4 matrix
+/// with finite entries, by cyclic Jacobi rotations. Converges quadratically: a handful of
+/// sweeps reach rounding level; the sweep cap only bounds the work.
+fn symmetric_eigen4(mut a: [[f64; 4]; 4]) -> ([f64; 4], [[f64; 4]; 4]) {
+    let mut v = [[0.0; 4]; 4];
+    for (i, row) in v.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    for _ in 0..32 {
+        let mut off = 0.0;
+        let mut all = 0.0;
+        for (p, row) in a.iter().enumerate() {
+            for (q, &x) in row.iter().enumerate() {
+                all += x * x;
+                if p != q {
+                    off += x * x;
+                }
+            }
+        }
+        if off <= 1e-30 * all {
+            break;
+        }
+        for p in 0..3 {
+            for q in p + 1..4 {
+                let apq = a[p][q];
+                if apq == 0.0 {
+                    continue;
+                }
+                // The rotation in the (p, q) plane that zeroes a[p][q]: t = tan(angle), the
+                // smaller root of t^2 + 2 theta t - 1 = 0.
+                let theta = (a[q][q] - a[p][p]) / (2.0 * apq);
+                let t = if theta.abs() > 1e150 {
+                    0.5 / theta
+                } else {
+                    theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt())
+                };
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for row in a.iter_mut() {
+                    let (x, y) = (row[p], row[q]);
+                    row[p] = c * x - s * y;
+                    row[q] = s * x + c * y;
+                }
+                for k in 0..4 {
+                    let (x, y) = (a[p][k], a[q][k]);
+                    a[p][k] = c * x - s * y;
+                    a[q][k] = s * x + c * y;
+                }
+                for row in v.iter_mut() {
+                    let (x, y) = (row[p], row[q]);
+                    row[p] = c * x - s * y;
+                    row[q] = s * x + c * y;
+                }
+            }
+        }
+    }
+    ([a[0][0], a[1][1], a[2][2], a[3][3]], v)
 }
 
 #[inline]
@@ -146,5 +252,87 @@ mod tests {
         assert!(kabsch(&line, &line, None).is_none());
         let nan = vec![[f32::NAN; 3]; 5];
         assert!(kabsch(&nan, &nan, None).is_none());
+        let same = vec![[1.0f32, 2.0, 3.0]; 5];
+        assert!(kabsch(&same, &same, None).is_none());
+    }
+
+    /// The textbook fit (SVD of the cross-covariance, the reflection case corrected).
+    fn kabsch_by_svd(from: &[[f32; 3]], to: &[[f32; 3]]) -> Rigid {
+        let n = from.len() as f64;
+        let ca = from.iter().map(|&p| v3(p)).sum::<Vector3<f64>>() / n;
+        let cb = to.iter().map(|&p| v3(p)).sum::<Vector3<f64>>() / n;
+        let mut h = Matrix3::zeros();
+        for (a, b) in from.iter().zip(to) {
+            h += (v3(*a) - ca) * (v3(*b) - cb).transpose();
+        }
+        let svd = h.svd(true, true);
+        let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+        let mut d = Matrix3::identity();
+        if (vt.transpose() * u.transpose()).determinant() < 0.0 {
+            d[(2, 2)] = -1.0;
+        }
+        let r = vt.transpose() * d * u.transpose();
+        Rigid { r, t: cb - r * ca }
+    }
+
+    #[test]
+    fn kabsch_matches_the_svd_solution() {
+        // Head-marker-like sets (spread, flat and noisy), rotations up to and past 180 degrees,
+        // and pairs no rotation fits well (where the best proper rotation is still wanted).
+        let mut rng = crate::performer::rand::Rand::new(11);
+        for case in 0..400 {
+            let k = 3 + case % 8;
+            let flat = case % 3 == 0;
+            let pts: Vec<[f32; 3]> = (0..k)
+                .map(|_| {
+                    let z = if flat { 0.0 } else { rng.f64() * 80.0 - 40.0 };
+                    [
+                        (rng.f64() * 160.0 - 80.0) as f32,
+                        (rng.f64() * 120.0 - 60.0) as f32,
+                        z as f32,
+                    ]
+                })
+                .collect();
+            let truth = Rigid {
+                r: rotation_ypr(
+                    rng.f64() * 7.0 - 3.5,
+                    rng.f64() * 3.0 - 1.5,
+                    rng.f64() * 7.0 - 3.5,
+                ),
+                t: Vector3::new(rng.f64() * 100.0, -20.0, 1400.0 + rng.f64() * 200.0),
+            };
+            let noise = if case % 4 == 1 { 30.0 } else { 0.5 };
+            let moved: Vec<[f32; 3]> = pts
+                .iter()
+                .map(|&p| {
+                    let q = truth.apply(p);
+                    [
+                        q[0] + ((rng.f64() - 0.5) * noise) as f32,
+                        q[1] + ((rng.f64() - 0.5) * noise) as f32,
+                        q[2] + ((rng.f64() - 0.5) * noise) as f32,
+                    ]
+                })
+                .collect();
+            let fit = kabsch(&pts, &moved, None).unwrap();
+            let want = kabsch_by_svd(&pts, &moved);
+            assert!((fit.r.transpose() * fit.r - Matrix3::identity()).norm() < 1e-12);
+            assert!((fit.r.determinant() - 1.0).abs() < 1e-12);
+            let cost = |t: &Rigid| -> f64 {
+                pts.iter()
+                    .zip(&moved)
+                    .map(|(&a, b)| {
+                        let q = t.r * v3(a) + t.t;
+                        (q - v3(*b)).norm_squared()
+                    })
+                    .sum()
+            };
+            // The same minimum (the rotation itself may differ where the minimum is flat).
+            let (c, w) = (cost(&fit), cost(&want));
+            assert!(c <= w * (1.0 + 1e-9) + 1e-9, "case {case}: {c} against {w}");
+            if noise < 1.0 {
+                assert!((fit.r - want.r).norm() < 1e-6, "case {case}");
+                assert!((fit.t - want.t).norm() < 1e-3, "case {case}");
+            }
+        }
     }
 }
