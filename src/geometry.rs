@@ -86,8 +86,9 @@ pub fn kabsch(from: &[[f32; 3]], to: &[[f32; 3]], weights: Option<&[f64]>) -> Op
     }
     // Horn's closed form: the rotation is the unit quaternion that is the eigenvector of the
     // largest eigenvalue of this symmetric 4x4 matrix (always a proper rotation, so no
-    // reflection case), found by Jacobi rotations: a few hundred instructions on the stack,
-    // where a general SVD is an iterative solver many times the size.
+    // reflection case), found by Jacobi rotations: about 4 KB of code and no heap, where a
+    // general SVD is an iterative solver several times that size. On the live path a tick
+    // often starts with its code out of cache, so the size matters more than the arithmetic.
     let s = |r: usize, c: usize| h[(r, c)];
     let n = [
         [
@@ -119,8 +120,8 @@ pub fn kabsch(from: &[[f32; 3]], to: &[[f32; 3]], weights: Option<&[f64]>) -> Op
     let mut order = [0usize, 1, 2, 3];
     order.sort_unstable_by(|&a, &b| vals[b].total_cmp(&vals[a]));
     // With singular values s0 >= s1 >= s2 of `h`, the two largest eigenvalues differ by
-    // 2 (s1 + s2): when that is nothing beside the largest, the points are collinear and the
-    // rotation about their line is undetermined.
+    // 2 (s1 + s2) (2 (s1 - s2) when det h < 0): when that is nothing beside the largest, the
+    // rotation is undetermined (collinear points leave the turn about their line free).
     let (l0, l1) = (vals[order[0]], vals[order[1]]);
     if l0 - l1 <= 2e-9 * l0.abs() {
         return None;
