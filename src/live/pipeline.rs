@@ -2,11 +2,11 @@
 //!
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
 //! only system calls are the clocks and the sleep to the next absolute deadline (or, with
-//! `[realtime] wait = "spin"`, polling the clock to it). Input frames
-//! arrive through a `ringbuf` SPSC ring and control messages through a bounded
-//! `crossbeam-channel`, both read with non-blocking `try_` calls; weights leave through a second
-//! SPSC ring, and a full ring drops the frame and counts it (it never waits). A test proves the
-//! allocation part with a counting allocator (`tests/no_alloc.rs`).
+//! `[realtime] wait = "spin"`, polling the clock to it). Input frames arrive through a
+//! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
+//! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
+//! drops the frame and counts it (it never waits). A test proves the allocation part with a
+//! counting allocator (`tests/no_alloc.rs`).
 //!
 //! Per tick (120 Hz on absolute deadlines, so the grid does not drift): resample the input at
 //! `now - delay`, stabilise the head on the rig's stable markers, grow each emotion's expression
