@@ -1,8 +1,8 @@
 //! The live pipeline under load: a 10-minute, 102-marker, 120 Hz take replayed at 10x into the
 //! real daemon (a separate process), OSC read back from a real socket. Prints frames in and
 //! out, drops (target 0), synthesis cost per tick p50/p99 (target p99 under 50 us),
-//! receive-to-send latency beyond the resampler delay p99 (target under 1 ms) and the daemon's
-//! peak RSS (target under 64 MB).
+//! receive-to-send latency beyond the resampler delay p99 (target under 1 ms), the daemon's peak
+//! RSS (target under 64 MB) and the CPU time its synthesis and OSC threads used.
 //!
 //! The per-tick figure depends on the machine as much as on the code, so the harness also
 //! measures the machine's noise floor just before and just after the run: a fixed amount of
@@ -66,6 +66,7 @@ fn main() {
     osc.set_read_timeout(Some(Duration::from_millis(200)))
         .unwrap();
     let log = dir.path().join("daemon.log");
+    let born = Instant::now();
     let mut daemon = Command::new(bin)
         .args(["serve", "--config"])
         .arg(&cfg_path)
@@ -107,6 +108,7 @@ fn main() {
     let wall = t0.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(300));
     peak = peak.max(status_kb(pid, "VmHWM:"));
+    let (threads, alive) = (common::thread_cpu_s(pid), born.elapsed().as_secs_f64());
     let _ = Command::new("kill")
         .args(["-TERM", &pid.to_string()])
         .status();
@@ -143,6 +145,15 @@ fn main() {
         "  OSC datagrams received: {datagrams} (60 Hz output, bundles of 2 datagrams per frame)"
     );
     println!("  peak RSS of the daemon: {:.1} MB", peak as f64 / 1024.0);
+    for (name, cpu) in threads
+        .iter()
+        .filter(|(n, _)| n == "expressd-synth" || n == "expressd-osc")
+    {
+        println!(
+            "  CPU time of the daemon's {name} thread: {cpu:.2} s in the {alive:.1} s it ran ({:.1}% of a processor)",
+            100.0 * cpu / alive
+        );
+    }
     for (when, (work, p50, p99)) in [("before", floor_before), ("after", floor_after)] {
         println!(
             "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s: CPU p50 {p50:.1} p99 {p99:.1} us"

@@ -151,3 +151,74 @@ fn synthesis_thread_tick_allocates_nothing() {
         after - before
     );
 }
+
+#[test]
+fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
+    // The whole thread, not only the tick: its rings, its control channel, its counters, its
+    // sleeps (both ways of waiting). The thread counts its own allocations from the moment it
+    // enters the loop until the loop returns.
+    use expressd::live::pipeline::{self, Command, Core, InFrame, OutFrame, Timing, Wait};
+    use ringbuf::traits::{Consumer, Producer, Split};
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+    let dir = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus_with(dir.path(), 8, 4, false, false).unwrap();
+    let model = expressd::analysis::analyze(dir.path(), &Default::default())
+        .unwrap()
+        .model;
+    let rig = expressd::rig::Rig::load(&dir.path().join("rig.json")).unwrap();
+    let take = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt001.c3d"))
+        .unwrap()
+        .take;
+    for wait in [Wait::Sleep, Wait::Spin] {
+        let core = Core::new(&rig, Some(&model), "sad", 0.8, 3, Timing::default()).unwrap();
+        let (mut in_prod, in_cons) = ringbuf::HeapRb::<InFrame>::new(64).split();
+        let (out_prod, mut out_cons) = ringbuf::HeapRb::<OutFrame>::new(256).split();
+        let (ctl_tx, ctl_rx) = crossbeam_channel::bounded(16);
+        let stats = Arc::new(expressd::live::stats::Stats::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let start = Instant::now();
+        let thread = {
+            let (stats, stop) = (stats.clone(), stop.clone());
+            std::thread::spawn(move || {
+                let before = allocations();
+                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop);
+                allocations() - before
+            })
+        };
+        // Half a second of a 120 Hz stream, an intensity change and an emotion switch.
+        let mut frame = Box::new(InFrame::empty());
+        for k in 0..60usize {
+            frame.recv_s = start.elapsed().as_secs_f64();
+            frame.frame_number = k as u32;
+            let f = k % take.frames();
+            frame.xyz[..take.markers() * 3].copy_from_slice(take.frame(f));
+            let _ = in_prod.try_push(*frame);
+            if k == 20 {
+                ctl_tx.send(Command::Intensity(0.3)).unwrap();
+            }
+            if k == 40 {
+                ctl_tx.send(Command::Expression(1)).unwrap();
+            }
+            std::thread::sleep(Duration::from_micros(8333));
+        }
+        stop.store(true, Ordering::Relaxed);
+        let allocated = thread.join().unwrap();
+        let mut outs = 0;
+        let mut live = 0;
+        while let Some(o) = out_cons.try_pop() {
+            outs += 1;
+            assert!(o.weights.iter().all(|w| w.is_finite()));
+            if o.state == pipeline::State::Live {
+                live += 1;
+            }
+        }
+        assert!(outs >= 40, "{wait:?}: only {outs} frames came out");
+        assert!(live >= 20, "{wait:?}: only {live} frames were live");
+        assert_eq!(
+            allocated, 0,
+            "{wait:?}: the synthesis thread allocated {allocated} times in {outs} ticks"
+        );
+    }
+}

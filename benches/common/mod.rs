@@ -84,6 +84,29 @@ pub fn status_kb(pid: u32, key: &str) -> u64 {
         .unwrap_or(0)
 }
 
+/// CPU time (user + system, seconds) each thread of process `pid` has used, by thread name.
+pub fn thread_cpu_s(pid: u32) -> Vec<(String, f64)> {
+    // SAFETY: sysconf has no memory arguments.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    let mut out = Vec::new();
+    let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
+        return out;
+    };
+    for e in dir.flatten() {
+        let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
+        // The name is in parentheses and may hold spaces; the fields after it are plain.
+        let (Some(a), Some(b)) = (stat.find('('), stat.rfind(')')) else {
+            continue;
+        };
+        let f: Vec<&str> = stat[b + 1..].split_whitespace().collect();
+        // utime and stime are fields 14 and 15 of stat, 12 and 13 after the name.
+        let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        out.push((stat[a + 1..b].to_string(), (t(11) + t(12)) / hz));
+    }
+    out.sort_by(|x, y| x.0.cmp(&y.0));
+    out
+}
+
 /// The daemon's closing summary line ("stopped: ...") from its log, or "(no summary)".
 pub fn summary_line(log: &str) -> String {
     log.lines()

@@ -7,7 +7,9 @@
 use super::config::Config;
 use super::mkf1::{self, Reject};
 use super::osc::{parse_control, Control, Encoder, FrameInfo};
-use super::pipeline::{self, Command, Core, InFrame, OutFrame, State, Timing, MAX_MARKERS};
+use super::pipeline::{
+    self, Command, Core, InFrame, OutFrame, RecentMedian, State, Timing, MAX_MARKERS,
+};
 use super::stats::{percentile, Stats};
 use crate::error::{Error, Result};
 use crate::model::Model;
@@ -234,6 +236,7 @@ pub async fn serve(
         std::thread::Builder::new()
             .name("expressd-synth".into())
             .spawn(move || {
+                super::realtime::tight_timer_slack();
                 if cpu >= 0 {
                     match super::realtime::pin_current_thread(cpu as usize) {
                         Ok(()) => eprintln!("expressd: synthesis thread pinned to processor {cpu}"),
@@ -262,6 +265,7 @@ pub async fn serve(
         std::thread::Builder::new()
             .name("expressd-osc".into())
             .spawn(move || {
+                super::realtime::tight_timer_slack();
                 send_loop(
                     out_cons, enc, step, tick, delay, targets, stats, start, stop,
                 )
@@ -1116,10 +1120,16 @@ fn send_loop(
     let mut last_names = Instant::now() - Duration::from_secs(2);
     let mut said_down = false;
     let mut dests: Vec<SocketAddr> = Vec::new();
+    // When frames are ready after their deadline, and how late this thread's sleeps end.
+    let mut ready = RecentMedian::new(SEND_SETTLE);
+    let mut oversleep = RecentMedian::new(Duration::ZERO);
+    let mut last_tick = None;
     loop {
         let mut any = false;
         while let Some(f) = ring.try_pop() {
             any = true;
+            last_tick = Some(f.tick);
+            ready.record(f.done_s - f.t_s);
             stats.emotion.store(f.emotion, Ordering::Relaxed);
             stats
                 .intensity
@@ -1201,27 +1211,47 @@ fn send_loop(
         if stop.load(Ordering::Relaxed) && !any {
             break;
         }
-        // The synthesis thread writes a frame per tick on the grid `start + k * tick`: having
-        // sent one, wait until the next tick has had time to finish; poll only for a frame that
-        // is late. (Polling all the time woke this thread thousands of times a second, and each
+        // The synthesis thread writes a frame per tick on the grid `start + k * tick`. Wake for
+        // the next frame that will be sent (the ones decimated away are read with it) at the
+        // time frames have lately been ready, then look again every `SEND_POLL` until it is
+        // there. (Polling all the time woke this thread thousands of times a second, and each
         // wake-up is a timer interrupt that may land on the synthesis thread's processor
         // mid-tick.)
         let now = Instant::now();
-        let wait = if any {
-            let k = (now.duration_since(start).as_secs_f64() / tick.as_secs_f64()).floor() + 1.0;
-            (start + tick.mul_f64(k) + SEND_SETTLE).saturating_duration_since(now)
-        } else {
-            SEND_POLL
+        let wait = match last_tick {
+            Some(last) => {
+                let due = start + tick.mul_f64(next_sent(last, step) as f64) + ready.get();
+                // Go to sleep early by as much as sleeps have lately run over.
+                due.checked_duration_since(now + oversleep.get()).unwrap_or(
+                    if now.duration_since(due) < SEND_LATE {
+                        SEND_POLL
+                    } else {
+                        SEND_POLL_LATE
+                    },
+                )
+            }
+            None => SEND_POLL_LATE,
         };
         std::thread::sleep(wait);
+        oversleep.record(now.elapsed().saturating_sub(wait).as_secs_f64());
     }
 }
 
-/// How long after a tick's deadline the sender looks for its frame (the tick's cost is tens of
-/// microseconds).
+/// The first tick after `last` whose frame is sent when every `step`th is (`step - 1`,
+/// `2 step - 1`, ...).
+fn next_sent(last: u64, step: u64) -> u64 {
+    let k = last + 1;
+    k + (step - 1 - k % step) % step
+}
+
+/// Where the sender looks for the first frame, after its deadline, before it has seen any.
 const SEND_SETTLE: Duration = Duration::from_micros(150);
-/// How often the sender looks again for a frame that is late.
-const SEND_POLL: Duration = Duration::from_micros(200);
+/// How often the sender looks again for a frame that is not there yet.
+const SEND_POLL: Duration = Duration::from_micros(50);
+/// Past this, a frame is late (the synthesis thread was held up): look less often.
+const SEND_LATE: Duration = Duration::from_millis(1);
+/// How often the sender looks for a late frame, or before the first.
+const SEND_POLL_LATE: Duration = Duration::from_micros(200);
 
 fn enc_is_vmc(e: &Encoder) -> bool {
     e.names().is_empty() || e.is_vmc()
@@ -1288,3 +1318,30 @@ pub const REJECT_NAMES: [Reject; 8] = [
     Reject::NotFinite,
     Reject::Labels,
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::next_sent;
+
+    #[test]
+    fn the_sender_wakes_for_the_next_frame_it_sends() {
+        // Every frame at 120 Hz out.
+        assert_eq!(next_sent(0, 1), 1);
+        assert_eq!(next_sent(41, 1), 42);
+        // 60 Hz: ticks 1, 3, 5, ... are sent; the ones between are read with them.
+        assert_eq!(next_sent(0, 2), 1);
+        assert_eq!(next_sent(1, 2), 3);
+        assert_eq!(next_sent(2, 2), 3);
+        // 30 Hz: ticks 3, 7, 11, ...
+        assert_eq!(next_sent(3, 4), 7);
+        assert_eq!(next_sent(4, 4), 7);
+        assert_eq!(next_sent(6, 4), 7);
+        assert_eq!(next_sent(7, 4), 11);
+        for step in 1..=4u64 {
+            for last in 0..40u64 {
+                let k = next_sent(last, step);
+                assert!(k > last && k - last <= step && k % step == step - 1);
+            }
+        }
+    }
+}

@@ -1,12 +1,13 @@
 //! The synthesis thread.
 //!
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
-//! only system calls are the clocks and the sleep to the next absolute deadline (or, with
-//! `[realtime] wait = "spin"`, polling the clock to it). Input frames arrive through a
+//! only system calls are the clocks and the sleep towards the next absolute deadline (short of
+//! it by as much as sleeps lately ran over, the rest polling the clock; with `[realtime] wait =
+//! "spin"`, polling all the way). Input frames arrive through a
 //! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
 //! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
-//! drops the frame and counts it (it never waits). A test proves the allocation part with a
-//! counting allocator (`tests/no_alloc.rs`).
+//! drops the frame and counts it (it never waits). Tests prove the allocation part with a
+//! counting allocator, for a tick and for the whole thread loop (`tests/no_alloc.rs`).
 //!
 //! Per tick (120 Hz on absolute deadlines, so the grid does not drift): resample the input at
 //! `now - delay`, stabilise the head on the rig's stable markers, grow each emotion's expression
@@ -81,6 +82,9 @@ pub struct OutFrame {
     pub emotion: usize,
     /// Whether the input is live, stalled (held or easing), or absent.
     pub state: State,
+    /// When the tick finished, seconds since start (NaN until the synthesis thread sets it):
+    /// the sender learns from it when frames are ready.
+    pub done_s: f64,
 }
 
 impl OutFrame {
@@ -98,6 +102,7 @@ impl OutFrame {
             intensity: 0.0,
             emotion: 0,
             state: State::Neutral,
+            done_s: f64::NAN,
         }
     }
 }
@@ -491,6 +496,49 @@ impl std::str::FromStr for Wait {
     }
 }
 
+/// The median of the last 32 durations recorded (clamped to 0..10 ms), so that one outlier
+/// does not move it: how long a thread's sleeps run over, how long after its deadline a frame
+/// is ready. Fixed size: recording allocates nothing.
+#[derive(Debug, Clone)]
+pub struct RecentMedian {
+    recent: [f64; 32],
+    n: usize,
+    next: usize,
+    median: Duration,
+}
+
+impl RecentMedian {
+    /// Empty: `get` gives `before_any` until something is recorded.
+    pub fn new(before_any: Duration) -> Self {
+        RecentMedian {
+            recent: [0.0; 32],
+            n: 0,
+            next: 0,
+            median: before_any,
+        }
+    }
+
+    /// Records one duration, seconds (not finite: ignored).
+    pub fn record(&mut self, s: f64) {
+        if !s.is_finite() {
+            return;
+        }
+        self.recent[self.next] = s.clamp(0.0, 0.01);
+        self.next = (self.next + 1) % self.recent.len();
+        self.n = (self.n + 1).min(self.recent.len());
+        let mut v = self.recent;
+        let v = &mut v[..self.n];
+        let mid = v.len() / 2;
+        let (_, m, _) = v.select_nth_unstable_by(mid, f64::total_cmp);
+        self.median = Duration::from_secs_f64(*m);
+    }
+
+    /// The median of what was recorded lately.
+    pub fn get(&self) -> Duration {
+        self.median
+    }
+}
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
@@ -506,6 +554,7 @@ pub fn run(
 ) {
     let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
     let mut out = OutFrame::empty();
+    let mut oversleep = RecentMedian::new(Duration::ZERO);
     let mut k: u64 = 0;
     let first = Instant::now().duration_since(start).as_secs_f64();
     let k0 = (first * core.timing.rate_hz).ceil() as u64;
@@ -515,7 +564,18 @@ pub fn run(
         let now = Instant::now();
         if deadline > now {
             match wait {
-                Wait::Sleep => std::thread::sleep(deadline - now),
+                Wait::Sleep => {
+                    // A sleep ends late (by the machine's wake-up latency: tens to hundreds of
+                    // microseconds; the thread's timer slack is the least there is): sleep
+                    // short by as much as sleeps have lately run over, then poll the clock.
+                    if let Some(d) = deadline.checked_duration_since(now + oversleep.get()) {
+                        std::thread::sleep(d);
+                        oversleep.record(now.elapsed().saturating_sub(d).as_secs_f64());
+                    }
+                    while Instant::now() < deadline {
+                        std::hint::spin_loop();
+                    }
+                }
                 Wait::Spin => {
                     while Instant::now() < deadline {
                         std::hint::spin_loop();
@@ -545,6 +605,7 @@ pub fn run(
         // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
         let cpu = thread_cpu_ns().saturating_sub(c0);
+        out.done_s = (t0.duration_since(start) + cost).as_secs_f64();
         stats.record_synth(cost.as_nanos() as u64);
         stats.synth_cpu.record(cpu);
         stats.ticks.fetch_add(1, Ordering::Relaxed);
@@ -552,5 +613,40 @@ pub fn run(
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
         }
         k += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn recent_median_follows_the_recent_middle_and_ignores_one_outlier() {
+        let mut m = RecentMedian::new(Duration::from_micros(150));
+        assert_eq!(m.get(), Duration::from_micros(150));
+        m.record(f64::NAN);
+        assert_eq!(m.get(), Duration::from_micros(150));
+        for us in [100.0, 300.0, 200.0] {
+            m.record(us * 1e-6);
+        }
+        assert_eq!(m.get().as_micros(), 200);
+        // One late tick among the last 32 does not move it.
+        m.record(0.5);
+        let before = m.get();
+        assert!(before <= Duration::from_micros(300), "{before:?}");
+        // The window is 32 long: after 32 of a new value, that is the median.
+        for _ in 0..32 {
+            m.record(40e-6);
+        }
+        assert_eq!(m.get().as_micros(), 40);
+        // Negative and huge durations are clamped to 0..10 ms.
+        for _ in 0..32 {
+            m.record(-1.0);
+        }
+        assert_eq!(m.get(), Duration::ZERO);
+        for _ in 0..32 {
+            m.record(5.0);
+        }
+        assert_eq!(m.get(), Duration::from_millis(10));
     }
 }

@@ -40,6 +40,15 @@ pub fn current_cpu_latency() -> Option<i32> {
     }
 }
 
+/// Makes the calling thread's sleeps end as close to their deadlines as the timer allows: by
+/// default Linux may let a sleep run up to 50 us long, to group wake-ups (the thread's timer
+/// slack); a thread on a 120 Hz deadline should not. Returns whether the kernel took it.
+pub fn tight_timer_slack() -> bool {
+    // SAFETY: PR_SET_TIMERSLACK takes its value as the second argument and reads no memory
+    // (1 ns is the smallest; 0 would mean "back to the default").
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) == 0 }
+}
+
 /// Pins the calling thread to processor `cpu`.
 pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
     if cpu >= libc::CPU_SETSIZE as usize {
@@ -66,6 +75,18 @@ pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn timer_slack_is_set_for_the_calling_thread_only() {
+        // SAFETY: PR_GET_TIMERSLACK reads no memory and returns the value.
+        let get = || unsafe { libc::prctl(libc::PR_GET_TIMERSLACK, 0, 0, 0, 0) };
+        let default = get();
+        let tight = std::thread::spawn(move || (tight_timer_slack(), get()))
+            .join()
+            .unwrap();
+        assert_eq!(tight, (true, 1));
+        assert_eq!(get(), default, "other threads keep theirs");
+    }
 
     #[test]
     fn pinning_to_a_processor_this_thread_may_use_works_and_a_missing_one_is_refused() {
