@@ -539,6 +539,12 @@ impl RecentMedian {
     }
 }
 
+/// The most the synthesis thread wakes before a deadline to poll the clock to it. It bounds the
+/// processor time polling may take (3% of one at 120 Hz) however late sleeps end: on a crowded
+/// machine they run over by milliseconds, mostly waiting for a processor, and polling longer
+/// would only crowd it more.
+pub const MAX_EARLY: Duration = Duration::from_micros(250);
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
@@ -567,8 +573,10 @@ pub fn run(
                 Wait::Sleep => {
                     // A sleep ends late (by the machine's wake-up latency: tens to hundreds of
                     // microseconds; the thread's timer slack is the least there is): sleep
-                    // short by as much as sleeps have lately run over, then poll the clock.
-                    if let Some(d) = deadline.checked_duration_since(now + oversleep.get()) {
+                    // short by as much as sleeps have lately run over, up to `MAX_EARLY`, then
+                    // poll the clock.
+                    let early = oversleep.get().min(MAX_EARLY);
+                    if let Some(d) = deadline.checked_duration_since(now + early) {
                         std::thread::sleep(d);
                         oversleep.record(now.elapsed().saturating_sub(d).as_secs_f64());
                     }
