@@ -5,7 +5,8 @@
 //! sent at least 99% of its output frames and kept latency beyond the delay p99 under 1 ms.
 //!
 //! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
-//! EXPRESSD_SCALE_MAX, default 512).
+//! EXPRESSD_SCALE_MAX, default 512; EXPRESSD_SCALE_START, the first trial's count, default 1:
+//! with EXPRESSD_SCALE_MAX the same, one trial at that count).
 
 mod common;
 
@@ -180,7 +181,7 @@ fn main() {
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!("scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores");
     let (mut good, mut bad) = (0usize, usize::MAX);
-    let mut n = 1;
+    let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
     loop {
         let o = trial(n, seconds, bin, dir.path(), model, rig, &take);
         println!(
