@@ -103,9 +103,14 @@ fn solver_frame_allocates_nothing() {
     );
 }
 
-#[test]
-fn synthesis_thread_tick_allocates_nothing() {
-    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Timing};
+/// A small performer corpus, its model and rig, and one neutral take (the directory is kept
+/// while the tests run).
+fn live_fixture() -> (
+    tempfile::TempDir,
+    expressd::model::Model,
+    expressd::rig::Rig,
+    expressd::formats::Take,
+) {
     let dir = tempfile::tempdir().unwrap();
     expressd::performer::write_corpus_with(dir.path(), 8, 4, false, false).unwrap();
     let model = expressd::analysis::analyze(dir.path(), &Default::default())
@@ -115,6 +120,13 @@ fn synthesis_thread_tick_allocates_nothing() {
     let take = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt001.c3d"))
         .unwrap()
         .take;
+    (dir, model, rig, take)
+}
+
+#[test]
+fn synthesis_thread_tick_allocates_nothing() {
+    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Timing};
+    let (_dir, model, rig, take) = live_fixture();
     let timing = Timing::default();
     let mut core = Core::new(&rig, Some(&model), "sad", 0.8, 3, timing).unwrap();
     let mut out = OutFrame::empty();
@@ -162,15 +174,7 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     use std::time::{Duration, Instant};
-    let dir = tempfile::tempdir().unwrap();
-    expressd::performer::write_corpus_with(dir.path(), 8, 4, false, false).unwrap();
-    let model = expressd::analysis::analyze(dir.path(), &Default::default())
-        .unwrap()
-        .model;
-    let rig = expressd::rig::Rig::load(&dir.path().join("rig.json")).unwrap();
-    let take = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt001.c3d"))
-        .unwrap()
-        .take;
+    let (_dir, model, rig, take) = live_fixture();
     for wait in [Wait::Sleep, Wait::Spin] {
         let core = Core::new(&rig, Some(&model), "sad", 0.8, 3, Timing::default()).unwrap();
         let (mut in_prod, in_cons) = ringbuf::HeapRb::<InFrame>::new(64).split();
