@@ -569,26 +569,19 @@ pub fn run(
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
         if deadline > now {
-            match wait {
-                Wait::Sleep => {
-                    // A sleep ends late (by the machine's wake-up latency: tens to hundreds of
-                    // microseconds; the thread's timer slack is the least there is): sleep
-                    // short by as much as sleeps have lately run over, up to `MAX_EARLY`, then
-                    // poll the clock.
-                    let early = oversleep.get().min(MAX_EARLY);
-                    if let Some(d) = deadline.checked_duration_since(now + early) {
-                        std::thread::sleep(d);
-                        oversleep.record(now.elapsed().saturating_sub(d).as_secs_f64());
-                    }
-                    while Instant::now() < deadline {
-                        std::hint::spin_loop();
-                    }
+            if wait == Wait::Sleep {
+                // A sleep ends late (by the machine's wake-up latency: tens to hundreds of
+                // microseconds; the thread's timer slack is the least there is): sleep short by
+                // as much as sleeps have lately run over, up to `MAX_EARLY`, and poll the clock
+                // the rest of the way, as `Wait::Spin` does all the way.
+                let early = oversleep.get().min(MAX_EARLY);
+                if let Some(d) = deadline.checked_duration_since(now + early) {
+                    std::thread::sleep(d);
+                    oversleep.record(now.elapsed().saturating_sub(d).as_secs_f64());
                 }
-                Wait::Spin => {
-                    while Instant::now() < deadline {
-                        std::hint::spin_loop();
-                    }
-                }
+            }
+            while Instant::now() < deadline {
+                std::hint::spin_loop();
             }
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
