@@ -436,6 +436,39 @@ pub async fn serve(
     })
 }
 
+/// Most datagrams an input reads once the daemon is stopping: those already queued on its
+/// socket when the stop came (a sender that never stops cannot hold the daemon up).
+const DRAIN: usize = 100_000;
+
+/// The next datagram on an input socket. Once `stop` changes, the datagrams already queued are
+/// still read (up to [`DRAIN`] of them, without waiting for more), so a stop loses no frame the
+/// machine had received; then `None`. Receive errors (an ICMP error from an earlier send, say)
+/// are skipped.
+async fn next_datagram(
+    sock: &tokio::net::UdpSocket,
+    buf: &mut [u8],
+    stop: &mut tokio::sync::watch::Receiver<bool>,
+    draining: &mut Option<usize>,
+) -> Option<(usize, SocketAddr)> {
+    loop {
+        if let Some(left) = draining {
+            while *left > 0 {
+                *left -= 1;
+                match sock.try_recv_from(buf) {
+                    Ok(x) => return Some(x),
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => return None,
+                    Err(_) => {}
+                }
+            }
+            return None;
+        }
+        tokio::select! {
+            r = sock.recv_from(buf) => if let Ok(x) = r { return Some(x) },
+            _ = stop.changed() => *draining = Some(DRAIN),
+        }
+    }
+}
+
 fn parse_targets(t: &[String]) -> Result<Vec<SocketAddr>> {
     t.iter()
         .map(|s| {
@@ -542,10 +575,10 @@ async fn ingest_loop(
             eprintln!("expressd: {msg} (counted from now on; said once)");
         }
     };
+    let mut draining = None;
     loop {
-        let (n, src) = tokio::select! {
-            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
-            _ = stop.changed() => break,
+        let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
+            break;
         };
         if !allowed(&cfg.input.allow, src) {
             stats.not_allowed.fetch_add(1, Ordering::Relaxed);
@@ -717,10 +750,10 @@ async fn natnet_loop(
     let mut frame = Box::new(InFrame::empty());
     let mut last: Option<u32> = None;
     let (mut said_bad, mut said_unknown) = (false, false);
+    let mut draining = None;
     loop {
-        let (n, src) = tokio::select! {
-            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
-            _ = stop.changed() => break,
+        let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
+            break;
         };
         if !allowed(&cfg.input.allow, src) {
             stats.not_allowed.fetch_add(1, Ordering::Relaxed);
@@ -1010,10 +1043,10 @@ async fn vicon_udp_loop(
     let mut frame = Box::new(InFrame::empty());
     let mut last: Option<u32> = None;
     let (mut said_wait, mut said_bad) = (false, false);
+    let mut draining = None;
     loop {
-        let (n, src) = tokio::select! {
-            r = sock.recv_from(&mut buf) => match r { Ok(x) => x, Err(_) => continue },
-            _ = stop.changed() => break,
+        let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
+            break;
         };
         if !allowed(&cfg.input.allow, src) {
             stats.not_allowed.fetch_add(1, Ordering::Relaxed);
@@ -1058,10 +1091,10 @@ async fn control_loop(
 ) {
     let mut buf = vec![0u8; 4096];
     let mut said = false;
+    let mut draining = None;
     loop {
-        let n = tokio::select! {
-            r = sock.recv_from(&mut buf) => match r { Ok((n, _)) => n, Err(_) => continue },
-            _ = stop.changed() => break,
+        let Some((n, _)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
+            break;
         };
         match parse_control(&buf[..n]) {
             Ok(list) => {
@@ -1321,7 +1354,53 @@ pub const REJECT_NAMES: [Reject; 8] = [
 
 #[cfg(test)]
 mod tests {
-    use super::next_sent;
+    use super::{next_datagram, next_sent};
+    use std::time::Duration;
+
+    #[test]
+    fn a_stopping_input_reads_what_is_already_queued_and_then_ends() {
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let sock = tokio::net::UdpSocket::bind("127.0.0.1:0").await.unwrap();
+            let to = sock.local_addr().unwrap();
+            let tx = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            let (stop_tx, mut stop) = tokio::sync::watch::channel(false);
+            let mut buf = vec![0u8; 64];
+            let mut draining = None;
+            // Running: a datagram is read as it comes.
+            tx.send_to(&[7], to).unwrap();
+            let (n, _) = next_datagram(&sock, &mut buf, &mut stop, &mut draining)
+                .await
+                .unwrap();
+            assert_eq!((n, buf[0]), (1, 7));
+            // 50 arrive, then the stop: all 50 are still read, in order, and then it ends.
+            for k in 0..50u8 {
+                tx.send_to(&[k, k], to).unwrap();
+            }
+            stop_tx.send(true).unwrap();
+            for k in 0..50u8 {
+                let got = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await;
+                assert_eq!(got.map(|(n, _)| (n, buf[0])), Some((2, k)), "datagram {k}");
+            }
+            // Nothing more queued: it ends at once rather than waiting for more.
+            let end = tokio::time::timeout(
+                Duration::from_secs(2),
+                next_datagram(&sock, &mut buf, &mut stop, &mut draining),
+            )
+            .await
+            .expect("ends without waiting");
+            assert!(end.is_none());
+            // Later datagrams are not read: the drain was of what had arrived.
+            tx.send_to(&[99], to).unwrap();
+            std::thread::sleep(Duration::from_millis(20));
+            assert!(next_datagram(&sock, &mut buf, &mut stop, &mut draining)
+                .await
+                .is_none());
+        });
+    }
 
     #[test]
     fn the_sender_wakes_for_the_next_frame_it_sends() {
