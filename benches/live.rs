@@ -7,7 +7,9 @@
 //! The per-tick figure depends on the machine as much as on the code, so the harness also
 //! measures the machine's noise floor just before and just after the run: a fixed amount of
 //! arithmetic as long as the per-frame path's warm median (EXPRESSD_LIVE_FLOOR_US, 14 us),
-//! paced at 120 Hz with sleeps as the synthesis thread is (`common::noise_floor`).
+//! paced at 120 Hz and waiting between runs as the daemon's synthesis thread is told to (its
+//! `wait`), under the same `cpu_dma_latency_us` request when the daemon holds one
+//! (`common::noise_floor`).
 //!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
@@ -48,12 +50,20 @@ fn main() {
     take.data.truncate(frames * take.markers() * 3);
     let take_path = dir.path().join("take.c3d");
     expressd::formats::write_c3d_file(&take_path, &take).unwrap();
-    let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
-    let floor_before = noise_floor(floor_us, 10.0);
     let (inp, outp) = (free_port(), free_port());
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
     let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
+    // The noise floor runs under the daemon's conditions: the same wait between ticks and,
+    // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
+    let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
+    let floor = || {
+        let held = (latency_us >= 0)
+            .then(|| expressd::live::realtime::hold_cpu_latency(latency_us as i32).ok())
+            .flatten();
+        (noise_floor(floor_us, 10.0, wait == "spin"), held.is_some())
+    };
+    let (floor_before, held_before) = floor();
     let cfg = format!(
         "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
         model.to_str().unwrap(),
@@ -114,7 +124,7 @@ fn main() {
         .status();
     let status = daemon.wait().unwrap();
     let datagrams = counter.join().unwrap();
-    let floor_after = noise_floor(floor_us, 10.0);
+    let (floor_after, held_after) = floor();
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
     println!(
@@ -154,9 +164,25 @@ fn main() {
             100.0 * cpu / alive
         );
     }
-    for (when, (work, p50, p99)) in [("before", floor_before), ("after", floor_after)] {
+    for (when, (work, p50, p99), held) in [
+        ("before", floor_before, held_before),
+        ("after", floor_after, held_after),
+    ] {
+        let floor_how = format!(
+            "{}{}",
+            if wait == "spin" {
+                "spinning"
+            } else {
+                "sleeping"
+            },
+            if held {
+                format!(", cpu_dma_latency held at {latency_us} us")
+            } else {
+                String::new()
+            }
+        );
         println!(
-            "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s: CPU p50 {p50:.1} p99 {p99:.1} us"
+            "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s, {floor_how}: CPU p50 {p50:.1} p99 {p99:.1} us"
         );
     }
 }

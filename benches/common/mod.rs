@@ -155,11 +155,11 @@ fn fixed_work(rounds: u64, buf: &mut [f64; 512]) -> f64 {
 
 /// The machine's noise floor for the per-tick figures: the thread CPU time of a fixed
 /// amount of arithmetic that takes `target_us` on a warm, quiet processor (its fastest of
-/// 200 runs back to back), run `seconds` long paced at 120 Hz with sleeps in between, as the
-/// synthesis thread is. Returns (work in µs at its fastest, p50, p99, in µs). The work never
-/// changes, so everything above its fastest time is the machine: caches and processors the
-/// sleep gave to others, interrupts, the host.
-pub fn noise_floor(target_us: f64, seconds: f64) -> (f64, f64, f64) {
+/// 200 runs back to back), run `seconds` long paced at 120 Hz, waiting between runs as the
+/// synthesis thread does: sleeping, or spinning when `spin`. Returns (work in µs at its
+/// fastest, p50, p99, in µs). The work never changes, so everything above its fastest time is
+/// the machine: caches and processors the wait gave to others, interrupts, the host.
+pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> (f64, f64, f64) {
     use expressd::live::pipeline::thread_cpu_ns;
     use std::time::{Duration, Instant};
     let mut buf = [0.0f64; 512];
@@ -184,7 +184,11 @@ pub fn noise_floor(target_us: f64, seconds: f64) -> (f64, f64, f64) {
     let start = Instant::now();
     for k in 0..n {
         let deadline = start + Duration::from_secs_f64((k + 1) as f64 / 120.0);
-        if let Some(d) = deadline.checked_duration_since(Instant::now()) {
+        if spin {
+            while Instant::now() < deadline {
+                std::hint::spin_loop();
+            }
+        } else if let Some(d) = deadline.checked_duration_since(Instant::now()) {
             std::thread::sleep(d);
         }
         let c0 = thread_cpu_ns();
