@@ -7,14 +7,15 @@
 //!
 //! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000;
 //! EXPRESSD_TICK_SPEED input frames per tick, default 1). Back to back, every tick finds its
-//! memory in cache. To see what the daemon's pacing costs: EXPRESSD_TICK_PACED=1 sleeps to each
-//! 120 Hz deadline as the daemon's thread does, EXPRESSD_TICK_PACED=spin waits for it without
-//! letting the processor idle, and EXPRESSD_TICK_EVICT_KB=N writes N KB of other memory before
-//! each tick, as other work on the processor would (4096 empties a 2 MB second-level cache).
+//! memory in cache. To see what the daemon's pacing costs, the bench waits for each 120 Hz
+//! deadline as the daemon's thread does (`Pacer`): EXPRESSD_TICK_PACED=1 as `wait = "sleep"`,
+//! EXPRESSD_TICK_PACED=spin as `wait = "spin"`. EXPRESSD_TICK_EVICT_KB=N writes N KB of other
+//! memory before each tick, as other work on the processor would (4096 empties a 2 MB
+//! second-level cache).
 
 mod common;
 
-use expressd::live::pipeline::{thread_cpu_ns, Core, InFrame, OutFrame, Timing};
+use expressd::live::pipeline::{thread_cpu_ns, Core, InFrame, OutFrame, Pacer, Timing, Wait};
 use std::time::Instant;
 
 fn pct(v: &mut [u64], q: f64) -> f64 {
@@ -49,6 +50,14 @@ fn main() {
     let mut kinds: [Vec<u64>; 3] = std::array::from_fn(|_| Vec::with_capacity(frames));
     let mut last_vis = 0;
     let paced = std::env::var("EXPRESSD_TICK_PACED").ok();
+    let mut pacer = paced.as_deref().map(|how| {
+        expressd::live::realtime::tight_timer_slack();
+        Pacer::new(if how == "spin" {
+            Wait::Spin
+        } else {
+            Wait::Sleep
+        })
+    });
     let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
     let mut other = vec![0u64; evict_kb * 128];
     let start = Instant::now();
@@ -70,16 +79,10 @@ fn main() {
                 part = (part + 1) % parts.len();
             }
         }
-        if let Some(how) = &paced {
-            let deadline = start + std::time::Duration::from_secs_f64(t);
-            if how == "spin" {
-                while Instant::now() < deadline {
-                    std::hint::spin_loop();
-                }
-            } else if let Some(d) = deadline.checked_duration_since(Instant::now()) {
-                // As the daemon's thread does: sleep to the next 120 Hz deadline between ticks.
-                std::thread::sleep(d);
-            }
+        if let Some(pacer) = &mut pacer {
+            // As the daemon's thread waits (`[realtime] wait`), keeping the core warm while it
+            // polls the clock.
+            pacer.wait_until(start + std::time::Duration::from_secs_f64(t), &core);
         }
         // One store per cache line of the other memory.
         for v in other.iter_mut().step_by(8) {

@@ -8,7 +8,7 @@ mod common;
 use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
-use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, State, Timing};
+use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Pacer, State, Timing, Wait};
 use expressd::live::replay::{replay, ReplayOptions};
 use expressd::live::resample::{ResampleParams, Resampler};
 use expressd::model::Model;
@@ -78,6 +78,49 @@ fn run_core(
         res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
     }
     res
+}
+
+#[test]
+fn keeping_the_core_warm_between_ticks_changes_no_output() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    let mut plain = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let mut warmed = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let x = run_core(&mut plain, &a.neutral, |_, _| {});
+    let y = run_core(&mut warmed, &a.neutral, |_, c| {
+        c.keep_warm();
+        c.keep_warm();
+    });
+    assert_eq!(x, y);
+    assert!(
+        x.iter().flatten().any(|&w| w > 0.05),
+        "the take moved no shape"
+    );
+}
+
+#[test]
+fn the_pacer_returns_at_its_deadline_both_ways() {
+    let a = assets();
+    let core = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    for wait in [Wait::Sleep, Wait::Spin] {
+        let mut pacer = Pacer::new(wait);
+        for ms in [1u64, 5, 9] {
+            let deadline = Instant::now() + Duration::from_millis(ms);
+            pacer.wait_until(deadline, &core);
+            let now = Instant::now();
+            assert!(now >= deadline, "{wait:?}: returned before the deadline");
+            // Generous: a loaded test machine may run the thread late, never early.
+            assert!(
+                now - deadline < Duration::from_millis(200),
+                "{wait:?}: {:?} late",
+                now - deadline
+            );
+        }
+        // A deadline already past: at once.
+        let t0 = Instant::now();
+        pacer.wait_until(t0 - Duration::from_millis(3), &core);
+        assert!(t0.elapsed() < Duration::from_millis(200));
+    }
 }
 
 #[test]

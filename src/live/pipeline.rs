@@ -326,6 +326,27 @@ impl Core {
         }
     }
 
+    /// Asks the processor to keep everything the next pushes and tick read in cache (about
+    /// 100 KB at 10x). A thread polling the clock to its next tick calls this every
+    /// [`WARM_EVERY`]: whatever else runs on the processor's core between ticks then cannot
+    /// leave the tick to start cold. A hint: no effect on results; allocates nothing.
+    pub fn keep_warm(&self) {
+        use crate::prefetch::prefetch_slice;
+        self.resampler.keep_warm();
+        prefetch_slice(&self.frame);
+        prefetch_slice(&self.face);
+        prefetch_slice(&self.offset);
+        prefetch_slice(&self.rig_neutral);
+        prefetch_slice(&self.model_to_rig);
+        prefetch_slice(&self.last_weights);
+        prefetch_slice(&self.intensities);
+        prefetch_slice(&self.arrivals);
+        if let Some(e) = &self.engine {
+            e.keep_warm(&self.intensities);
+        }
+        self.solver.keep_warm();
+    }
+
     /// One output frame at time `t` (seconds since start). Allocates nothing.
     pub fn tick(&mut self, tick: u64, t: f64, out: &mut OutFrame) {
         // The solve comes last and reads the most memory: start bringing it in now, while the
@@ -545,6 +566,61 @@ impl RecentMedian {
 /// would only crowd it more.
 pub const MAX_EARLY: Duration = Duration::from_micros(250);
 
+/// How often a thread polling the clock to its next tick asks for the tick's memory again
+/// ([`Core::keep_warm`]). Each time costs about a microsecond of a processor the thread holds
+/// anyway.
+pub const WARM_EVERY: Duration = Duration::from_micros(200);
+
+/// Waits for the synthesis thread's deadlines as `[realtime] wait` says, keeping the core's
+/// memory in cache while it polls. Allocates nothing.
+#[derive(Debug, Clone)]
+pub struct Pacer {
+    wait: Wait,
+    oversleep: RecentMedian,
+}
+
+impl Pacer {
+    /// A pacer that waits as `wait` says.
+    pub fn new(wait: Wait) -> Self {
+        Pacer {
+            wait,
+            oversleep: RecentMedian::new(Duration::ZERO),
+        }
+    }
+
+    /// Returns at `deadline` (at once if it has passed). With [`Wait::Sleep`], sleeps short of
+    /// it by as much as sleeps have lately run over (a sleep ends late by the machine's wake-up
+    /// latency: tens to hundreds of microseconds; the thread's timer slack is the least there
+    /// is), up to [`MAX_EARLY`], and polls the clock the rest of the way, as [`Wait::Spin`]
+    /// does all the way. While polling, it calls `core.keep_warm()` every [`WARM_EVERY`].
+    pub fn wait_until(&mut self, deadline: Instant, core: &Core) {
+        let now = Instant::now();
+        if deadline <= now {
+            return;
+        }
+        if self.wait == Wait::Sleep {
+            let early = self.oversleep.get().min(MAX_EARLY);
+            if let Some(d) = deadline.checked_duration_since(now + early) {
+                std::thread::sleep(d);
+                self.oversleep
+                    .record(now.elapsed().saturating_sub(d).as_secs_f64());
+            }
+        }
+        let mut warm_at = Instant::now();
+        loop {
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            if now >= warm_at {
+                core.keep_warm();
+                warm_at = now + WARM_EVERY;
+            }
+            std::hint::spin_loop();
+        }
+    }
+}
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
@@ -560,7 +636,7 @@ pub fn run(
 ) {
     let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
     let mut out = OutFrame::empty();
-    let mut oversleep = RecentMedian::new(Duration::ZERO);
+    let mut pacer = Pacer::new(wait);
     let mut k: u64 = 0;
     let first = Instant::now().duration_since(start).as_secs_f64();
     let k0 = (first * core.timing.rate_hz).ceil() as u64;
@@ -569,20 +645,7 @@ pub fn run(
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
         if deadline > now {
-            if wait == Wait::Sleep {
-                // A sleep ends late (by the machine's wake-up latency: tens to hundreds of
-                // microseconds; the thread's timer slack is the least there is): sleep short by
-                // as much as sleeps have lately run over, up to `MAX_EARLY`, and poll the clock
-                // the rest of the way, as `Wait::Spin` does all the way.
-                let early = oversleep.get().min(MAX_EARLY);
-                if let Some(d) = deadline.checked_duration_since(now + early) {
-                    std::thread::sleep(d);
-                    oversleep.record(now.elapsed().saturating_sub(d).as_secs_f64());
-                }
-            }
-            while Instant::now() < deadline {
-                std::hint::spin_loop();
-            }
+            pacer.wait_until(deadline, &core);
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
             let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;

@@ -243,6 +243,33 @@ impl Solver {
         prefetch_slice(&self.cs_start);
     }
 
+    /// Asks the processor to keep everything the next frame's solve reads in cache: what
+    /// [`Solver::prefetch`] brings in, and the head fit's markers and the solve's vectors too.
+    /// For a thread polling the clock to its next tick (see `live::pipeline::Pacer`). A hint:
+    /// no effect on results; allocates nothing.
+    pub fn keep_warm(&self) {
+        self.prefetch();
+        self.stab.keep_warm();
+        prefetch_slice(&self.idx);
+        prefetch_slice(&self.visible);
+        prefetch_slice(&self.d);
+        prefetch_slice(&self.g);
+        prefetch_slice(&self.w);
+        prefetch_slice(&self.state);
+        prefetch_slice(&self.grad);
+        prefetch_slice(&self.diag);
+        prefetch_slice(&self.inv_hd);
+        prefetch_slice(&self.rhs);
+        prefetch_slice(&self.sol);
+        prefetch_slice(&self.chol_inv);
+        prefetch_slice(&self.chol_free);
+        prefetch_slice(&self.free);
+        prefetch_slice(&self.target);
+        prefetch_slice(&self.in_chol);
+        prefetch_slice(&self.order);
+        prefetch_slice(&self.w_rig);
+    }
+
     /// The current weights (rig shape order).
     pub fn weights(&self) -> &[f64] {
         &self.w_rig

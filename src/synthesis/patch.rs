@@ -191,6 +191,25 @@ impl PatchSampler {
         self.search(self.per_frame);
     }
 
+    /// Asks the processor to keep what the next frames read in cache: the current patch, the
+    /// boundary being matched, and the source windows of the candidates the next two frames'
+    /// shares of the search compare (a hint: no effect on results; allocates nothing).
+    pub fn keep_warm(&self) {
+        use crate::prefetch::prefetch_slice;
+        prefetch_slice(&self.cur);
+        prefetch_slice(&self.tail);
+        let d = self.dims;
+        let w = self.p.boundary * d;
+        let end = (self.scan + 2 * self.per_frame).min(self.candidates.len());
+        let next = &self.candidates[self.scan.min(end)..end];
+        prefetch_slice(next);
+        for &s in next {
+            if let Some(src) = self.source.get(s as usize * d..s as usize * d + w) {
+                prefetch_slice(src);
+            }
+        }
+    }
+
     fn lay_first(&mut self, start: u32) {
         let d = self.dims;
         let s = start as usize * d;
