@@ -58,9 +58,11 @@ fn main() {
     // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
     let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
     let floor = || {
-        let held = (latency_us >= 0)
-            .then(|| expressd::live::realtime::hold_cpu_latency(latency_us as i32).ok())
-            .flatten();
+        let held = if latency_us >= 0 {
+            expressd::live::realtime::hold_cpu_latency(latency_us as i32).ok()
+        } else {
+            None
+        };
         (noise_floor(floor_us, 10.0, wait == "spin"), held.is_some())
     };
     let (floor_before, held_before) = floor();
@@ -168,19 +170,15 @@ fn main() {
         ("before", floor_before, held_before),
         ("after", floor_after, held_after),
     ] {
-        let floor_how = format!(
-            "{}{}",
-            if wait == "spin" {
-                "spinning"
-            } else {
-                "sleeping"
-            },
-            if held {
-                format!(", cpu_dma_latency held at {latency_us} us")
-            } else {
-                String::new()
-            }
-        );
+        let mut floor_how = if wait == "spin" {
+            "spinning"
+        } else {
+            "sleeping"
+        }
+        .to_string();
+        if held {
+            floor_how += &format!(", cpu_dma_latency held at {latency_us} us");
+        }
         println!(
             "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s, {floor_how}: CPU p50 {p50:.1} p99 {p99:.1} us"
         );

@@ -34,14 +34,6 @@ pub struct Stabiliser {
 }
 
 impl Stabiliser {
-    /// Asks the processor to keep the fit's markers in cache (a hint: no effect on results).
-    pub fn keep_warm(&self) {
-        crate::prefetch::prefetch_slice(&self.indices);
-        crate::prefetch::prefetch_slice(&self.reference);
-        crate::prefetch::prefetch_slice(&self.from);
-        crate::prefetch::prefetch_slice(&self.to);
-    }
-
     /// A stabiliser for stable markers at `indices`, with their reference positions.
     pub fn new(indices: Vec<usize>, reference: Vec<[f32; 3]>) -> Self {
         let n = indices.len();
@@ -51,6 +43,14 @@ impl Stabiliser {
             from: vec![[0.0; 3]; n],
             to: vec![[0.0; 3]; n],
         }
+    }
+
+    /// Asks the processor to keep the fit's markers in cache (a hint: no effect on results).
+    pub fn keep_warm(&self) {
+        crate::prefetch::prefetch_slice(&self.indices);
+        crate::prefetch::prefetch_slice(&self.reference);
+        crate::prefetch::prefetch_slice(&self.from);
+        crate::prefetch::prefetch_slice(&self.to);
     }
 
     /// Reference positions of the stable markers.

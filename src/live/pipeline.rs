@@ -328,8 +328,9 @@ impl Core {
 
     /// Asks the processor to keep everything the next pushes and tick read in cache (about
     /// 100 KB at 10x). A thread polling the clock to its next tick calls this every
-    /// [`WARM_EVERY`]: whatever else runs on the processor's core between ticks then cannot
-    /// leave the tick to start cold. A hint: no effect on results; allocates nothing.
+    /// [`WARM_EVERY`], so that what else runs on the processor's core between ticks leaves
+    /// less of it out of cache (the tick still starts cold when the host takes the processor
+    /// away for longer). A hint: no effect on results; allocates nothing.
     pub fn keep_warm(&self) {
         use crate::prefetch::prefetch_slice;
         self.resampler.keep_warm();
