@@ -13,8 +13,9 @@
 //!
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
-//! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`) or EXPRESSD_LIVE_WAIT
-//! (its `wait`, "sleep" or "spin") say otherwise;
+//! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`), EXPRESSD_LIVE_WAIT
+//! (its `wait`, "sleep" or "spin") or EXPRESSD_LIVE_REHEARSE_US (its `rehearse_us`, 150; 0 for
+//! no rehearsal) say otherwise;
 //! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
 
 mod common;
@@ -54,6 +55,7 @@ fn main() {
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
     let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
+    let rehearse_us: i64 = common::env_or("EXPRESSD_LIVE_REHEARSE_US", 150);
     // The noise floor runs under the daemon's conditions: the same wait between ticks and,
     // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
     let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
@@ -67,7 +69,7 @@ fn main() {
     };
     let (floor_before, held_before) = floor();
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\nrehearse_us = {rehearse_us}\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );
@@ -130,8 +132,8 @@ fn main() {
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
     println!(
-        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}{}",
-        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" {
+        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}, rehearse_us = {rehearse_us}{}",
+        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" && rehearse_us == 150 {
             " (the defaults)"
         } else {
             ""

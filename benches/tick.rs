@@ -9,13 +9,17 @@
 //! EXPRESSD_TICK_SPEED input frames per tick, default 1). Back to back, every tick finds its
 //! memory in cache. To see what the daemon's pacing costs, the bench waits for each 120 Hz
 //! deadline as the daemon's thread does (`Pacer`): EXPRESSD_TICK_PACED=1 as `wait = "sleep"`,
-//! EXPRESSD_TICK_PACED=spin as `wait = "spin"`. EXPRESSD_TICK_EVICT_KB=N writes N KB of other
+//! EXPRESSD_TICK_PACED=spin as `wait = "spin"`, each tick rehearsed before its deadline as the
+//! daemon's `[realtime] rehearse_us` does (EXPRESSD_TICK_REHEARSE_US, default 150; 0 for none;
+//! the rehearsals' own cost is printed apart). EXPRESSD_TICK_EVICT_KB=N writes N KB of other
 //! memory before each tick, as other work on the processor would (4096 empties a 2 MB
 //! second-level cache).
 
 mod common;
 
-use expressd::live::pipeline::{thread_cpu_ns, Core, InFrame, OutFrame, Pacer, Timing, Wait};
+use expressd::live::pipeline::{
+    thread_cpu_ns, Core, InFrame, OutFrame, Pacer, Rehearsal, Timing, Wait,
+};
 use std::time::Instant;
 
 fn pct(v: &mut [u64], q: f64) -> f64 {
@@ -58,6 +62,12 @@ fn main() {
             Wait::Sleep
         })
     });
+    // Paced, each tick is rehearsed as the daemon's `[realtime] rehearse_us` does (150 us
+    // before the deadline by default; EXPRESSD_TICK_REHEARSE_US=0 for none).
+    let rehearse_us: u64 = common::env_or("EXPRESSD_TICK_REHEARSE_US", 150);
+    let mut rehearsal = (pacer.is_some() && rehearse_us > 0)
+        .then(|| Rehearsal::new(&core, std::time::Duration::from_micros(rehearse_us)));
+    let mut rehearsal_cpu = Vec::with_capacity(frames);
     let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
     let mut other = vec![0u64; evict_kb * 128];
     let start = Instant::now();
@@ -82,7 +92,23 @@ fn main() {
         if let Some(pacer) = &mut pacer {
             // As the daemon's thread waits (`[realtime] wait`), keeping the core warm while it
             // polls the clock.
-            pacer.wait_until(start + std::time::Duration::from_secs_f64(t), &core);
+            let deadline = start + std::time::Duration::from_secs_f64(t);
+            match rehearsal.as_mut() {
+                Some(r) => {
+                    let cpu =
+                        pacer.wait_rehearsing(deadline, &core, r, k as u64, t + 0.0105, |r| {
+                            for f in &batch {
+                                r.push(f);
+                            }
+                        });
+                    match cpu {
+                        Some(c) => rehearsal_cpu.push(c),
+                        // Too late to rehearse: the twin gets the frames all the same.
+                        None => batch.iter().for_each(|f| r.push(f)),
+                    }
+                }
+                None => pacer.wait_until(deadline, &core),
+            }
         }
         // One store per cache line of the other memory.
         for v in other.iter_mut().step_by(8) {
@@ -127,6 +153,10 @@ fn main() {
             None => "back to back".to_string(),
             Some("spin") => "paced at 120 Hz, spinning".to_string(),
             Some(_) => "paced at 120 Hz, sleeping".to_string(),
+        } + &match &rehearsal {
+            Some(r) => format!(", each tick rehearsed {} us before its deadline", r.lead().as_micros()),
+            None if pacer.is_some() => ", no rehearsal".to_string(),
+            None => String::new(),
         },
         if evict_kb > 0 { format!(", {evict_kb} KB of other memory written before each tick") } else { String::new() }
     );
@@ -152,6 +182,14 @@ fn main() {
         })
         .collect();
     println!("  by kind of tick (thread CPU): {}", by_kind.join("; "));
+    if !rehearsal_cpu.is_empty() {
+        println!(
+            "  rehearsals (thread CPU, before the deadline, not in the figures below): {} of {frames} ticks, p50 {:.1} us  p99 {:.1} us",
+            rehearsal_cpu.len(),
+            pct(&mut rehearsal_cpu, 0.5),
+            pct(&mut rehearsal_cpu, 0.99)
+        );
+    }
     for (name, v) in [("thread CPU", &mut cpu), ("wall", &mut wall)] {
         println!(
             "  {name:>10}: p50 {:.1} us  p99 {:.1} us  p99.9 {:.1} us  max {:.1} us",

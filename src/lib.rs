@@ -30,6 +30,7 @@ pub mod performer;
 pub mod plot;
 mod prefetch;
 pub mod rig;
+mod scratch;
 pub mod shapes;
 pub mod stabilise;
 pub mod synthesis;

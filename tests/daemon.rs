@@ -8,7 +8,9 @@ mod common;
 use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
-use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Pacer, State, Timing, Wait};
+use expressd::live::pipeline::{
+    Command, Core, InFrame, OutFrame, Pacer, Rehearsal, State, Timing, Wait,
+};
 use expressd::live::replay::{replay, ReplayOptions};
 use expressd::live::resample::{ResampleParams, Resampler};
 use expressd::model::Model;
@@ -92,6 +94,71 @@ fn keeping_the_core_warm_between_ticks_changes_no_output() {
         c.keep_warm();
     });
     assert_eq!(x, y);
+    assert!(
+        x.iter().flatten().any(|&w| w > 0.05),
+        "the take moved no shape"
+    );
+}
+
+#[test]
+fn rehearsing_each_tick_on_a_twin_changes_no_output() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    let mut plain = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let mut real = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let mut r = Rehearsal::new(&real, Duration::from_micros(100));
+    let mut pacer = Pacer::new(Wait::Spin);
+    let x = run_core(&mut plain, &a.neutral, |k, c| {
+        if k == 300 {
+            c.command(Command::Intensity(0.2));
+        }
+    });
+    let (mut rehearsed, mut same) = (0, 0);
+    let mut f = InFrame::empty();
+    let mut out = OutFrame::empty();
+    let mut y = Vec::new();
+    for k in 0..a.neutral.frames() {
+        let t = k as f64 / 120.0;
+        f.recv_s = t;
+        f.capture_us = 0;
+        f.frame_number = k as u32;
+        f.xyz[..a.neutral.markers() * 3].copy_from_slice(a.neutral.frame(k));
+        // As the thread does: the twin is given the frame before its rehearsal, the core at
+        // the deadline; commands reach both at the deadline.
+        let deadline = Instant::now() + Duration::from_micros(180);
+        let was = pacer
+            .wait_rehearsing(deadline, &real, &mut r, k as u64, t, |r| r.push(&f))
+            .is_some();
+        if was {
+            rehearsed += 1;
+        } else {
+            r.push(&f);
+        }
+        real.push(&f);
+        if k == 300 {
+            real.command(Command::Intensity(0.2));
+            r.command(Command::Intensity(0.2));
+        }
+        real.tick(k as u64, t, &mut out);
+        // Before the command, the twin was in the core's state: its rehearsal was this tick.
+        if was && k < 300 {
+            assert_eq!(r.output().weights, out.weights, "tick {k}");
+            same += 1;
+        }
+        y.push(
+            out.weights[..out.n]
+                .iter()
+                .map(|&w| w as f64)
+                .collect::<Vec<_>>(),
+        );
+    }
+    assert_eq!(x, y);
+    assert!(
+        rehearsed * 2 > a.neutral.frames(),
+        "only {rehearsed} of {} ticks were rehearsed",
+        a.neutral.frames()
+    );
+    assert!(same > 150, "only {same} rehearsals compared");
     assert!(
         x.iter().flatten().any(|&w| w > 0.05),
         "the take moved no shape"

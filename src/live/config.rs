@@ -260,6 +260,9 @@ pub struct Realtime {
     /// How the synthesis thread waits between ticks: "sleep", or "spin" (polls the clock, so
     /// its processor never idles; costs that processor's whole time).
     pub wait: String,
+    /// Rehearse each tick this many microseconds before its deadline on a twin of the core, so
+    /// the tick itself finds its code and memory ready (0 = no rehearsal).
+    pub rehearse_us: i64,
 }
 
 impl Default for Realtime {
@@ -268,6 +271,7 @@ impl Default for Realtime {
             cpu_dma_latency_us: -1,
             synth_cpu: -1,
             wait: "sleep".into(),
+            rehearse_us: 150,
         }
     }
 }
@@ -445,6 +449,16 @@ impl Config {
         }
         if let Err(e) = rt.wait.parse::<super::pipeline::Wait>() {
             return err("realtime.wait", e);
+        }
+        let half_tick_us = 0.5e6 / self.resample.rate_hz;
+        if !(0..=2000).contains(&rt.rehearse_us) || rt.rehearse_us as f64 >= half_tick_us {
+            return err(
+                "realtime.rehearse_us",
+                format!(
+                    "{}: use 0 (no rehearsal) or microseconds up to 2000 and under half a tick ({half_tick_us:.0} us at resample.rate_hz = {})",
+                    rt.rehearse_us, self.resample.rate_hz
+                ),
+            );
         }
         if !(-1..1024).contains(&rt.synth_cpu) {
             return err(

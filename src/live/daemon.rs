@@ -70,6 +70,9 @@ pub struct Summary {
     pub synth_us: (f64, f64),
     /// Synthesis CPU time per tick, p50 and p99, microseconds.
     pub synth_cpu_us: (f64, f64),
+    /// CPU time of each tick's rehearsal before its deadline, p50 and p99, microseconds (NaN
+    /// with no rehearsal).
+    pub rehearsal_cpu_us: (f64, f64),
     /// Receive-to-send latency beyond the resampling delay, p50 and p99, milliseconds.
     pub latency_ms: (f64, f64),
     /// Datagrams a target refused.
@@ -233,6 +236,12 @@ pub async fn serve(
         if wait == pipeline::Wait::Spin {
             eprintln!("expressd: the synthesis thread polls the clock between ticks (realtime.wait = \"spin\"): its processor stays busy");
         }
+        let rehearsal = (cfg.realtime.rehearse_us > 0).then(|| {
+            pipeline::Rehearsal::new(
+                &core,
+                Duration::from_micros(cfg.realtime.rehearse_us as u64),
+            )
+        });
         std::thread::Builder::new()
             .name("expressd-synth".into())
             .spawn(move || {
@@ -243,7 +252,9 @@ pub async fn serve(
                         Err(e) => eprintln!("expressd: realtime.synth_cpu: {e}; it runs unpinned"),
                     }
                 }
-                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop)
+                pipeline::run(
+                    wait, core, rehearsal, in_cons, ctl_rx, out_prod, stats, start, stop,
+                )
             })
             .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
     };
@@ -418,12 +429,14 @@ pub async fn serve(
         stats.latency.snapshot(),
         stats.synth_cpu.snapshot(),
     );
+    let reh = stats.rehearsal_cpu.snapshot();
     let p = |c: &[u64; super::stats::BINS], q: f64, scale: f64| {
         percentile(c, q).map_or(f64::NAN, |v| v / scale)
     };
     Ok(Summary {
         synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
         synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
+        rehearsal_cpu_us: (p(&reh, 0.5, 1e3), p(&reh, 0.99, 1e3)),
         latency_ms: (p(&lat, 0.5, 1e6), p(&lat, 0.99, 1e6)),
         send_errors: stats.send_errors.load(Ordering::Relaxed),
         skipped_ticks: stats.overruns.load(Ordering::Relaxed),

@@ -3,7 +3,9 @@
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
 //! only system calls are the clocks and the sleep towards the next absolute deadline (short of
 //! it by as much as sleeps lately ran over, the rest polling the clock; with `[realtime] wait =
-//! "spin"`, polling all the way). Input frames arrive through a
+//! "spin"`, polling all the way). The same holds for each tick's rehearsal on a twin of the
+//! core shortly before the deadline ([`Rehearsal`], `[realtime] rehearse_us`), which readies
+//! the tick's code and memory and leaves its results unchanged. Input frames arrive through a
 //! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
 //! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
 //! drops the frame and counts it (it never waits). Tests prove the allocation part with a
@@ -160,7 +162,9 @@ impl Default for Timing {
 }
 
 /// Everything one tick needs, preallocated. Deterministic: the same inputs and commands give
-/// the same output, which is how the tests drive it without threads.
+/// the same output, which is how the tests drive it without threads. A clone is an independent
+/// core in the same state (what [`Rehearsal`] runs).
+#[derive(Clone)]
 pub struct Core {
     timing: Timing,
     resampler: Resampler,
@@ -607,6 +611,40 @@ impl Pacer {
                     .record(now.elapsed().saturating_sub(d).as_secs_f64());
             }
         }
+        Self::poll_until(deadline, core);
+    }
+
+    /// As [`Pacer::wait_until`], running a rehearsal of tick `tick` (at time `t`) `r.lead()`
+    /// before `deadline`: waits to then, lets `feed` give the twin the frames that have
+    /// arrived, runs the twin's tick, asks for the core's memory again and polls the clock the
+    /// rest of the way (it never sleeps after the rehearsal). When less than the lead is left,
+    /// it only waits. Returns the rehearsal's CPU time, nanoseconds, when there was one.
+    pub fn wait_rehearsing(
+        &mut self,
+        deadline: Instant,
+        core: &Core,
+        r: &mut Rehearsal,
+        tick: u64,
+        t: f64,
+        feed: impl FnOnce(&mut Rehearsal),
+    ) -> Option<u64> {
+        let at = deadline.checked_sub(r.lead).unwrap_or(deadline);
+        if Instant::now() >= at {
+            self.wait_until(deadline, core);
+            return None;
+        }
+        self.wait_until(at, core);
+        let c0 = thread_cpu_ns();
+        feed(r);
+        r.twin.tick(tick, t, &mut r.out);
+        let cpu = thread_cpu_ns().saturating_sub(c0);
+        core.keep_warm();
+        Self::poll_until(deadline, core);
+        Some(cpu)
+    }
+
+    /// Polls the clock to `deadline`, calling `core.keep_warm()` every [`WARM_EVERY`].
+    fn poll_until(deadline: Instant, core: &Core) {
         let mut warm_at = Instant::now();
         loop {
             let now = Instant::now();
@@ -622,12 +660,60 @@ impl Pacer {
     }
 }
 
+/// A rehearsal of each tick shortly before its deadline (`[realtime] rehearse_us`): a twin of
+/// the core (a clone, in the same state) gets the same frames and commands and runs the same
+/// tick first, its output thrown away, so that the real tick finds its code, the processor's
+/// branch history and its memory ready. The real core's results are unchanged by it: the
+/// twin shares nothing with it. Costs a second tick's processor time, spent while the thread
+/// would be waiting. Allocates nothing after [`Rehearsal::new`].
+pub struct Rehearsal {
+    twin: Core,
+    out: OutFrame,
+    lead: Duration,
+}
+
+impl Rehearsal {
+    /// A rehearsal `lead` before each deadline, with a twin of `core` as it is now (call it
+    /// before the first tick: cloning allocates).
+    pub fn new(core: &Core, lead: Duration) -> Self {
+        Rehearsal {
+            twin: core.clone(),
+            out: OutFrame::empty(),
+            lead,
+        }
+    }
+
+    /// How long before each deadline the rehearsal runs.
+    pub fn lead(&self) -> Duration {
+        self.lead
+    }
+
+    /// Gives the twin a frame; give it every frame the core gets, in the same order.
+    pub fn push(&mut self, f: &InFrame) {
+        self.twin.push(f);
+    }
+
+    /// The output of the last rehearsed tick (the same as the tick's own when the twin had the
+    /// same frames and commands).
+    pub fn output(&self) -> &OutFrame {
+        &self.out
+    }
+
+    /// Gives the twin a control message the core gets.
+    pub fn command(&mut self, c: Command) {
+        self.twin.command(c);
+    }
+}
+
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
-/// and control without waiting, writing output without waiting.
+/// and control without waiting, writing output without waiting. With a `rehearsal`, each tick
+/// is rehearsed by its twin `rehearsal.lead()` before the deadline, on the frames in the ring
+/// by then (they stay in the ring for the tick itself).
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     wait: Wait,
     mut core: Core,
+    mut rehearsal: Option<Rehearsal>,
     mut input: impl Consumer<Item = InFrame>,
     control: crossbeam_channel::Receiver<Command>,
     mut output: impl Producer<Item = OutFrame>,
@@ -643,10 +729,26 @@ pub fn run(
     let k0 = (first * core.timing.rate_hz).ceil() as u64;
     while !stop.load(Ordering::Relaxed) {
         let tick = k0 + k;
+        let t = tick as f64 / core.timing.rate_hz;
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
+        // Frames at the front of the ring the twin has already been given.
+        let mut rehearsed = 0;
         if deadline > now {
-            pacer.wait_until(deadline, &core);
+            match rehearsal.as_mut() {
+                Some(r) => {
+                    let cpu = pacer.wait_rehearsing(deadline, &core, r, tick, t, |r| {
+                        for f in input.iter() {
+                            r.push(f);
+                            rehearsed += 1;
+                        }
+                    });
+                    if let Some(cpu) = cpu {
+                        stats.rehearsal_cpu.record(cpu);
+                    }
+                }
+                None => pacer.wait_until(deadline, &core),
+            }
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
             let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;
@@ -658,15 +760,23 @@ pub fn run(
         let c0 = thread_cpu_ns();
         while let Ok(c) = control.try_recv() {
             core.command(c);
+            if let Some(r) = rehearsal.as_mut() {
+                r.command(c);
+            }
         }
         // Read the frames in place (a frame is 3 KB: no copies out of the ring).
         let mut n_in = 0;
         for f in input.iter() {
             core.push(f);
+            if n_in >= rehearsed {
+                if let Some(r) = rehearsal.as_mut() {
+                    r.push(f);
+                }
+            }
             n_in += 1;
         }
         input.skip(n_in);
-        core.tick(tick, tick as f64 / core.timing.rate_hz, &mut out);
+        core.tick(tick, t, &mut out);
         // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
         let cpu = thread_cpu_ns().saturating_sub(c0);

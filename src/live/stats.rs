@@ -95,6 +95,8 @@ pub struct Stats {
     pub synth: Histogram,
     /// Synthesis CPU time per tick (the thread's own cost).
     pub synth_cpu: Histogram,
+    /// CPU time of each tick's rehearsal (`[realtime] rehearse_us`), spent before the deadline.
+    pub rehearsal_cpu: Histogram,
     /// Receive-to-send latency.
     pub latency: Histogram,
     /// The current emotion (index into the engine's emotions), for the status line.

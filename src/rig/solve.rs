@@ -21,6 +21,7 @@
 use super::Rig;
 use crate::geometry::Rigid;
 use crate::prefetch::prefetch_slice;
+use crate::scratch::Scratch;
 use crate::stabilise::Stabiliser;
 
 /// Regularisation and iteration settings.
@@ -102,7 +103,7 @@ pub struct Solver {
     chol: Vec<f64>,
     /// Reciprocals of the factor's diagonal.
     chol_inv: Vec<f64>,
-    chol_free: Vec<usize>,
+    chol_free: Scratch<usize>,
     chol_gen: u64,
     chol_valid: bool,
     /// Deletions/insertions applied to the factor since it was last computed afresh.
@@ -114,8 +115,8 @@ pub struct Solver {
     target: Vec<u32>,
     stamp: u32,
     /// Scratch for the factor's new order.
-    order_buf: Vec<usize>,
-    free: Vec<usize>,
+    order_buf: Scratch<usize>,
+    free: Scratch<usize>,
     g: Vec<f64>,
     grad: Vec<f64>,
     rhs: Vec<f64>,
@@ -207,7 +208,7 @@ impl Solver {
             state: vec![LOWER; n],
             chol: vec![0.0; n * n],
             chol_inv: vec![1.0; n],
-            chol_free: Vec::with_capacity(n),
+            chol_free: Scratch::with_capacity(n),
             chol_gen: u64::MAX,
             chol_valid: false,
             chol_updates: 0,
@@ -216,8 +217,8 @@ impl Solver {
             in_chol: vec![false; n],
             target: vec![0; n],
             stamp: 0,
-            order_buf: Vec::with_capacity(n),
-            free: Vec::with_capacity(n),
+            order_buf: Scratch::with_capacity(n),
+            free: Scratch::with_capacity(n),
             g: vec![0.0; n],
             grad: vec![0.0; n],
             rhs: vec![0.0; n],
@@ -1060,7 +1061,7 @@ mod tests {
             s.factor_free();
             // The factor keeps its own order of the same set; factor afresh in that order.
             assert_eq!(s.chol_free, s.free);
-            let mut set = s.free.clone();
+            let mut set = s.free.0.clone();
             set.sort();
             assert_eq!(set, free);
             fresh.free.clear();

@@ -15,6 +15,7 @@
 //! current one (its boundary zone is final as soon as the patch is laid down), so every frame
 //! costs about the same: no spike every `w_B - w_E` frames for the live thread to absorb.
 
+use crate::scratch::Scratch;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -92,7 +93,7 @@ pub struct PatchSampler {
     scan: usize,
     per_frame: usize,
     best: (f64, u32),
-    qualified: Vec<u32>,
+    qualified: Scratch<u32>,
     rng: Xoshiro256PlusPlus,
     stats: PatchStats,
 }
@@ -134,7 +135,7 @@ impl PatchSampler {
             dims,
             p,
             source,
-            qualified: Vec::with_capacity(candidates.len()),
+            qualified: Scratch::with_capacity(candidates.len()),
             per_frame: candidates.len().div_ceil(emit),
             candidates,
             cur: vec![0.0; p.patch * dims],
