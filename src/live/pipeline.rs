@@ -618,7 +618,8 @@ impl Pacer {
     /// before `deadline`: waits to then, lets `feed` give the twin the frames that have
     /// arrived, runs the twin's tick, asks for the core's memory again and polls the clock the
     /// rest of the way (it never sleeps after the rehearsal). When less than the lead is left,
-    /// it only waits. Returns the rehearsal's CPU time, nanoseconds, when there was one.
+    /// it only waits; woken past the deadline, it does not rehearse (`feed` is not called).
+    /// Returns the rehearsal's CPU time, nanoseconds, when there was one.
     pub fn wait_rehearsing(
         &mut self,
         deadline: Instant,
@@ -634,6 +635,10 @@ impl Pacer {
             return None;
         }
         self.wait_until(at, core);
+        if Instant::now() >= deadline {
+            // Woken too late to rehearse: the tick goes first.
+            return None;
+        }
         let c0 = thread_cpu_ns();
         feed(r);
         r.twin.tick(tick, t, &mut r.out);
