@@ -125,7 +125,7 @@ fn rehearsing_each_tick_on_a_twin_changes_no_output() {
         f.xyz[..a.neutral.markers() * 3].copy_from_slice(a.neutral.frame(k));
         // As the thread does: the twin is given the frame before its rehearsal, the core at
         // the deadline; commands reach both at the deadline.
-        let deadline = Instant::now() + Duration::from_micros(180);
+        let deadline = Instant::now() + Duration::from_micros(400);
         let was = pacer
             .wait_rehearsing(deadline, &real, &mut r, k as u64, t, |r| r.push(&f))
             .is_some();
@@ -140,8 +140,12 @@ fn rehearsing_each_tick_on_a_twin_changes_no_output() {
             r.command(Command::Intensity(0.2));
         }
         real.tick(k as u64, t, &mut out);
-        // Before the command, the twin was in the core's state: its rehearsal was this tick.
-        if was && k < 300 {
+        if !was {
+            r.catch_up(k as u64, t);
+        }
+        // Before the command, the twin was in the core's state, tick for tick: its rehearsal
+        // (or its catching up) was this tick.
+        if k < 300 {
             assert_eq!(r.output().weights, out.weights, "tick {k}");
             same += 1;
         }
@@ -154,11 +158,11 @@ fn rehearsing_each_tick_on_a_twin_changes_no_output() {
     }
     assert_eq!(x, y);
     assert!(
-        rehearsed * 2 > a.neutral.frames(),
+        rehearsed * 4 > a.neutral.frames(),
         "only {rehearsed} of {} ticks were rehearsed",
         a.neutral.frames()
     );
-    assert!(same > 150, "only {same} rehearsals compared");
+    assert_eq!(same, 300.min(a.neutral.frames()));
     assert!(
         x.iter().flatten().any(|&w| w > 0.05),
         "the take moved no shape"

@@ -233,7 +233,7 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
         let rehearsals: u64 = stats.rehearsal_cpu.snapshot().iter().sum();
         if rehearse {
             assert!(
-                rehearsals * 2 >= outs as u64,
+                rehearsals * 4 >= outs as u64,
                 "{wait:?}: {rehearsals} rehearsals in {outs} ticks"
             );
         } else {

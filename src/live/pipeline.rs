@@ -698,6 +698,12 @@ impl Rehearsal {
         self.twin.push(f);
     }
 
+    /// Runs the twin's tick `tick` after the fact, for a tick that was not rehearsed (the
+    /// thread was late), so the twin stays a tick for tick copy of the core.
+    pub fn catch_up(&mut self, tick: u64, t: f64) {
+        self.twin.tick(tick, t, &mut self.out);
+    }
+
     /// The output of the last rehearsed tick (the same as the tick's own when the twin had the
     /// same frames and commands).
     pub fn output(&self) -> &OutFrame {
@@ -713,7 +719,8 @@ impl Rehearsal {
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
 /// and control without waiting, writing output without waiting. With a `rehearsal`, each tick
 /// is rehearsed by its twin `rehearsal.lead()` before the deadline, on the frames in the ring
-/// by then (they stay in the ring for the tick itself).
+/// by then (they stay in the ring for the tick itself); a tick the thread was too late to
+/// rehearse is run by the twin after its output, so the twin keeps in step.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     wait: Wait,
@@ -739,6 +746,7 @@ pub fn run(
         let now = Instant::now();
         // Frames at the front of the ring the twin has already been given.
         let mut rehearsed = 0;
+        let mut was_rehearsed = false;
         if deadline > now {
             match rehearsal.as_mut() {
                 Some(r) => {
@@ -750,6 +758,7 @@ pub fn run(
                     });
                     if let Some(cpu) = cpu {
                         stats.rehearsal_cpu.record(cpu);
+                        was_rehearsed = true;
                     }
                 }
                 None => pacer.wait_until(deadline, &core),
@@ -791,6 +800,12 @@ pub fn run(
         stats.ticks.fetch_add(1, Ordering::Relaxed);
         if output.try_push(out).is_err() {
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
+        }
+        if !was_rehearsed {
+            if let Some(r) = rehearsal.as_mut() {
+                // After the output, so it costs the tick nothing.
+                r.catch_up(tick, t);
+            }
         }
         k += 1;
     }
