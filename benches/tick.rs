@@ -68,7 +68,7 @@ fn main() {
     let mut rehearsal = (pacer.is_some() && rehearse_us > 0)
         .then(|| Rehearsal::new(&core, std::time::Duration::from_micros(rehearse_us)));
     let mut rehearsal_cpu = Vec::with_capacity(frames);
-    let mut late_rehearsal = None;
+    let mut late_rehearsal = false;
     let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
     let mut other = vec![0u64; evict_kb * 128];
     let start = Instant::now();
@@ -108,7 +108,7 @@ fn main() {
                         // runs the tick after it (as the daemon's thread does).
                         None => {
                             batch.iter().for_each(|f| r.push(f));
-                            late_rehearsal = Some(k);
+                            late_rehearsal = true;
                         }
                     }
                 }
@@ -127,8 +127,8 @@ fn main() {
         core.tick(k as u64, t + 0.0105, &mut out);
         let c1 = thread_cpu_ns();
         wall.push(w0.elapsed().as_nanos() as u64);
-        if let (Some(late), Some(r)) = (late_rehearsal.take(), rehearsal.as_mut()) {
-            r.catch_up(late as u64, t + 0.0105);
+        if let (true, Some(r)) = (std::mem::take(&mut late_rehearsal), rehearsal.as_mut()) {
+            r.catch_up(k as u64, t + 0.0105);
         }
         cpu.push(c1 - c0);
         let vis = core.solver().visibility_changes();

@@ -59,6 +59,16 @@ fn timing() -> Timing {
     }
 }
 
+/// Makes `f` frame `k` of the take on the exact 120 Hz grid; returns its time.
+fn grid_frame(f: &mut InFrame, take: &Take, k: usize) -> f64 {
+    let t = k as f64 / 120.0;
+    f.recv_s = t;
+    f.capture_us = 0;
+    f.frame_number = k as u32;
+    f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
+    t
+}
+
 /// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
 fn run_core(
     core: &mut Core,
@@ -69,11 +79,7 @@ fn run_core(
     let mut res = Vec::new();
     let mut f = InFrame::empty();
     for k in 0..take.frames() {
-        let t = k as f64 / 120.0;
-        f.recv_s = t;
-        f.capture_us = 0;
-        f.frame_number = k as u32;
-        f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
+        let t = grid_frame(&mut f, take, k);
         core.push(&f);
         on_tick(k, core);
         core.tick(k as u64, t, &mut out);
@@ -118,11 +124,7 @@ fn rehearsing_each_tick_on_a_twin_changes_no_output() {
     let mut out = OutFrame::empty();
     let mut y = Vec::new();
     for k in 0..a.neutral.frames() {
-        let t = k as f64 / 120.0;
-        f.recv_s = t;
-        f.capture_us = 0;
-        f.frame_number = k as u32;
-        f.xyz[..a.neutral.markers() * 3].copy_from_slice(a.neutral.frame(k));
+        let t = grid_frame(&mut f, &a.neutral, k);
         // As the thread does: the twin is given the frame before its rehearsal, the core at
         // the deadline; commands reach both at the deadline.
         let deadline = Instant::now() + Duration::from_micros(400);

@@ -643,7 +643,7 @@ impl Pacer {
         feed(r);
         r.twin.tick(tick, t, &mut r.out);
         let cpu = thread_cpu_ns().saturating_sub(c0);
-        core.keep_warm();
+        // Polling asks for the core's memory again at once, then every `WARM_EVERY`.
         Self::poll_until(deadline, core);
         Some(cpu)
     }
@@ -782,14 +782,8 @@ pub fn run(
         let mut n_in = 0;
         for f in input.iter() {
             core.push(f);
-            if n_in >= rehearsed {
-                if let Some(r) = rehearsal.as_mut() {
-                    r.push(f);
-                }
-            }
             n_in += 1;
         }
-        input.skip(n_in);
         core.tick(tick, t, &mut out);
         // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
@@ -801,12 +795,17 @@ pub fn run(
         if output.try_push(out).is_err() {
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
         }
-        if !was_rehearsed {
-            if let Some(r) = rehearsal.as_mut() {
-                // After the output, so it costs the tick nothing.
+        // After the output, so it costs the tick nothing: the twin gets the frames that came
+        // after its rehearsal (they leave the ring only now), and runs a tick it missed.
+        if let Some(r) = rehearsal.as_mut() {
+            for f in input.iter().take(n_in).skip(rehearsed) {
+                r.push(f);
+            }
+            if !was_rehearsed {
                 r.catch_up(tick, t);
             }
         }
+        input.skip(n_in);
         k += 1;
     }
 }
