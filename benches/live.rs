@@ -14,7 +14,7 @@
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
 //! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`), EXPRESSD_LIVE_WAIT
-//! (its `wait`, "sleep" or "spin") or EXPRESSD_LIVE_REHEARSE_US (its `rehearse_us`, 150; 0 for
+//! (its `wait`, "spin" or "sleep") or EXPRESSD_LIVE_REHEARSE_US (its `rehearse_us`, 150; 0 for
 //! no rehearsal) say otherwise;
 //! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
 
@@ -54,7 +54,7 @@ fn main() {
     let (inp, outp) = (free_port(), free_port());
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
-    let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
+    let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "spin".to_string());
     let rehearse_us: i64 = common::env_or("EXPRESSD_LIVE_REHEARSE_US", 150);
     // The noise floor runs under the daemon's conditions: the same wait between ticks and,
     // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
@@ -133,7 +133,7 @@ fn main() {
     let last = common::summary_line(&text);
     println!(
         "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}, rehearse_us = {rehearse_us}{}",
-        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" && rehearse_us == 150 {
+        if latency_us < 0 && synth_cpu < 0 && wait == "spin" && rehearse_us == 150 {
             " (the defaults)"
         } else {
             ""

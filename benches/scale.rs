@@ -1,6 +1,7 @@
 //! Scale: how many 120 Hz actors this machine carries. Each actor is its own daemon process
 //! (its own ports, the same model and rig) fed its own MKF1 stream at 120 Hz; all send VMC at
-//! 60 Hz to one receiver. The actor count doubles until a trial fails, then the last gap is
+//! 60 Hz to one receiver, with `[realtime] wait = "sleep"` (many actors on fewer processors:
+//! a thread polling the clock per actor would take a processor each). The actor count doubles until a trial fails, then the last gap is
 //! halved. A trial passes when every daemon took every frame, dropped none, was late on none,
 //! sent at least 99% of its output frames and kept latency beyond the delay p99 under 1 ms.
 //!
@@ -55,7 +56,7 @@ fn trial(
     for i in 0..n {
         let port = free_port();
         let cfg = format!(
-            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n",
+            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[realtime]\nwait = \"sleep\"\n",
             model.to_str().unwrap(),
             rig.to_str().unwrap()
         );

@@ -124,6 +124,10 @@ fn main() {
         for f in &batch {
             core.push(f);
         }
+        if let Some(pacer) = &mut pacer {
+            // Frames arrive every tick: spinning, the pacer polls all the way.
+            pacer.input_arrived(w0);
+        }
         core.tick(k as u64, t + 0.0105, &mut out);
         let c1 = thread_cpu_ns();
         wall.push(w0.elapsed().as_nanos() as u64);

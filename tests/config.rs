@@ -38,7 +38,7 @@ fn unknown_keys_and_bad_values_are_errors_naming_the_line() {
             "realtime.cpu_dma_latency_us",
         ),
         ("synth_cpu = -1", "synth_cpu = 4096", "realtime.synth_cpu"),
-        ("wait = \"sleep\"", "wait = \"busy\"", "realtime.wait"),
+        ("wait = \"spin\"", "wait = \"busy\"", "realtime.wait"),
         (
             "rehearse_us = 150",
             "rehearse_us = -1",

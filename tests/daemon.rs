@@ -9,7 +9,7 @@ use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
 use expressd::live::pipeline::{
-    Command, Core, InFrame, OutFrame, Pacer, Rehearsal, State, Timing, Wait,
+    Command, Core, InFrame, OutFrame, Pacer, Rehearsal, State, Timing, Wait, SPIN_QUIET,
 };
 use expressd::live::replay::{replay, ReplayOptions};
 use expressd::live::resample::{ResampleParams, Resampler};
@@ -915,6 +915,28 @@ fn synth_thread_busy(over: Duration) -> f64 {
 }
 
 #[test]
+fn spin_wait_polls_only_while_frames_arrive() {
+    let now = Instant::now();
+    let mut p = Pacer::new(Wait::Spin);
+    assert!(!p.spinning(now), "no frame yet: sleeps");
+    p.input_arrived(now);
+    assert!(p.spinning(now));
+    assert!(p.spinning(now + SPIN_QUIET - Duration::from_millis(1)));
+    assert!(
+        !p.spinning(now + SPIN_QUIET),
+        "quiet for SPIN_QUIET: sleeps"
+    );
+    // A frame arriving later starts it spinning again; a clock read before it stays spinning.
+    p.input_arrived(now + Duration::from_secs(5));
+    assert!(p.spinning(now + Duration::from_secs(5)));
+    assert!(p.spinning(now));
+    let mut s = Pacer::new(Wait::Sleep);
+    s.input_arrived(now);
+    assert!(!s.spinning(now), "sleep mode never spins");
+    assert_eq!(Wait::default(), Wait::Spin);
+}
+
+#[test]
 fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
@@ -942,12 +964,20 @@ fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time(
         let busy = meter.join().unwrap();
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         player.join().unwrap();
+        // Once frames stop for a second, the thread sleeps between ticks whatever the mode.
+        std::thread::sleep(SPIN_QUIET + Duration::from_millis(300));
+        let quiet = synth_thread_busy(Duration::from_millis(1000));
         let s = daemon.stop();
         eprintln!(
-            "wait = {wait:?}: synthesis thread busy {:.0}% of the time; {} frames in 2 s at 120 Hz; {} ticks skipped",
+            "wait = {wait:?}: synthesis thread busy {:.0}% of the time; {} frames in 2 s at 120 Hz; {} ticks skipped; busy {:.0}% with no input",
             busy * 100.0,
             frames.len(),
-            s.skipped_ticks
+            s.skipped_ticks,
+            quiet * 100.0
+        );
+        assert!(
+            quiet < 0.2,
+            "{wait}: busy {quiet:.2} of the time with no input"
         );
         if wait == "spin" {
             assert!(busy > 0.5, "spinning: busy {busy:.2} of the time");

@@ -257,8 +257,9 @@ pub struct Realtime {
     pub cpu_dma_latency_us: i64,
     /// Pin the synthesis thread to this processor (-1 = wherever the scheduler puts it).
     pub synth_cpu: i64,
-    /// How the synthesis thread waits between ticks: "sleep", or "spin" (polls the clock, so
-    /// its processor never idles; costs that processor's whole time).
+    /// How the synthesis thread waits between ticks: "spin" (while frames arrive it polls the
+    /// clock, so its processor never idles; costs that processor's whole time during a
+    /// performance, and it sleeps once frames stop), or "sleep".
     pub wait: String,
     /// Rehearse each tick this many microseconds before its deadline on a twin of the core, so
     /// the tick itself finds its code and memory ready (0 = no rehearsal).
@@ -270,7 +271,7 @@ impl Default for Realtime {
         Realtime {
             cpu_dma_latency_us: -1,
             synth_cpu: -1,
-            wait: "sleep".into(),
+            wait: "spin".into(),
             rehearse_us: 150,
         }
     }

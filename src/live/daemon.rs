@@ -234,7 +234,7 @@ pub async fn serve(
             .parse()
             .map_err(|e| Error::Usage(format!("realtime.wait: {e}")))?;
         if wait == pipeline::Wait::Spin {
-            eprintln!("expressd: the synthesis thread polls the clock between ticks (realtime.wait = \"spin\"): its processor stays busy");
+            eprintln!("expressd: while frames arrive, the synthesis thread polls the clock between ticks and keeps its processor busy (realtime.wait = \"spin\"; \"sleep\" for many daemons on one machine or a laptop on battery)");
         }
         let rehearsal = (cfg.realtime.rehearse_us > 0).then(|| {
             pipeline::Rehearsal::new(

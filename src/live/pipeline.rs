@@ -504,12 +504,19 @@ pub fn thread_cpu_ns() -> u64 {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Wait {
     /// Sleep to the deadline: the processor may idle between ticks.
-    #[default]
     Sleep,
-    /// Poll the clock until the deadline: the thread's processor never idles, so its caches
-    /// and the thread's place on it are kept; costs that processor's whole time.
+    /// While frames arrive, poll the clock until the deadline: the thread's processor never
+    /// idles during a performance, so its caches and the thread's place on it are kept; costs
+    /// that processor's whole time while frames flow. With no frame for [`SPIN_QUIET`], it
+    /// sleeps as [`Wait::Sleep`] does until frames come again.
+    #[default]
     Spin,
 }
+
+/// How long after the last input frame a [`Wait::Spin`] thread goes on polling the clock
+/// before it sleeps between ticks: longer than any gap in a live stream (a 60 Hz source's
+/// frames are 17 ms apart), short enough that a stopped performance stops costing a processor.
+pub const SPIN_QUIET: Duration = Duration::from_secs(1);
 
 impl std::str::FromStr for Wait {
     type Err = String;
@@ -582,6 +589,8 @@ pub const WARM_EVERY: Duration = Duration::from_micros(200);
 pub struct Pacer {
     wait: Wait,
     oversleep: RecentMedian,
+    /// When the last input frame came ([`Pacer::input_arrived`]).
+    last_input: Option<Instant>,
 }
 
 impl Pacer {
@@ -590,20 +599,37 @@ impl Pacer {
         Pacer {
             wait,
             oversleep: RecentMedian::new(Duration::ZERO),
+            last_input: None,
         }
     }
 
-    /// Returns at `deadline` (at once if it has passed). With [`Wait::Sleep`], sleeps short of
-    /// it by as much as sleeps have lately run over (a sleep ends late by the machine's wake-up
-    /// latency: tens to hundreds of microseconds; the thread's timer slack is the least there
-    /// is), up to [`MAX_EARLY`], and polls the clock the rest of the way, as [`Wait::Spin`]
-    /// does all the way. While polling, it calls `core.keep_warm()` every [`WARM_EVERY`].
+    /// Tells the pacer that input frames came at `at`: with [`Wait::Spin`], it polls the clock
+    /// between ticks until [`SPIN_QUIET`] after the last of them.
+    pub fn input_arrived(&mut self, at: Instant) {
+        self.last_input = Some(at);
+    }
+
+    /// Whether the next wait polls the clock all the way ([`Wait::Spin`] with input frames in
+    /// the last [`SPIN_QUIET`]) rather than sleeping first.
+    pub fn spinning(&self, now: Instant) -> bool {
+        self.wait == Wait::Spin
+            && self
+                .last_input
+                .is_some_and(|at| now.saturating_duration_since(at) < SPIN_QUIET)
+    }
+
+    /// Returns at `deadline` (at once if it has passed). Unless [spinning](Pacer::spinning),
+    /// sleeps short of it by as much as sleeps have lately run over (a sleep ends late by the
+    /// machine's wake-up latency: tens to hundreds of microseconds; the thread's timer slack is
+    /// the least there is), up to [`MAX_EARLY`], and polls the clock the rest of the way, as it
+    /// does all the way when spinning. While polling, it calls `core.keep_warm()` every
+    /// [`WARM_EVERY`].
     pub fn wait_until(&mut self, deadline: Instant, core: &Core) {
         let now = Instant::now();
         if deadline <= now {
             return;
         }
-        if self.wait == Wait::Sleep {
+        if !self.spinning(now) {
             let early = self.oversleep.get().min(MAX_EARLY);
             if let Some(d) = deadline.checked_duration_since(now + early) {
                 std::thread::sleep(d);
@@ -783,6 +809,9 @@ pub fn run(
         for f in input.iter() {
             core.push(f);
             n_in += 1;
+        }
+        if n_in > 0 {
+            pacer.input_arrived(t0);
         }
         core.tick(tick, t, &mut out);
         // Both clocks are read before either figure is recorded (recording is not the tick's).
