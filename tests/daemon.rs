@@ -59,6 +59,12 @@ fn timing() -> Timing {
     }
 }
 
+/// A core on the test rig and model, "happy" at intensity 0.7, seed 5: the one the
+/// determinism tests compare runs of.
+fn happy_core(a: &Assets) -> Core {
+    Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap()
+}
+
 /// Makes `f` frame `k` of the take on the exact 120 Hz grid; returns its time.
 fn grid_frame(f: &mut InFrame, take: &Take, k: usize) -> f64 {
     let t = k as f64 / 120.0;
@@ -92,8 +98,8 @@ fn run_core(
 fn keeping_the_core_warm_between_ticks_changes_no_output() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
-    let mut plain = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
-    let mut warmed = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let mut plain = happy_core(a);
+    let mut warmed = happy_core(a);
     let x = run_core(&mut plain, &a.neutral, |_, _| {});
     let y = run_core(&mut warmed, &a.neutral, |_, c| {
         c.keep_warm();
@@ -110,8 +116,8 @@ fn keeping_the_core_warm_between_ticks_changes_no_output() {
 fn rehearsing_each_tick_on_a_twin_changes_no_output() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
-    let mut plain = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
-    let mut real = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let mut plain = happy_core(a);
+    let mut real = happy_core(a);
     let mut r = Rehearsal::new(&real, Duration::from_micros(100));
     let mut pacer = Pacer::new(Wait::Spin);
     let x = run_core(&mut plain, &a.neutral, |k, c| {
@@ -174,7 +180,7 @@ fn rehearsing_each_tick_on_a_twin_changes_no_output() {
 #[test]
 fn the_pacer_returns_at_its_deadline_both_ways() {
     let a = assets();
-    let core = Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap();
+    let core = happy_core(a);
     for wait in [Wait::Sleep, Wait::Spin] {
         let mut pacer = Pacer::new(wait);
         for ms in [1u64, 5, 9] {

@@ -3,9 +3,10 @@
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
 //! only system calls are the clocks and the sleep towards the next absolute deadline (short of
 //! it by as much as sleeps lately ran over, the rest polling the clock; with `[realtime] wait =
-//! "spin"`, the default, polling all the way while frames arrive). The same holds for each tick's rehearsal on a twin of the
-//! core shortly before the deadline ([`Rehearsal`], `[realtime] rehearse_us`), which readies
-//! the tick's code and memory and leaves its results unchanged. Input frames arrive through a
+//! "spin"`, the default, polling all the way while frames arrive). The same holds for each
+//! tick's rehearsal on a twin of the core shortly before the deadline ([`Rehearsal`],
+//! `[realtime] rehearse_us`), which readies the tick's code and memory and leaves its results
+//! unchanged. Input frames arrive through a
 //! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
 //! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
 //! drops the frame and counts it (it never waits). Tests prove the allocation part with a
