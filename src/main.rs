@@ -635,11 +635,15 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 },
                 opts,
             ))?;
+            let latency = if s.latency_ms.0.is_finite() {
+                format!("p50 {:.2} p99 {:.2} ms", s.latency_ms.0, s.latency_ms.1)
+            } else {
+                "- (no input frame reached the output)".to_string()
+            };
             eprintln!(
-                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late, {} send errors, {} ticks skipped; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us){}; latency beyond delay p50 {:.2} p99 {:.2} ms",
-                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late, s.send_errors, s.skipped_ticks, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
+                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late, {}, {} restarts, {} send errors, {} ticks skipped; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us){}; latency beyond delay {latency}",
+                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
                 if s.rehearsal_cpu_us.0.is_finite() { format!(", rehearsed before each deadline in CPU p50 {:.1} p99 {:.1} us", s.rehearsal_cpu_us.0, s.rehearsal_cpu_us.1) } else { String::new() },
-                s.latency_ms.0, s.latency_ms.1
             );
             Ok(())
         }

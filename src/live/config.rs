@@ -2,12 +2,12 @@
 //! Unknown keys are errors, so a typo never silently falls back to a default.
 
 use crate::error::{Error, Result};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 /// The whole configuration.
-#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Marker input.
@@ -33,7 +33,7 @@ pub struct Config {
 }
 
 /// `[input]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Input {
     /// UDP address to receive marker frames on.
@@ -85,7 +85,7 @@ impl Default for Input {
 }
 
 /// `[resample]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Resample {
     /// Synthesis rate, Hz (the paper's 120).
@@ -113,7 +113,7 @@ impl Default for Resample {
 }
 
 /// `[model]`
-#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelCfg {
     /// Model file; empty = the built-in model (from the synthetic performer).
@@ -121,7 +121,7 @@ pub struct ModelCfg {
 }
 
 /// `[rig]`
-#[derive(Debug, Clone, Default, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RigCfg {
     /// Rig file; empty = the built-in rig (the synthetic performer's).
@@ -129,7 +129,7 @@ pub struct RigCfg {
 }
 
 /// `[expression]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Expression {
     /// Emotion at start.
@@ -151,7 +151,7 @@ impl Default for Expression {
 }
 
 /// `[fader]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Fader {
     /// Serial device (e.g. /dev/ttyACM0); empty = no fader.
@@ -179,7 +179,7 @@ impl Default for Fader {
 }
 
 /// `[control]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Control {
     /// UDP address for OSC control; empty = none.
@@ -195,7 +195,7 @@ impl Default for Control {
 }
 
 /// `[output]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Output {
     /// OSC destinations.
@@ -232,7 +232,7 @@ impl Default for Output {
 }
 
 /// `[log]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Log {
     /// Seconds between status lines (0 = none).
@@ -248,7 +248,7 @@ impl Default for Log {
 }
 
 /// `[realtime]`
-#[derive(Debug, Clone, Deserialize, PartialEq)]
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Realtime {
     /// Hold the kernel's PM QoS request `/dev/cpu_dma_latency` at this many microseconds while
@@ -497,4 +497,38 @@ pub fn parse_version(s: &str) -> Option<crate::live::natnet::Version> {
         a.parse().ok()?,
         b.parse().ok()?,
     ))
+}
+
+/// The keys that SIGHUP applies to a running daemon; every other key is read at start.
+pub const LIVE_KEYS: [&str; 3] = [
+    "expression.emotion",
+    "expression.intensity",
+    "output.targets",
+];
+
+impl Config {
+    /// The dotted keys whose values differ between two configurations (`section.key`).
+    pub fn changed_keys(&self, other: &Config) -> Vec<String> {
+        let (Ok(a), Ok(b)) = (toml::Value::try_from(self), toml::Value::try_from(other)) else {
+            return Vec::new();
+        };
+        let mut out = Vec::new();
+        if let (Some(a), Some(b)) = (a.as_table(), b.as_table()) {
+            for (section, av) in a {
+                let bv = b.get(section);
+                match (av.as_table(), bv.and_then(|v| v.as_table())) {
+                    (Some(at), Some(bt)) => {
+                        for (k, v) in at {
+                            if bt.get(k) != Some(v) {
+                                out.push(format!("{section}.{k}"));
+                            }
+                        }
+                    }
+                    _ if Some(av) != bv => out.push(section.clone()),
+                    _ => {}
+                }
+            }
+        }
+        out
+    }
 }

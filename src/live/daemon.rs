@@ -64,6 +64,10 @@ pub struct Summary {
     pub bad: u64,
     /// Late or duplicate frames.
     pub late: u64,
+    /// Traffic counted and ignored, by cause (see [`Stats::ignored`]), as printed.
+    pub ignored: String,
+    /// New input sequences (a sender that started again).
+    pub restarts: u64,
     /// Frames dropped in the rings.
     pub ring_drops: u64,
     /// Synthesis wall time per tick, p50 and p99, microseconds.
@@ -297,7 +301,7 @@ pub async fn serve(
             deadband: cfg.fader.deadband as f32,
         };
         let (tx, em, st) = (ctl_tx.clone(), emotions.clone(), fader_stop.clone());
-        let fstats = Arc::new(super::fader::FaderStats::default());
+        let fstats = stats.clone();
         std::thread::Builder::new()
             .name("expressd-fader".into())
             .spawn(move || super::fader::run(fc, em, tx, fstats, st))
@@ -369,6 +373,7 @@ pub async fn serve(
     } else {
         None
     };
+    eprintln!("expressd: {}", start_line(&cfg, &bound, &emotions));
     if let Some(r) = opts.ready.take() {
         let _ = r.send(bound);
     }
@@ -378,6 +383,9 @@ pub async fn serve(
         .and_then(|v| v.parse::<u64>().ok())
         .map(|us| Duration::from_micros(us / 2));
 
+    // The configuration as it runs: what a reload compares against and changes.
+    let mut running = cfg.clone();
+    let mut last_ticks = u64::MAX;
     tokio::pin!(shutdown);
     #[cfg(unix)]
     let mut hup = if opts.signals {
@@ -397,12 +405,16 @@ pub async fn serve(
             _ = &mut shutdown => break,
             _ = async { match term.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => break,
             _ = async { match hup.as_mut() { Some(s) => { s.recv().await; } None => std::future::pending::<()>().await } } => {
-                reload(&opts.config_path, &emotions, &ctl_tx, &targets, &cfg.realtime);
+                reload(&opts.config_path, &mut running, &emotions, &ctl_tx, &targets);
             }
             _ = tick.tick() => {
-                if watchdog.is_some() && !synth.is_finished() {
+                // Alive means ticking: a synthesis thread that is stuck stops the pings, and
+                // systemd restarts the daemon.
+                let ticks = stats.ticks.load(Ordering::Relaxed);
+                if watchdog.is_some() && ticks != last_ticks {
                     sd_notify("WATCHDOG=1");
                 }
+                last_ticks = ticks;
             }
         }
     }
@@ -444,9 +456,52 @@ pub async fn serve(
         frames_out: stats.frames_out.load(Ordering::Relaxed),
         bad: stats.bad_total(),
         late: stats.late.load(Ordering::Relaxed),
+        ignored: stats.ignored_text(),
+        restarts: stats.restarts.load(Ordering::Relaxed),
         ring_drops: stats.drop_input_ring.load(Ordering::Relaxed)
             + stats.drop_output_ring.load(Ordering::Relaxed),
     })
+}
+
+/// The one line that says where the daemon listens, where it sends, and what it runs.
+fn start_line(cfg: &Config, bound: &Bound, emotions: &[String]) -> String {
+    let what = |p: &str| {
+        if p.is_empty() {
+            "built-in".to_string()
+        } else {
+            p.to_string()
+        }
+    };
+    let input = if cfg.input.format == "vicon" && !cfg.input.server.is_empty() {
+        format!("vicon from server {}", cfg.input.server)
+    } else {
+        format!("{} on {}", cfg.input.format, bound.input)
+    };
+    let control = bound.control.map_or("no OSC control".to_string(), |c| {
+        format!("OSC control on {c}")
+    });
+    let expression = if emotions.is_empty() {
+        "expression off (no model fits the rig)".to_string()
+    } else {
+        format!(
+            "expression {} {:.2} (of {})",
+            cfg.expression.emotion,
+            cfg.expression.intensity,
+            emotions.join(", ")
+        )
+    };
+    format!(
+        "listening for {input}, {control}; sending {} at {} Hz to {}; model {}, rig {}, {expression}",
+        cfg.output.profile,
+        cfg.output.rate_hz,
+        if cfg.output.targets.is_empty() {
+            "no target".to_string()
+        } else {
+            cfg.output.targets.join(", ")
+        },
+        what(&cfg.model.path),
+        what(&cfg.rig.path),
+    )
 }
 
 /// Most datagrams an input reads once the daemon is stopping: those already queued on its
@@ -491,15 +546,16 @@ fn parse_targets(t: &[String]) -> Result<Vec<SocketAddr>> {
         .collect()
 }
 
-/// SIGHUP: re-read the configuration; apply what can change live (expression, intensity,
-/// targets; `[realtime]` waits for a restart); keep running on the old one if the new one is
-/// bad.
+/// SIGHUP: re-read the configuration and apply what can change live (expression, intensity,
+/// targets: [`super::config::LIVE_KEYS`]); every other key that changed is named in one line
+/// as needing a restart (and is named again on the next reload while it differs). A bad file
+/// keeps the running configuration. Every SIGHUP does this, and says so.
 fn reload(
     path: &Option<PathBuf>,
+    running: &mut Config,
     emotions: &[String],
     ctl: &crossbeam_channel::Sender<Command>,
     targets: &Arc<Mutex<Vec<SocketAddr>>>,
-    running: &super::config::Realtime,
 ) {
     let Some(path) = path else {
         eprintln!("expressd: SIGHUP: started without a configuration file; nothing to reload");
@@ -508,37 +564,110 @@ fn reload(
     sd_notify("RELOADING=1");
     match Config::load(path) {
         Ok(c) => {
-            if let Some(i) = emotions.iter().position(|e| *e == c.expression.emotion) {
-                let _ = ctl.try_send(Command::Expression(i));
-            }
-            let _ = ctl.try_send(Command::Intensity(c.expression.intensity as f32));
-            match parse_targets(&c.output.targets) {
-                Ok(t) => {
-                    if let Ok(mut g) = targets.lock() {
-                        *g = t;
+            let mut applied = Vec::new();
+            if c.expression.emotion != running.expression.emotion {
+                match emotions.iter().position(|e| *e == c.expression.emotion) {
+                    Some(i) => {
+                        let _ = ctl.try_send(Command::Expression(i));
+                        running.expression.emotion = c.expression.emotion.clone();
+                        applied.push(format!("expression {}", c.expression.emotion));
                     }
+                    None => eprintln!(
+                        "expressd: reload: expression.emotion {:?} is not an emotion of the model ({}); keeping {}",
+                        c.expression.emotion,
+                        emotions.join(", "),
+                        running.expression.emotion
+                    ),
                 }
-                Err(e) => eprintln!("expressd: reload: {e}"),
             }
-            if c.realtime != *running {
-                eprintln!("expressd: reload: [realtime] is read at start; its changes take effect when the daemon restarts");
+            if c.expression.intensity != running.expression.intensity {
+                let _ = ctl.try_send(Command::Intensity(c.expression.intensity as f32));
+                running.expression.intensity = c.expression.intensity;
+                applied.push(format!("intensity {:.2}", c.expression.intensity));
             }
-            eprintln!("expressd: reloaded {}", path.display());
+            if c.output.targets != running.output.targets {
+                match parse_targets(&c.output.targets) {
+                    Ok(t) => {
+                        if let Ok(mut g) = targets.lock() {
+                            *g = t;
+                        }
+                        running.output.targets = c.output.targets.clone();
+                        applied.push(format!("targets {}", c.output.targets.join(", ")));
+                    }
+                    Err(e) => eprintln!("expressd: reload: {e}; keeping the running targets"),
+                }
+            }
+            let restart: Vec<String> = running
+                .changed_keys(&c)
+                .into_iter()
+                .filter(|k| !super::config::LIVE_KEYS.contains(&k.as_str()))
+                .collect();
+            eprintln!(
+                "expressd: reloaded {}: {}",
+                path.display(),
+                if applied.is_empty() {
+                    "nothing that changes live has changed".to_string()
+                } else {
+                    applied.join(", ")
+                }
+            );
+            if !restart.is_empty() {
+                eprintln!(
+                    "expressd: reload: needs a restart: {} (the running values stay until then)",
+                    restart.join(", ")
+                );
+            }
         }
         Err(e) => eprintln!("expressd: reload refused, keeping the running configuration: {e}"),
     }
     sd_notify("READY=1");
 }
 
-/// Frame-number ordering: true, and remembered, when frame `n` is newer than the last one
-/// taken (wrapping); a late or repeated frame is counted and refused.
-fn take_newer(last: &mut Option<u32>, n: u32, stats: &Stats) -> bool {
-    if last.is_some_and(|l| n.wrapping_sub(l) as i32 <= 0) {
-        stats.late.fetch_add(1, Ordering::Relaxed);
-        return false;
+/// Frame-number order through `seq`: true when frame `n` from `origin` is to be taken. A new
+/// sequence (the sender started again) is counted and named once per cause, and marks the
+/// frame; late and lone far-ahead frames are counted and refused.
+fn take_in_order(
+    seq: &mut super::sequence::Sequence,
+    origin: u64,
+    n: u32,
+    now_s: f64,
+    frame: &mut InFrame,
+    stats: &Stats,
+    said: &mut [bool; 4],
+) -> bool {
+    use super::sequence::{Restart, Verdict};
+    match seq.accept(origin, n, now_s) {
+        Verdict::Take => {
+            frame.restart = false;
+            true
+        }
+        Verdict::Restart(r) => {
+            stats.restarts.fetch_add(1, Ordering::Relaxed);
+            let k = match r {
+                Restart::Origin => 0,
+                Restart::Back => 1,
+                Restart::Ahead => 2,
+                Restart::Pause => 3,
+            };
+            if !said[k] {
+                said[k] = true;
+                eprintln!(
+                    "expressd: new input sequence from frame {n}: {} (counted as restarts; said once)",
+                    r.name()
+                );
+            }
+            frame.restart = true;
+            true
+        }
+        Verdict::Late => {
+            stats.late.fetch_add(1, Ordering::Relaxed);
+            false
+        }
+        Verdict::FarAhead => {
+            stats.far_ahead.fetch_add(1, Ordering::Relaxed);
+            false
+        }
     }
-    *last = Some(n);
-    true
 }
 
 /// Hands a frame to the synthesis thread: counted in; a full ring drops it and counts it, and
@@ -580,7 +709,8 @@ async fn ingest_loop(
         }
     }
     let mut stream: Option<u32> = (cfg.input.stream_id >= 0).then_some(cfg.input.stream_id as u32);
-    let mut last: Option<u32> = None;
+    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
+    let mut said_seq = [false; 4];
     let mut said = [false; 12];
     let mut once = |k: usize, msg: &str| {
         if !said[k] {
@@ -666,7 +796,29 @@ async fn ingest_loop(
             continue;
         };
         let _ = set;
-        if !take_newer(&mut last, h.frame_number, &stats) {
+        if h.marker_count != idx.len() {
+            let r = Reject::Count;
+            stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
+            once(
+                11,
+                &format!(
+                    "malformed datagram from {src}: {} markers under a marker set of {} labels",
+                    h.marker_count,
+                    idx.len()
+                ),
+            );
+            continue;
+        }
+        let now = start.elapsed().as_secs_f64();
+        if !take_in_order(
+            &mut seq,
+            super::sequence::origin_of(src),
+            h.frame_number,
+            now,
+            &mut frame,
+            &stats,
+            &mut said_seq,
+        ) {
             continue;
         }
         frame.xyz[..rig_labels.len() * 3].fill(f32::NAN);
@@ -761,7 +913,8 @@ async fn natnet_loop(
     let y_up = cfg.input.up_axis == "y";
     let mut buf = vec![0u8; 65_536];
     let mut frame = Box::new(InFrame::empty());
-    let mut last: Option<u32> = None;
+    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
+    let mut said_seq = [false; 4];
     let (mut said_bad, mut said_unknown) = (false, false);
     let mut draining = None;
     loop {
@@ -802,7 +955,16 @@ async fn natnet_loop(
                 continue;
             }
         };
-        if !take_newer(&mut last, f.frame as u32, &stats) {
+        let now = start.elapsed().as_secs_f64();
+        if !take_in_order(
+            &mut seq,
+            super::sequence::origin_of(src),
+            f.frame as u32,
+            now,
+            &mut frame,
+            &stats,
+            &mut said_seq,
+        ) {
             continue;
         }
         frame.xyz[..markers * 3].fill(f32::NAN);
@@ -894,7 +1056,9 @@ async fn vicon_loop(
         }
     };
     let mut frame = Box::new(InFrame::empty());
-    let mut last: Option<u32> = None;
+    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
+    let mut said_seq = [false; 4];
+    let mut session = 0u64;
     'connect: loop {
         if *stop.borrow() {
             return;
@@ -924,6 +1088,8 @@ async fn vicon_loop(
             }
         };
         let _ = sock.set_nodelay(true);
+        // Each connection is a new origin: a restarted server numbers its frames anew.
+        session += 1;
         let mut dec = vicon::Decoder::new();
         let mut buf: Vec<u8> = Vec::with_capacity(1 << 16);
         let mut tmp = vec![0u8; 1 << 16];
@@ -999,7 +1165,16 @@ async fn vicon_loop(
                     once(6, "Vicon: waiting for subject table".to_string());
                     continue;
                 }
-                if !take_newer(&mut last, f.frame_id, &stats) {
+                let now = start.elapsed().as_secs_f64();
+                if !take_in_order(
+                    &mut seq,
+                    session,
+                    f.frame_id,
+                    now,
+                    &mut frame,
+                    &stats,
+                    &mut said_seq,
+                ) {
                     continue;
                 }
                 vicon_frame(&f, &map, rig.len(), start, &mut frame);
@@ -1054,7 +1229,8 @@ async fn vicon_udp_loop(
     let mut buf = vec![0u8; 65_536];
     let mut dec = super::vicon::Decoder::new();
     let mut frame = Box::new(InFrame::empty());
-    let mut last: Option<u32> = None;
+    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
+    let mut said_seq = [false; 4];
     let (mut said_wait, mut said_bad) = (false, false);
     let mut draining = None;
     loop {
@@ -1087,7 +1263,16 @@ async fn vicon_udp_loop(
             }
             continue;
         }
-        if !take_newer(&mut last, f.frame_id, &stats) {
+        let now = start.elapsed().as_secs_f64();
+        if !take_in_order(
+            &mut seq,
+            super::sequence::origin_of(src),
+            f.frame_id,
+            now,
+            &mut frame,
+            &stats,
+            &mut said_seq,
+        ) {
             continue;
         }
         vicon_frame(&f, &map, markers, start, &mut frame);
@@ -1103,15 +1288,27 @@ async fn control_loop(
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     let mut buf = vec![0u8; 4096];
-    let mut said = false;
+    // What was already named in the log: each unknown address or emotion once (a few dozen at
+    // most, so a flood of new names cannot grow this without bound).
+    let mut said: Vec<String> = Vec::new();
+    let mut once = |key: String, msg: String| {
+        if !said.contains(&key) && said.len() < 64 {
+            said.push(key);
+            eprintln!("expressd: control: {msg} (counted; said once)");
+        }
+    };
     let mut draining = None;
     loop {
-        let Some((n, _)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
+        let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
             break;
         };
         match parse_control(&buf[..n]) {
             Ok(list) => {
                 for c in list {
+                    let name = match &c {
+                        Control::Expression(e) | Control::Mix(e, _) => Some(e.clone()),
+                        _ => None,
+                    };
                     let cmd = match c {
                         Control::Intensity(v) => Some(Command::Intensity(v)),
                         Control::Expression(e) => emotions
@@ -1131,16 +1328,21 @@ async fn control_loop(
                         }
                         None => {
                             stats.control_bad.fetch_add(1, Ordering::Relaxed);
+                            let e = name.unwrap_or_default();
+                            once(
+                                format!("emotion {e}"),
+                                format!(
+                                    "{src} names emotion {e:?}, which the model does not have (it has {}); ignored",
+                                    if emotions.is_empty() { "none: expression is off".to_string() } else { emotions.join(", ") }
+                                ),
+                            );
                         }
                     }
                 }
             }
             Err(e) => {
                 stats.control_bad.fetch_add(1, Ordering::Relaxed);
-                if !said {
-                    said = true;
-                    eprintln!("expressd: control: {e} (counted from now on; said once)");
-                }
+                once(e.clone(), format!("{e} from {src}; ignored"));
             }
         }
     }
@@ -1327,18 +1529,27 @@ async fn status_loop(
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
         let (e, v) = stats.expression();
-        let expression = match emotions.get(e) {
+        let mut expression = match emotions.get(e) {
             Some(name) => format!("{name} {v:.2}"),
             None => "off".to_string(),
         };
+        // The other emotions mixed in (`/expressd/mix`, named faders).
+        for (k, name) in emotions.iter().enumerate().take(super::stats::MIX) {
+            let m = f32::from_bits(stats.mix[k].load(Ordering::Relaxed));
+            if k != e && m > 0.0 {
+                expression += &format!(" + {name} {m:.2}");
+            }
+        }
         eprintln!(
-            "expressd: in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | expression {}",
+            "expressd: in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | expression {}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
             stats.drop_input_ring.load(Ordering::Relaxed),
             stats.drop_output_ring.load(Ordering::Relaxed),
             stats.late.load(Ordering::Relaxed),
             stats.bad_total(),
+            stats.ignored_text(),
+            stats.restarts.load(Ordering::Relaxed),
             ms(percentile(&dl, 0.5)),
             ms(percentile(&dl, 0.99)),
             us(percentile(&ds, 0.99)),
@@ -1354,7 +1565,7 @@ async fn status_loop(
 }
 
 /// Reject causes in counter order, for reports.
-pub const REJECT_NAMES: [Reject; 8] = [
+pub const REJECT_NAMES: [Reject; 9] = [
     Reject::Magic,
     Reject::Short,
     Reject::Version,
@@ -1363,6 +1574,7 @@ pub const REJECT_NAMES: [Reject; 8] = [
     Reject::Units,
     Reject::NotFinite,
     Reject::Labels,
+    Reject::Count,
 ];
 
 #[cfg(test)]

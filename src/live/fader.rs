@@ -5,14 +5,16 @@
 //!
 //! Input is ignored for 2 s after opening (Arduino boards reset when a port opens; DTR is not
 //! asserted, which keeps most from resetting at all). Changes inside the deadband are dropped;
-//! smoothing averages the last two readings, so it adds at most one reading of lag. When the
+//! smoothing averages the last two readings, and a reading that no other follows within
+//! [`SETTLE_AFTER`] is then sent as it is (a real fader sends only while it moves, so its last
+//! line must take effect): the smoothing adds at most one output frame of lag. When the
 //! port goes away the last value holds, the loss is logged once, and the port is reopened with
 //! backoff. This runs on its own blocking thread; it reaches the synthesis thread only through
 //! the bounded control channel.
 
 use super::pipeline::Command;
 use std::io::Read;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -62,11 +64,25 @@ pub fn parse_line(line: &str, raw_min: f64, raw_max: f64) -> Option<Reading> {
     Some((name, v as f32))
 }
 
+/// How long after a reading that no other follows it is sent unsmoothed (about one output
+/// frame at 60 Hz).
+pub const SETTLE_AFTER: Duration = Duration::from_millis(15);
+
+/// One fader's state: the last reading, the value last sent, and a reading still to be sent
+/// unsmoothed (with when it is due).
+#[derive(Debug, Clone)]
+struct Track {
+    name: Option<String>,
+    raw: f32,
+    sent: f32,
+    pending: Option<Instant>,
+}
+
 /// Deadband and two-reading smoothing per fader.
 #[derive(Debug, Clone, Default)]
 pub struct Smoother {
     deadband: f32,
-    last: Vec<(Option<String>, f32, f32)>,
+    tracks: Vec<Track>,
 }
 
 impl Smoother {
@@ -74,45 +90,57 @@ impl Smoother {
     pub fn new(deadband: f32) -> Self {
         Smoother {
             deadband,
-            last: Vec::new(),
+            tracks: Vec::new(),
         }
     }
 
-    /// The value to send for a reading, or `None` when it moved less than the deadband.
-    pub fn feed(&mut self, r: &Reading) -> Option<f32> {
-        match self.last.iter_mut().find(|(n, _, _)| *n == r.0) {
-            None => {
-                self.last.push((r.0.clone(), r.1, r.1));
-                Some(r.1)
-            }
-            Some((_, prev_raw, sent)) => {
-                let smooth = 0.5 * (*prev_raw + r.1);
-                *prev_raw = r.1;
-                // The ends are exact: a fader pushed fully up or down reaches 1 or 0.
-                let out = if r.1 <= 0.0 || r.1 >= 1.0 {
-                    r.1
-                } else {
-                    smooth
-                };
-                if (out - *sent).abs() < self.deadband && out != 0.0 && out != 1.0 {
-                    return None;
+    /// The value to send for a reading that came at `now`, or `None` when it moved less than
+    /// the deadband. A smoothed value leaves the reading itself due at `now +`
+    /// [`SETTLE_AFTER`] (see [`Smoother::settle`]).
+    pub fn feed(&mut self, r: &Reading, now: Instant) -> Option<f32> {
+        let Some(t) = self.tracks.iter_mut().find(|t| t.name == r.0) else {
+            self.tracks.push(Track {
+                name: r.0.clone(),
+                raw: r.1,
+                sent: r.1,
+                pending: None,
+            });
+            return Some(r.1);
+        };
+        let smooth = 0.5 * (t.raw + r.1);
+        t.raw = r.1;
+        // The ends are exact: a fader pushed fully up or down reaches 1 or 0.
+        let out = if r.1 <= 0.0 || r.1 >= 1.0 {
+            r.1
+        } else {
+            smooth
+        };
+        t.pending = (out != r.1).then_some(now + SETTLE_AFTER);
+        if (out - t.sent).abs() < self.deadband && out != 0.0 && out != 1.0 {
+            return None;
+        }
+        t.sent = out;
+        Some(out)
+    }
+
+    /// Readings due by `now` that no other followed: each fader's last reading, sent as it is
+    /// (unless it is within the deadband of what was sent).
+    pub fn settle(&mut self, now: Instant, mut send: impl FnMut(&Option<String>, f32)) {
+        for t in &mut self.tracks {
+            if t.pending.is_some_and(|due| due <= now) {
+                t.pending = None;
+                if (t.raw - t.sent).abs() >= self.deadband || t.raw == 0.0 || t.raw == 1.0 {
+                    t.sent = t.raw;
+                    send(&t.name, t.raw);
                 }
-                *sent = out;
-                Some(out)
             }
         }
     }
-}
 
-/// Counters of the fader thread.
-#[derive(Debug, Default)]
-pub struct FaderStats {
-    /// Readings sent on.
-    pub readings: AtomicU64,
-    /// Lines that were not readings.
-    pub ignored: AtomicU64,
-    /// Times the port was (re)opened.
-    pub opens: AtomicU64,
+    /// When the next settling reading is due, if any.
+    pub fn next_due(&self) -> Option<Instant> {
+        self.tracks.iter().filter_map(|t| t.pending).min()
+    }
 }
 
 /// Settings of the fader thread.
@@ -136,12 +164,13 @@ pub fn run(
     cfg: FaderConfig,
     emotions: Vec<String>,
     tx: crossbeam_channel::Sender<Command>,
-    stats: Arc<FaderStats>,
+    stats: Arc<super::stats::Stats>,
     stop: Arc<AtomicBool>,
 ) {
     let mut backoff = Duration::from_millis(250);
     let mut said_missing = false;
     let mut smoother = Smoother::new(cfg.deadband);
+    let mut unknown: Vec<String> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
         let port = serialport::new(cfg.device.as_str(), cfg.baud)
             .timeout(Duration::from_millis(100))
@@ -162,19 +191,58 @@ pub fn run(
                 continue;
             }
         };
-        stats.opens.fetch_add(1, Ordering::Relaxed);
-        if said_missing {
-            eprintln!("expressd: fader {} is back", cfg.device);
-        }
+        eprintln!(
+            "expressd: fader {} {} (its lines count from {SETTLE_S} s on)",
+            cfg.device,
+            if said_missing {
+                "is back, open"
+            } else {
+                "open"
+            }
+        );
         backoff = Duration::from_millis(250);
         let opened = Instant::now();
         let mut line = Vec::with_capacity(128);
         let mut buf = [0u8; 256];
+        let mut send = |name: &Option<String>, v: f32| {
+            let cmd = match name {
+                None => Some(Command::Intensity(v)),
+                Some(name) => emotions
+                    .iter()
+                    .position(|e| e == name)
+                    .map(|i| Command::Mix(i, v)),
+            };
+            match cmd {
+                Some(c) => {
+                    let _ = tx.try_send(c);
+                }
+                None => {
+                    stats.fader_ignored.fetch_add(1, Ordering::Relaxed);
+                    let name = name.as_deref().unwrap_or("");
+                    if !unknown.iter().any(|u| u == name) && unknown.len() < 16 {
+                        unknown.push(name.to_string());
+                        eprintln!(
+                            "expressd: fader {}: {name:?} is not an emotion of the model ({}); its lines are ignored (counted; said once)",
+                            cfg.device,
+                            emotions.join(", ")
+                        );
+                    }
+                }
+            }
+        };
         loop {
             if stop.load(Ordering::Relaxed) {
                 return;
             }
-            match port.read(&mut buf) {
+            // Wake in time for a reading that is due to settle.
+            let wait = smoother.next_due().map_or(READ_WAIT, |d| {
+                d.saturating_duration_since(Instant::now())
+                    .clamp(Duration::from_millis(1), READ_WAIT)
+            });
+            let _ = port.set_timeout(wait);
+            let got = port.read(&mut buf);
+            smoother.settle(Instant::now(), &mut send);
+            match got {
                 Ok(0) => {}
                 Ok(n) => {
                     for &b in &buf[..n] {
@@ -187,27 +255,12 @@ pub fn run(
                             }
                             match parse_line(&text, cfg.raw_min, cfg.raw_max) {
                                 Some(r) => {
-                                    if let Some(v) = smoother.feed(&r) {
-                                        let cmd = match &r.0 {
-                                            None => Some(Command::Intensity(v)),
-                                            Some(name) => emotions
-                                                .iter()
-                                                .position(|e| e == name)
-                                                .map(|i| Command::Mix(i, v)),
-                                        };
-                                        match cmd {
-                                            Some(c) => {
-                                                let _ = tx.try_send(c);
-                                                stats.readings.fetch_add(1, Ordering::Relaxed);
-                                            }
-                                            None => {
-                                                stats.ignored.fetch_add(1, Ordering::Relaxed);
-                                            }
-                                        }
+                                    if let Some(v) = smoother.feed(&r, Instant::now()) {
+                                        send(&r.0, v);
                                     }
                                 }
                                 None => {
-                                    stats.ignored.fetch_add(1, Ordering::Relaxed);
+                                    stats.fader_ignored.fetch_add(1, Ordering::Relaxed);
                                 }
                             }
                         } else if b != b'\r' && line.len() < 256 {
@@ -228,6 +281,9 @@ pub fn run(
         }
     }
 }
+
+/// Longest a read waits before the thread looks at `stop` again.
+const READ_WAIT: Duration = Duration::from_millis(100);
 
 fn sleep_unless(stop: &AtomicBool, d: Duration) {
     let end = Instant::now() + d;
@@ -254,9 +310,34 @@ mod tests {
         assert_eq!(parse_line("intensity:1023", 0.0, 1023.0), Some((None, 1.0)));
         assert_eq!(parse_line("hello", 0.0, 1023.0), None);
         assert_eq!(parse_line("1.7", 0.0, 1023.0), None);
+        let t0 = Instant::now();
         let mut s = Smoother::new(0.01);
-        assert_eq!(s.feed(&(None, 0.5)), Some(0.5));
-        assert_eq!(s.feed(&(None, 0.505)), None);
-        assert_eq!(s.feed(&(None, 1.0)), Some(1.0));
+        assert_eq!(s.feed(&(None, 0.5), t0), Some(0.5));
+        assert_eq!(s.feed(&(None, 0.505), t0), None);
+        assert_eq!(s.feed(&(None, 1.0), t0), Some(1.0));
+    }
+
+    #[test]
+    fn a_single_reading_reaches_its_value_once_it_settles() {
+        let t0 = Instant::now();
+        let mut s = Smoother::new(0.01);
+        assert_eq!(s.feed(&(None, 0.0), t0), Some(0.0));
+        // One line of 0.5 after 0: smoothed to 0.25 at once, 0.5 once nothing follows it.
+        assert_eq!(s.feed(&(None, 0.5), t0), Some(0.25));
+        assert_eq!(s.next_due(), Some(t0 + SETTLE_AFTER));
+        let mut got = Vec::new();
+        s.settle(t0 + SETTLE_AFTER / 2, |n, v| got.push((n.clone(), v)));
+        assert!(got.is_empty(), "not due yet");
+        s.settle(t0 + SETTLE_AFTER, |n, v| got.push((n.clone(), v)));
+        assert_eq!(got, vec![(None, 0.5)]);
+        assert_eq!(s.next_due(), None);
+        // A reading followed by another settles at the second's value only.
+        let t1 = t0 + Duration::from_secs(1);
+        assert_eq!(s.feed(&(Some("sad".into()), 0.2), t1), Some(0.2));
+        assert_eq!(s.feed(&(Some("sad".into()), 0.75), t1), Some(0.475));
+        assert_eq!(s.feed(&(Some("sad".into()), 0.25), t1), Some(0.5));
+        got.clear();
+        s.settle(t1 + SETTLE_AFTER, |n, v| got.push((n.clone(), v)));
+        assert_eq!(got, vec![(Some("sad".into()), 0.25)]);
     }
 }

@@ -32,6 +32,8 @@ pub enum Reject {
     NotFinite,
     /// A description whose labels are not NUL-terminated UTF-8, or the wrong count.
     Labels,
+    /// A frame whose marker count is not its marker set's label count.
+    Count,
 }
 
 impl Reject {
@@ -46,6 +48,7 @@ impl Reject {
             Reject::Units => "units",
             Reject::NotFinite => "not_finite",
             Reject::Labels => "labels",
+            Reject::Count => "marker_count",
         }
     }
 }

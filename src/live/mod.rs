@@ -24,6 +24,7 @@ pub mod realtime;
 pub mod record;
 pub mod replay;
 pub mod resample;
+pub mod sequence;
 pub mod stats;
 pub mod vicon;
 pub mod vicon_server;

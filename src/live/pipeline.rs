@@ -43,6 +43,9 @@ pub struct InFrame {
     pub capture_us: u64,
     /// Sender frame number.
     pub frame_number: u32,
+    /// The first frame of a new sequence (the sender started again): its capture clock is
+    /// not the last one's.
+    pub restart: bool,
     /// Positions.
     pub xyz: [f32; MAX_MARKERS * 3],
 }
@@ -54,6 +57,7 @@ impl InFrame {
             recv_s: 0.0,
             capture_us: 0,
             frame_number: 0,
+            restart: false,
             xyz: [f32::NAN; MAX_MARKERS * 3],
         }
     }
@@ -269,6 +273,11 @@ impl Core {
         self.engine.as_ref().map_or(&[], |e| e.emotions())
     }
 
+    /// Each emotion's intensity, in the order of [`Core::emotions`].
+    pub fn intensities(&self) -> &[f32] {
+        &self.intensities
+    }
+
     /// The solver (for its counters).
     pub fn solver(&self) -> &Solver {
         &self.solver
@@ -288,6 +297,10 @@ impl Core {
             f.capture_us as f64 * 1e-6
         };
         let d = f.recv_s - cap;
+        if f.restart {
+            // A sender that started again has a clock of its own.
+            self.clock_offset = None;
+        }
         let off = match self.clock_offset {
             None => d,
             Some(o) if d < o => d,
@@ -803,6 +816,9 @@ pub fn run(
             core.command(c);
             if let Some(r) = rehearsal.as_mut() {
                 r.command(c);
+            }
+            for (slot, &v) in stats.mix.iter().zip(core.intensities()) {
+                slot.store(v.to_bits(), Ordering::Relaxed);
             }
         }
         // Read the frames in place (a frame is 3 KB: no copies out of the ring).

@@ -66,9 +66,13 @@ pub struct Stats {
     /// Good marker frames received.
     pub frames_in: AtomicU64,
     /// Datagrams rejected as malformed, by cause (see `Reject`).
-    pub bad: [AtomicU64; 8],
+    pub bad: [AtomicU64; 9],
     /// Frames older than the last one (late or duplicate).
     pub late: AtomicU64,
+    /// New sequences: a sender that started again (new origin, numbers back, a pause).
+    pub restarts: AtomicU64,
+    /// Lone frames far ahead of the stream, refused.
+    pub far_ahead: AtomicU64,
     /// Datagrams from sources not allowed.
     pub not_allowed: AtomicU64,
     /// Frames from other streams.
@@ -103,7 +107,15 @@ pub struct Stats {
     pub emotion: AtomicUsize,
     /// The current emotion's intensity (`f32` bits), for the status line.
     pub intensity: AtomicU32,
+    /// Every emotion's intensity (`f32` bits; the first [`MIX`]), as of the last control
+    /// message, for the status line's mix.
+    pub mix: [AtomicU32; MIX],
+    /// Fader lines that were not values (or named no emotion).
+    pub fader_ignored: AtomicU64,
 }
+
+/// Emotions whose mix levels the status line can show.
+pub const MIX: usize = 16;
 
 impl Stats {
     /// Records a tick's synthesis cost.
@@ -117,6 +129,34 @@ impl Stats {
             self.emotion.load(Ordering::Relaxed),
             f32::from_bits(self.intensity.load(Ordering::Relaxed)),
         )
+    }
+
+    /// Traffic that was counted and ignored, by cause (zeros left out): what the status line
+    /// and the final summary show.
+    pub fn ignored(&self) -> Vec<(&'static str, u64)> {
+        [
+            ("not-allowed", &self.not_allowed),
+            ("other-stream", &self.other_stream),
+            ("before-labels", &self.unlabelled),
+            ("far-ahead", &self.far_ahead),
+            ("control", &self.control_bad),
+            ("fader", &self.fader_ignored),
+        ]
+        .into_iter()
+        .map(|(k, v)| (k, v.load(Ordering::Relaxed)))
+        .filter(|(_, v)| *v > 0)
+        .collect()
+    }
+
+    /// The ignored counts as the status line and the summary print them.
+    pub fn ignored_text(&self) -> String {
+        let v = self.ignored();
+        if v.is_empty() {
+            "ignored 0".to_string()
+        } else {
+            let parts: Vec<String> = v.iter().map(|(k, n)| format!("{k} {n}")).collect();
+            format!("ignored {}", parts.join(" "))
+        }
     }
 
     /// All malformed datagrams.

@@ -76,3 +76,348 @@ impl Daemon {
         self.rt.block_on(self.handle).unwrap().unwrap()
     }
 }
+
+/// Whether an outside program the test drives is on the PATH. Without it the test is skipped,
+/// saying so in one line, unless `EXPRESSD_REQUIRE_INTEROP=1` (as CI sets), where that fails.
+pub fn tool(name: &str) -> bool {
+    let found = std::process::Command::new("sh")
+        .args(["-c", &format!("command -v {name}")])
+        .stdout(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !found {
+        assert!(
+            std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
+            "{name} is required (EXPRESSD_REQUIRE_INTEROP=1) but not on the PATH"
+        );
+        eprintln!("skipped: {name} is not installed");
+    }
+    found
+}
+
+/// Daemon tests share the machine's two cores: one at a time within a test binary.
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    SERIAL.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A small corpus's model and rig, and a neutral take, as files (made once per test binary).
+pub struct StageAssets {
+    _dir: tempfile::TempDir,
+    /// The model file.
+    pub model: PathBuf,
+    /// The rig file.
+    pub rig: PathBuf,
+    /// A neutral take (C3D).
+    pub take: PathBuf,
+    /// Its first frame held for 4 s (C3D): a still face, whose neutral solve is constant.
+    pub still: PathBuf,
+    /// The rig's shape names.
+    pub shapes: Vec<String>,
+    /// The rig's marker labels.
+    pub markers: Vec<String>,
+}
+
+impl StageAssets {
+    /// The assets, made on first use.
+    pub fn get() -> &'static StageAssets {
+        static A: std::sync::OnceLock<StageAssets> = std::sync::OnceLock::new();
+        A.get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap();
+            let corpus = dir.path().join("corpus");
+            expressd::performer::write_corpus_with(&corpus, 12, 13, false, false).unwrap();
+            let model = expressd::analysis::analyze(&corpus, &Default::default())
+                .unwrap()
+                .model;
+            let rig = expressd::rig::Rig::load(&corpus.join("rig.json")).unwrap();
+            let m = dir.path().join("model.json");
+            model.save(&m).unwrap();
+            let take = corpus.join("neutral/utt003.c3d");
+            let t = expressd::formats::read_c3d_file(&take).unwrap().take;
+            let mut held = expressd::formats::Take::new(t.labels.clone(), t.rate_hz, 480);
+            for k in 0..480 {
+                held.frame_mut(k).copy_from_slice(t.frame(0));
+            }
+            let still = dir.path().join("still.c3d");
+            expressd::formats::write_c3d_file(&still, &held).unwrap();
+            StageAssets {
+                still,
+                model: m,
+                rig: corpus.join("rig.json"),
+                take,
+                shapes: rig.shapes.clone(),
+                markers: rig.markers.clone(),
+                _dir: dir,
+            }
+        })
+    }
+
+    /// The index of a shape of the rig.
+    pub fn shape(&self, name: &str) -> usize {
+        self.shapes.iter().position(|s| s == name).unwrap()
+    }
+}
+
+/// The real `expressd serve` process on a configuration file, its stderr read line by line.
+pub struct Served {
+    /// The process.
+    pub child: std::process::Child,
+    /// Where it takes marker frames (from its start line).
+    pub input: std::net::SocketAddr,
+    /// The configuration file.
+    pub config: PathBuf,
+    lines: std::sync::mpsc::Receiver<String>,
+    /// Every stderr line so far.
+    pub log: Vec<String>,
+    cursor: usize,
+    _dir: tempfile::TempDir,
+}
+
+/// The configuration `Served` starts from: sections to lines, extra lines appended per section.
+pub fn stage_config(
+    a: &StageAssets,
+    osc_port: u16,
+    status_s: f64,
+    extra: &[(&str, &str)],
+) -> String {
+    let mut sections: Vec<(String, Vec<String>)> = vec![
+        ("input".into(), vec!["bind = \"127.0.0.1:0\"".into()]),
+        (
+            "model".into(),
+            vec![format!("path = {:?}", a.model.to_str().unwrap())],
+        ),
+        (
+            "rig".into(),
+            vec![format!("path = {:?}", a.rig.to_str().unwrap())],
+        ),
+        ("control".into(), vec!["listen = \"\"".into()]),
+        (
+            "output".into(),
+            vec![format!("targets = [\"127.0.0.1:{osc_port}\"]")],
+        ),
+        (
+            "log".into(),
+            vec![format!("status_interval_s = {status_s:?}")],
+        ),
+    ];
+    for (s, lines) in extra {
+        let i = match sections.iter().position(|(n, _)| n == s) {
+            Some(i) => i,
+            None => {
+                sections.push((s.to_string(), Vec::new()));
+                sections.len() - 1
+            }
+        };
+        sections[i].1.extend(lines.lines().map(|l| l.to_string()));
+    }
+    let mut text = String::new();
+    for (s, lines) in sections {
+        // A later line for the same key wins: drop the earlier one.
+        let mut kept: Vec<String> = Vec::new();
+        for l in lines {
+            let key = l.split('=').next().unwrap_or("").trim().to_string();
+            kept.retain(|k| k.split('=').next().unwrap_or("").trim() != key);
+            kept.push(l);
+        }
+        text += &format!("[{s}]\n{}\n", kept.join("\n"));
+    }
+    text
+}
+
+impl Served {
+    /// Starts the daemon on [`stage_config`] and waits for its start line.
+    pub fn start(
+        a: &StageAssets,
+        osc: &std::net::UdpSocket,
+        status_s: f64,
+        extra: &[(&str, &str)],
+    ) -> Served {
+        let text = stage_config(a, osc.local_addr().unwrap().port(), status_s, extra);
+        Served::start_text(&text, &[])
+    }
+
+    /// Starts the daemon on this configuration text, with these environment variables.
+    pub fn start_text(text: &str, env: &[(&str, &str)]) -> Served {
+        use std::io::BufRead;
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("expressd.toml");
+        std::fs::write(&config, text).unwrap();
+        let mut child = std::process::Command::new(bin())
+            .args(["serve", "--config"])
+            .arg(&config)
+            .envs(env.iter().copied())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let err = child.stderr.take().unwrap();
+        let (tx, lines) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for l in std::io::BufReader::new(err).lines() {
+                let Ok(l) = l else { break };
+                if tx.send(l).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut s = Served {
+            child,
+            input: "0.0.0.0:0".parse().unwrap(),
+            config,
+            lines,
+            log: Vec::new(),
+            cursor: 0,
+            _dir: dir,
+        };
+        let start = s
+            .wait_line(
+                |l| l.starts_with("expressd: listening"),
+                std::time::Duration::from_secs(60),
+            )
+            .unwrap_or_else(|| panic!("no start line: {}", s.log.join("\n")));
+        // "expressd: listening for mkf1 on 127.0.0.1:PORT, ..."
+        let addr = start
+            .split(" on ")
+            .nth(1)
+            .and_then(|r| r.split([',', ' ']).next())
+            .unwrap();
+        s.input = addr.parse().unwrap();
+        // Later waits see the lines from the start on.
+        s.cursor = 0;
+        s
+    }
+
+    /// The next stderr line (after the last one a wait returned, or the last drain) that
+    /// `pred` accepts, within `within`.
+    pub fn wait_line(
+        &mut self,
+        pred: impl Fn(&str) -> bool,
+        within: std::time::Duration,
+    ) -> Option<String> {
+        let end = std::time::Instant::now() + within;
+        loop {
+            while self.cursor < self.log.len() {
+                self.cursor += 1;
+                if pred(&self.log[self.cursor - 1]) {
+                    return Some(self.log[self.cursor - 1].clone());
+                }
+            }
+            let left = end.checked_duration_since(std::time::Instant::now())?;
+            match self.lines.recv_timeout(left) {
+                Ok(l) => self.log.push(l),
+                Err(_) => return None,
+            }
+        }
+    }
+
+    /// Reads the lines printed so far, without waiting: later waits see only newer ones.
+    pub fn drain(&mut self) {
+        while let Ok(l) = self.lines.try_recv() {
+            self.log.push(l);
+        }
+        self.cursor = self.log.len();
+    }
+
+    /// Sends a signal to the daemon.
+    pub fn signal(&self, sig: &str) {
+        let ok = std::process::Command::new("kill")
+            .args([&format!("-{sig}"), &self.child.id().to_string()])
+            .status()
+            .unwrap()
+            .success();
+        assert!(ok, "kill -{sig}");
+    }
+
+    /// `expressd replay TAKE --loop` into the daemon, killed when dropped.
+    pub fn replay_loop(&self, take: &std::path::Path) -> Kill {
+        Kill(
+            std::process::Command::new(bin())
+                .arg("replay")
+                .arg(take)
+                .args(["--to", &self.input.to_string(), "--loop"])
+                .stdout(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    }
+
+    /// SIGTERM, the exit status checked, and the whole log.
+    pub fn stop(mut self) -> String {
+        self.signal("TERM");
+        let status = self.child.wait().unwrap();
+        while let Ok(l) = self.lines.recv_timeout(std::time::Duration::from_secs(5)) {
+            self.log.push(l);
+        }
+        let log = self.log.join("\n");
+        assert!(status.success(), "exit {status}: {log}");
+        log
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The VMC frames (each frame's weights in order) received until `until`; a frame whose start
+/// was missed is skipped.
+pub fn collect_vmc(
+    sock: &std::net::UdpSocket,
+    until: std::time::Instant,
+    shapes: usize,
+) -> Vec<Vec<f32>> {
+    sock.set_read_timeout(Some(std::time::Duration::from_millis(20)))
+        .unwrap();
+    let mut frames = Vec::new();
+    let mut cur: Vec<f32> = Vec::new();
+    let mut buf = vec![0u8; 65_536];
+    while std::time::Instant::now() < until {
+        let Ok(n) = sock.recv(&mut buf) else { continue };
+        let (_, p) = rosc::decoder::decode_udp(&buf[..n]).expect("valid OSC");
+        let mut stack = vec![p];
+        let mut msgs = Vec::new();
+        while let Some(p) = stack.pop() {
+            match p {
+                rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
+                rosc::OscPacket::Message(m) => msgs.push(m),
+            }
+        }
+        for m in msgs {
+            match m.addr.as_str() {
+                "/VMC/Ext/Blend/Val" => {
+                    if let Some(rosc::OscType::Float(v)) = m.args.get(1) {
+                        cur.push(*v);
+                    }
+                }
+                "/VMC/Ext/Blend/Apply" => {
+                    let w = std::mem::take(&mut cur);
+                    if w.len() == shapes {
+                        frames.push(w);
+                    }
+                }
+                _ => {}
+            }
+        }
+    }
+    frames
+}
+
+/// A helper process (a sender, socat) that is killed and reaped when the test is done with it,
+/// or when the test fails.
+pub struct Kill(pub std::process::Child);
+
+impl Drop for Kill {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// The `expressd` binary the black-box tests run: this build's, or `EXPRESSD_TEST_BIN` (to run
+/// the same tests against another build, an earlier one say).
+pub fn bin() -> PathBuf {
+    std::env::var_os("EXPRESSD_TEST_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_expressd")))
+}

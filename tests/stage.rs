@@ -1,0 +1,358 @@
+//! What a stage relies on, seen from outside: the real `expressd` binary with a configuration
+//! file, real sockets, a socat pty for the fader, and the daemon's own stderr lines.
+
+mod common;
+
+use common::{Served, StageAssets};
+use std::net::UdpSocket;
+use std::time::{Duration, Instant};
+
+/// The expression value in a status line (`... | expression happy 0.50`).
+fn status_value(line: &str) -> Option<(String, f32)> {
+    let rest = line.rsplit_once("| expression ")?.1;
+    let mut it = rest.split_whitespace();
+    let name = it.next()?.to_string();
+    let v = it.next()?.parse().ok()?;
+    Some((name, v))
+}
+
+/// One fader line per value, as a real fader sends only when it moves: each one reaches its
+/// value (within the deadband) within the smoothing time, and the weights read back over OSC
+/// follow it.
+#[test]
+fn a_single_fader_line_reaches_its_value() {
+    if !common::tool("socat") {
+        return;
+    }
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let (dev, feed) = (dir.path().join("ttyFader"), dir.path().join("ttyFeed"));
+    let _socat = common::Kill(
+        std::process::Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
+            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = Instant::now();
+    while !(dev.exists() && feed.exists()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "socat made no pty pair"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let fader = format!("device = {:?}\ndeadband = 0.01", dev.to_str().unwrap());
+    let mut d = Served::start(
+        a,
+        &osc,
+        0.1,
+        &[
+            ("fader", &fader),
+            ("expression", "emotion = \"happy\"\nintensity = 0.0"),
+        ],
+    );
+    d.wait_line(
+        |l| l.contains("fader") && l.contains("open"),
+        Duration::from_secs(10),
+    )
+    .expect("the daemon says the fader is open");
+    let replay = d.replay_loop(&a.still);
+    // Readings count from 2 s after the port opens (boards reset when it opens).
+    std::thread::sleep(Duration::from_millis(2200));
+    let mut w = std::fs::OpenOptions::new().write(true).open(&feed).unwrap();
+    // How far the weights are from the still face's neutral solve (its last frame before the
+    // first line: the face has been still at intensity 0 for two seconds).
+    let neutral = common::collect_vmc(&osc, Instant::now() + Duration::from_millis(200), 52)
+        .pop()
+        .expect("weights over OSC");
+    let mut moved = Vec::new();
+    for (line, want) in [
+        ("0", 0.0),
+        ("512", 0.5),
+        ("0.8", 0.8),
+        ("0.2", 0.2),
+        ("1023", 1.0),
+    ] {
+        use std::io::Write;
+        d.drain();
+        w.write_all(format!("{line}\r\n").as_bytes()).unwrap();
+        w.flush().unwrap();
+        let sent = Instant::now();
+        // The smoothing time (15 ms) plus a tick, then a status line printed after it.
+        std::thread::sleep(Duration::from_millis(40));
+        let seen = d
+            .wait_line(|l| l.contains("| expression "), Duration::from_secs(2))
+            .and_then(|l| status_value(&l))
+            .expect("a status line");
+        assert_eq!(seen.0, "happy");
+        assert!(
+            (seen.1 - want).abs() <= 0.01,
+            "after one line {line:?} the intensity is {} ({} ms later), not {want}",
+            seen.1,
+            sent.elapsed().as_millis()
+        );
+        // It stays there.
+        std::thread::sleep(Duration::from_millis(250));
+        let frames = common::collect_vmc(&osc, Instant::now() + Duration::from_millis(400), 52);
+        d.drain();
+        let later = d
+            .wait_line(|l| l.contains("| expression "), Duration::from_secs(2))
+            .and_then(|l| status_value(&l))
+            .unwrap();
+        assert!((later.1 - want).abs() <= 0.01, "{line:?}: then {}", later.1);
+        assert!(frames.len() > 10, "weights keep coming over OSC");
+        let m = frames
+            .iter()
+            .map(|f| {
+                f.iter()
+                    .zip(&neutral)
+                    .map(|(a, b)| (a - b).abs())
+                    .sum::<f32>()
+            })
+            .sum::<f32>()
+            / frames.len() as f32;
+        eprintln!(
+            "fader line {line:?}: intensity {:.2}, weights {m:.3} from neutral over OSC ({} frames)",
+            seen.1,
+            frames.len()
+        );
+        moved.push(m);
+    }
+    // The weights follow the fader: the still face's neutral solve at 0, moved by the
+    // expression at every other value.
+    assert!(moved[0] < 0.05, "{moved:?}");
+    assert!(moved[1..].iter().all(|&m| m > 0.2), "{moved:?}");
+    drop(replay);
+    let log = d.stop();
+    assert!(log.contains("stopped:"), "{log}");
+}
+
+/// Sends MKF1 frames of a still face from one socket, as a relay or a capture PC would.
+struct Sender {
+    sock: UdpSocket,
+    to: std::net::SocketAddr,
+    labels: Vec<String>,
+    xyz: Vec<f32>,
+    buf: Vec<u8>,
+}
+
+impl Sender {
+    fn new(to: std::net::SocketAddr, a: &StageAssets) -> Sender {
+        let t = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+        let s = Sender {
+            sock: UdpSocket::bind("127.0.0.1:0").unwrap(),
+            to,
+            labels: t.labels.clone(),
+            xyz: t.frame(0).to_vec(),
+            buf: Vec::new(),
+        };
+        let d = expressd::live::mkf1::encode_description(0, &s.labels);
+        s.sock.send_to(&d, to).unwrap();
+        s
+    }
+
+    /// Frame `n` with `markers` markers (the set's own count unless told otherwise).
+    fn frame(&mut self, n: u32, markers: usize) {
+        let h = expressd::live::mkf1::FrameHeader {
+            stream_id: 0,
+            frame_number: n,
+            capture_time_us: n as u64 * 1_000_000 / 120,
+            marker_set_id: expressd::live::mkf1::marker_set_id(&self.labels),
+            marker_count: markers,
+        };
+        let xyz: Vec<f32> = (0..markers * 3)
+            .map(|i| self.xyz[i % self.xyz.len()])
+            .collect();
+        expressd::live::mkf1::encode_frame(&h, &xyz, &mut self.buf);
+        self.sock.send_to(&self.buf, self.to).unwrap();
+    }
+
+    /// Frames `from..to` paced at 240 Hz.
+    fn frames(&mut self, range: std::ops::Range<u32>) {
+        let n = self.labels.len();
+        for k in range {
+            self.frame(k, n);
+            std::thread::sleep(Duration::from_micros(4166));
+        }
+    }
+}
+
+/// A number in the stop line: `... 123 <what>,`.
+fn stopped_count(log: &str, what: &str) -> u64 {
+    let line = log
+        .lines()
+        .find(|l| l.contains("expressd: stopped:"))
+        .unwrap_or_else(|| panic!("no stop line: {log}"));
+    let at = line
+        .find(what)
+        .unwrap_or_else(|| panic!("{what:?} not in {line}"));
+    line[..at]
+        .trim_end()
+        .rsplit([' ', ':'])
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap_or_else(|_| panic!("{what:?} in {line}"))
+}
+
+/// A sender that starts again (a second `expressd replay`, a new source port, numbers back
+/// to 0) flows at once; a lone far-ahead frame number does not lock out the frames after it;
+/// frames whose marker count is not their set's are malformed. Each is counted and named.
+#[test]
+fn a_restarted_sender_flows_at_once_and_a_stray_number_does_not_lock_the_stream() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(a, &osc, 0.25, &[]);
+    let take_frames = expressd::formats::read_c3d_file(&a.take)
+        .unwrap()
+        .take
+        .frames() as u64;
+    // One sender: 120 frames, one frame a million ahead, 120 more.
+    let mut s1 = Sender::new(d.input, a);
+    s1.frames(0..120);
+    s1.frame(1_000_000, s1.labels.len());
+    s1.frames(120..240);
+    // Marker counts that are not the set's 102: none, fewer, more.
+    for m in [0, 50, 150] {
+        s1.frame(240, m);
+    }
+    // The same stream from a new source port, numbered from 0 again.
+    let mut s2 = Sender::new(d.input, a);
+    s2.frames(0..120);
+    // `expressd replay` twice, one after the other: the second numbers from 0 again.
+    for round in 0..2 {
+        let mut replay = std::process::Command::new(common::bin())
+            .arg("replay")
+            .arg(&a.take)
+            .args(["--to", &d.input.to_string(), "--speed", "2"])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        // The take's frames reach synthesis while it plays: a status line measures their
+        // receive-to-send latency (frames the resampler refused would have none).
+        d.drain();
+        let live = d.wait_line(
+            |l| l.contains("restarts") && l.contains("latency beyond delay p50 0"),
+            Duration::from_secs(3),
+        );
+        assert!(replay.wait().unwrap().success(), "replay {round}");
+        assert!(
+            live.is_some(),
+            "replay {round} reached the output: {}",
+            d.log.join("\n")
+        );
+    }
+    let log = d.stop();
+    let frames_in = stopped_count(&log, "frames in");
+    let want = 240 + 120 + 2 * take_frames;
+    assert_eq!(frames_in, want, "every frame of every sender is taken");
+    assert_eq!(stopped_count(&log, "late"), 0);
+    assert_eq!(stopped_count(&log, "malformed"), 3);
+    assert!(log.contains("far-ahead 1"), "{log}");
+    assert_eq!(stopped_count(&log, "restarts"), 3, "s2 and the two replays");
+    assert!(
+        log.contains("new input sequence from frame 0: the frames come from a new sender"),
+        "{log}"
+    );
+    assert!(
+        log.contains("0 markers under a marker set of 102 labels"),
+        "{log}"
+    );
+}
+
+/// Every SIGHUP reloads (four in a row, each with another emotion, each seen in the status
+/// line); keys that cannot change live are named; systemd hears READY=1, WATCHDOG=1 while the
+/// synthesis thread ticks, RELOADING=1 on every SIGHUP, and STOPPING=1.
+#[test]
+fn every_sighup_reloads_and_systemd_hears_each_state() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = osc.local_addr().unwrap().port();
+    let dir = tempfile::tempdir().unwrap();
+    let notify_path = dir.path().join("notify");
+    let notify = std::os::unix::net::UnixDatagram::bind(&notify_path).unwrap();
+    notify
+        .set_read_timeout(Some(Duration::from_millis(50)))
+        .unwrap();
+    let text = |emotion: &str, rate: f64| {
+        common::stage_config(
+            a,
+            port,
+            0.1,
+            &[
+                ("expression", &format!("emotion = \"{emotion}\"")),
+                ("output", &format!("rate_hz = {rate:?}")),
+            ],
+        )
+    };
+    let mut d = Served::start_text(
+        &text("happy", 60.0),
+        &[
+            ("NOTIFY_SOCKET", notify_path.to_str().unwrap()),
+            ("WATCHDOG_USEC", "200000"),
+        ],
+    );
+    let _replay = d.replay_loop(&a.take);
+    let mut states: Vec<String> = Vec::new();
+    let read_notify = |states: &mut Vec<String>| {
+        let mut buf = [0u8; 256];
+        while let Ok(n) = notify.recv(&mut buf) {
+            states.push(String::from_utf8_lossy(&buf[..n]).into_owned());
+        }
+    };
+    for (k, (emotion, rate)) in [
+        ("angry", 60.0),
+        ("sad", 30.0),
+        ("happy", 30.0),
+        ("angry", 60.0),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        std::fs::write(&d.config, text(emotion, rate)).unwrap();
+        d.drain();
+        d.signal("HUP");
+        let said = d
+            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(3))
+            .unwrap_or_else(|| panic!("SIGHUP {} not reloaded: {}", k + 1, d.log.join("\n")));
+        assert!(said.contains(&format!("expression {emotion}")), "{said}");
+        if k == 1 || k == 2 {
+            let restart = d
+                .wait_line(|l| l.contains("needs a restart"), Duration::from_secs(1))
+                .expect("the key that needs a restart is named");
+            assert!(restart.contains("output.rate_hz"), "{restart}");
+        }
+        // The status line shows the new emotion.
+        let seen = d
+            .wait_line(
+                |l| l.contains(&format!("| expression {emotion} ")),
+                Duration::from_secs(2),
+            )
+            .is_some();
+        assert!(seen, "SIGHUP {}: {emotion} never in the status line", k + 1);
+        read_notify(&mut states);
+    }
+    let log = d.stop();
+    std::thread::sleep(Duration::from_millis(60));
+    read_notify(&mut states);
+    let count = |s: &str| states.iter().filter(|x| x.as_str() == s).count();
+    assert_eq!(count("RELOADING=1"), 4, "{states:?}");
+    assert_eq!(
+        count("READY=1"),
+        5,
+        "at start and after each reload: {states:?}"
+    );
+    assert!(count("WATCHDOG=1") >= 5, "{states:?}");
+    assert_eq!(
+        states.last().map(String::as_str),
+        Some("STOPPING=1"),
+        "{states:?}"
+    );
+    assert_eq!(log.matches("reloaded").count(), 4, "{log}");
+}
