@@ -17,7 +17,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Describe a C3D, TextGrid or HTK label file.
+    /// Describe a file: a C3D take, a TextGrid, HTK or xlabel alignment, a model or a rig.
     Inspect {
         /// The file.
         file: PathBuf,
@@ -36,6 +36,9 @@ enum Cmd {
         /// Seed (the same seed writes the same corpus).
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Write into a folder that already holds files (a corpus there is overwritten).
+        #[arg(long)]
+        force: bool,
     },
     /// Build the phoneme-independent expression eigen-space (PIEES) from a corpus.
     Analyze {
@@ -78,7 +81,7 @@ enum Cmd {
         #[arg(long)]
         expression: String,
         /// Intensity: a number 0..1, or a curve file (CSV, `time_s,intensity` or one column per emotion).
-        #[arg(long, default_value = "1")]
+        #[arg(long, default_value = "1", allow_negative_numbers = true)]
         intensity: String,
         /// Seed of the samplers.
         #[arg(long, default_value_t = 1)]
@@ -116,7 +119,7 @@ enum Cmd {
         #[arg(long)]
         rename: Option<PathBuf>,
     },
-    /// Rigs.
+    /// Rigs: learn one from takes recorded with known blend-shape weights (`rig fit`).
     Rig {
         #[command(subcommand)]
         cmd: RigCmd,
@@ -130,11 +133,12 @@ enum Cmd {
         #[arg(long)]
         check: bool,
     },
-    /// Send a recorded take as a live MKF1 stream at its own rate.
+    /// Send a recorded take live at its own rate: as an MKF1 or NatNet stream, or served as a
+    /// Vicon DataStream server.
     Replay {
         /// The take (C3D).
         take: PathBuf,
-        /// Destination HOST:PORT.
+        /// Destination HOST:PORT (with --format vicon, the address the server listens on).
         #[arg(long)]
         to: String,
         /// Playback speed.
@@ -156,8 +160,12 @@ enum Cmd {
         /// the take as a Vicon DataStream server on --to).
         #[arg(long, default_value = "mkf1")]
         format: String,
+        /// Subject name, with --format vicon.
+        #[arg(long, default_value = "Face")]
+        subject: String,
     },
-    /// Record a live MKF1 stream to C3D, crash-safe (a kill -9 loses at most the last second).
+    /// Record a live MKF1 or NatNet stream to C3D, crash-safe (a kill -9 loses at most the last
+    /// second).
     Record {
         /// UDP address to listen on.
         #[arg(long)]
@@ -274,11 +282,19 @@ fn run(cli: Cli) -> expressd::Result<()> {
             output,
             utterances,
             seed,
+            force,
         } => {
             if utterances == 0 {
                 return Err(expressd::Error::Usage(
                     "--utterances must be at least 1".into(),
                 ));
+            }
+            let occupied = std::fs::read_dir(&output).is_ok_and(|mut d| d.next().is_some());
+            if occupied && !force {
+                return Err(expressd::Error::Usage(format!(
+                    "{} already holds files: choose an empty or new folder, or --force to write over it",
+                    output.display()
+                )));
             }
             let t = std::time::Instant::now();
             let s = expressd::performer::write_corpus(&output, utterances, seed, true)?;
@@ -656,13 +672,37 @@ fn run(cli: Cli) -> expressd::Result<()> {
             loss,
             jitter_ms,
             format,
+            subject,
         } => {
             let natnet = match format.as_str() {
                 "mkf1" => false,
                 "natnet" => true,
+                "vicon" => {
+                    let t = expressd::formats::read_c3d_file(&take)?.take;
+                    let listener = std::net::TcpListener::bind(&to)
+                        .map_err(|e| expressd::Error::Usage(format!("--to {to}: {e}")))?;
+                    let at = listener
+                        .local_addr()
+                        .map_err(|e| expressd::Error::Other(e.to_string()))?;
+                    eprintln!(
+                        "expressd: serving {} as Vicon DataStream subject {subject:?} on {at} (waiting for a client)",
+                        take.display()
+                    );
+                    let opts = expressd::live::vicon_server::ServerOptions {
+                        subject,
+                        looping,
+                        speed,
+                        ..Default::default()
+                    };
+                    let stop = std::sync::atomic::AtomicBool::new(false);
+                    let n = expressd::live::vicon_server::serve(listener, &t, &opts, &stop)
+                        .map_err(|e| expressd::Error::Other(format!("Vicon server on {at}: {e}")))?;
+                    println!("sent {n} frames of {} as a Vicon DataStream server on {at}", take.display());
+                    return Ok(());
+                }
                 other => {
                     return Err(expressd::Error::Usage(format!(
-                        "--format {other:?}: use mkf1 or natnet (vicon is not built yet)"
+                        "--format {other:?}: use mkf1, natnet or vicon"
                     )))
                 }
             };
@@ -691,6 +731,18 @@ fn run(cli: Cli) -> expressd::Result<()> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // A command whose output is piped into `head` ends quietly when the pipe closes, as other
+    // Unix tools do, instead of panicking on the failed write. The long-running commands keep
+    // SIGPIPE ignored: a peer that goes away is an error they report and survive.
+    if !matches!(
+        cli.cmd,
+        Cmd::Serve { .. } | Cmd::Demo { .. } | Cmd::Replay { .. } | Cmd::Record { .. }
+    ) {
+        // SAFETY: restores the default disposition of one signal before any thread starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+        }
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -274,13 +274,15 @@ impl Served {
                 std::time::Duration::from_secs(60),
             )
             .unwrap_or_else(|| panic!("no start line: {}", s.log.join("\n")));
-        // "expressd: listening for mkf1 on 127.0.0.1:PORT, ..."
-        let addr = start
-            .split(" on ")
-            .nth(1)
-            .and_then(|r| r.split([',', ' ']).next())
-            .unwrap();
-        s.input = addr.parse().unwrap();
+        // "expressd: listening for mkf1 on 127.0.0.1:PORT, ..." (a Vicon TCP client listens
+        // on no input port: "listening for vicon from server ...").
+        if let Some(addr) = start
+            .split_once(" on ")
+            .and_then(|(_, r)| r.split([',', ' ']).next())
+            .and_then(|a| a.parse().ok())
+        {
+            s.input = addr;
+        }
         // Later waits see the lines from the start on.
         s.cursor = 0;
         s

@@ -1,0 +1,132 @@
+//! The offline commands as a user meets them, through the real binary.
+
+mod common;
+
+use common::StageAssets;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+fn expressd() -> Command {
+    Command::new(common::bin())
+}
+
+#[test]
+fn corpus_refuses_a_folder_that_holds_files_unless_forced() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("c");
+    let run = |force: bool| {
+        let mut c = expressd();
+        c.args(["corpus", "--utterances", "1", "-o"]).arg(&out);
+        if force {
+            c.arg("--force");
+        }
+        c.output().unwrap()
+    };
+    assert!(run(false).status.success(), "a new folder");
+    let second = run(false);
+    assert_eq!(second.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(err.contains("already holds files") && err.contains("--force"), "{err}");
+    assert!(run(true).status.success(), "--force writes over it");
+    // An empty folder is fine.
+    let empty = dir.path().join("e");
+    std::fs::create_dir(&empty).unwrap();
+    let ok = expressd()
+        .args(["corpus", "--utterances", "1", "-o"])
+        .arg(&empty)
+        .output()
+        .unwrap();
+    assert!(ok.status.success());
+}
+
+#[test]
+fn a_negative_intensity_is_a_value_that_is_refused_by_name() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let out = expressd()
+        .args(["synth", "--model"])
+        .arg(&a.model)
+        .arg("--neutral")
+        .arg(&a.take)
+        .args(["--expression", "happy", "--intensity", "-0.2", "-o"])
+        .arg(dir.path().join("o.c3d"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("--intensity -0.2 is outside 0..1"), "{err}");
+}
+
+/// A command whose stdout closes before it writes (`| head -1`) ends without a panic.
+#[test]
+fn a_closed_stdout_is_no_panic() {
+    let a = StageAssets::get();
+    for args in [
+        vec!["inspect".to_string(), a.take.display().to_string()],
+        vec!["inspect".into(), "--json".into(), a.model.display().to_string()],
+    ] {
+        let mut child = expressd()
+            .args(&args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+        assert_ne!(out.status.code(), Some(101), "{args:?}: {err}");
+    }
+}
+
+/// `replay --format vicon` serves the take as a Vicon DataStream server, and a daemon
+/// configured for Vicon input takes every frame of it.
+#[test]
+fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
+    use std::io::BufRead;
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let frames = expressd::formats::read_c3d_file(&a.take)
+        .unwrap()
+        .take
+        .frames() as u64;
+    let mut server = common::Kill(
+        expressd()
+            .arg("replay")
+            .arg(&a.take)
+            .args(["--format", "vicon", "--to", "127.0.0.1:0", "--speed", "2"])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut err = std::io::BufReader::new(server.0.stderr.take().unwrap());
+    let mut line = String::new();
+    err.read_line(&mut line).unwrap();
+    // "expressd: serving T as Vicon DataStream subject "Face" on 127.0.0.1:PORT (waiting ...)"
+    let at = line
+        .split(" on ")
+        .last()
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("{line}"))
+        .to_string();
+    let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let d = common::Served::start(
+        a,
+        &osc,
+        0.0,
+        &[("input", &format!("format = \"vicon\"\nserver = \"{at}\""))],
+    );
+    let status = server.0.wait().unwrap();
+    let mut out = String::new();
+    std::io::Read::read_to_string(server.0.stdout.as_mut().unwrap(), &mut out).unwrap();
+    assert!(status.success(), "{out}");
+    assert!(out.contains(&format!("sent {frames} frames")), "{out}");
+    std::thread::sleep(Duration::from_millis(100));
+    let log = d.stop();
+    let stop = log.lines().find(|l| l.contains("stopped:")).unwrap();
+    assert!(
+        stop.contains(&format!("stopped: {frames} frames in")),
+        "every frame of the take: {stop}"
+    );
+}
