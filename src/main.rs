@@ -601,31 +601,8 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 Some(p) => Config::load(p)?,
                 None => Config::default(),
             };
-            for (key, path) in cfg.files() {
-                if !path.exists() {
-                    return Err(expressd::Error::input(
-                        &path,
-                        "",
-                        format!("named by {key} but does not exist"),
-                    ));
-                }
-            }
             if check {
-                let (model, rig) = expressd::live::daemon::load_assets(&cfg)?;
-                expressd::live::pipeline::Core::new(
-                    &rig,
-                    model.as_ref(),
-                    &cfg.expression.emotion,
-                    cfg.expression.intensity as f32,
-                    cfg.expression.seed,
-                    expressd::live::pipeline::Timing {
-                        rate_hz: cfg.resample.rate_hz,
-                        delay_s: 0.0,
-                        hold_s: 0.0,
-                        ease_s: 0.0,
-                        max_gap_s: 0.0,
-                    },
-                )?;
+                expressd::live::daemon::check(&cfg)?;
                 println!(
                     "{}: configuration is valid",
                     config
@@ -696,8 +673,13 @@ fn run(cli: Cli) -> expressd::Result<()> {
                     };
                     let stop = std::sync::atomic::AtomicBool::new(false);
                     let n = expressd::live::vicon_server::serve(listener, &t, &opts, &stop)
-                        .map_err(|e| expressd::Error::Other(format!("Vicon server on {at}: {e}")))?;
-                    println!("sent {n} frames of {} as a Vicon DataStream server on {at}", take.display());
+                        .map_err(|e| {
+                            expressd::Error::Other(format!("Vicon server on {at}: {e}"))
+                        })?;
+                    println!(
+                        "sent {n} frames of {} as a Vicon DataStream server on {at}",
+                        take.display()
+                    );
                     return Ok(());
                 }
                 other => {

@@ -26,7 +26,10 @@ fn corpus_refuses_a_folder_that_holds_files_unless_forced() {
     let second = run(false);
     assert_eq!(second.status.code(), Some(2));
     let err = String::from_utf8_lossy(&second.stderr);
-    assert!(err.contains("already holds files") && err.contains("--force"), "{err}");
+    assert!(
+        err.contains("already holds files") && err.contains("--force"),
+        "{err}"
+    );
     assert!(run(true).status.success(), "--force writes over it");
     // An empty folder is fine.
     let empty = dir.path().join("e");
@@ -63,7 +66,11 @@ fn a_closed_stdout_is_no_panic() {
     let a = StageAssets::get();
     for args in [
         vec!["inspect".to_string(), a.take.display().to_string()],
-        vec!["inspect".into(), "--json".into(), a.model.display().to_string()],
+        vec![
+            "inspect".into(),
+            "--json".into(),
+            a.model.display().to_string(),
+        ],
     ] {
         let mut child = expressd()
             .args(&args)
@@ -128,5 +135,90 @@ fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
     assert!(
         stop.contains(&format!("stopped: {frames} frames in")),
         "every frame of the take: {stop}"
+    );
+}
+
+/// `serve --check` opens every file the configuration names, and refuses what `serve` would.
+#[test]
+fn serve_check_refuses_the_map_files_serve_refuses() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let bad_line = dir.path().join("bad_line.csv");
+    std::fs::write(&bad_line, "# subject,marker,label\nFace,only-two\n").unwrap();
+    let unknown = dir.path().join("unknown.csv");
+    std::fs::write(
+        &unknown,
+        format!("Face,F01,{}\nFace,F02,NOT_A_MARKER\n", a.markers[0]),
+    )
+    .unwrap();
+    let nat_bad = dir.path().join("natnet.csv");
+    std::fs::write(&nat_bad, "1,x,JAW\n").unwrap();
+    let labels_empty = dir.path().join("labels.txt");
+    std::fs::write(&labels_empty, "\n\n").unwrap();
+    let missing = dir.path().join("missing.csv");
+    let cases = [
+        ("vicon_map", &missing, "missing.csv"),
+        ("vicon_map", &bad_line, "line 2"),
+        (
+            "vicon_map",
+            &unknown,
+            "\"NOT_A_MARKER\" is not a rig marker",
+        ),
+        ("natnet_map", &nat_bad, "line 1"),
+        ("labels", &labels_empty, "names no marker"),
+    ];
+    for (key, file, says) in cases {
+        let cfg = dir.path().join("c.toml");
+        std::fs::write(
+            &cfg,
+            common::stage_config(
+                a,
+                9,
+                0.0,
+                &[("input", &format!("{key} = {:?}", file.to_str().unwrap()))],
+            ),
+        )
+        .unwrap();
+        for check in [true, false] {
+            let mut c = expressd();
+            c.args(["serve", "--config"]).arg(&cfg);
+            if check {
+                c.arg("--check");
+            }
+            let out = common::output_within(&mut c, 30.0);
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{key} check={check}: {err}");
+            assert!(
+                err.contains(file.file_name().unwrap().to_str().unwrap()) && err.contains(says),
+                "{key} check={check}: {err}"
+            );
+        }
+    }
+    // A good map passes.
+    let good = dir.path().join("good.csv");
+    std::fs::write(&good, format!("Face,F01,{}\n", a.markers[0])).unwrap();
+    let cfg = dir.path().join("c.toml");
+    std::fs::write(
+        &cfg,
+        common::stage_config(
+            a,
+            9,
+            0.0,
+            &[(
+                "input",
+                &format!("vicon_map = {:?}", good.to_str().unwrap()),
+            )],
+        ),
+    )
+    .unwrap();
+    let out = expressd()
+        .args(["serve", "--check", "--config"])
+        .arg(&cfg)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
     );
 }

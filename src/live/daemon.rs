@@ -101,6 +101,65 @@ pub fn load_assets(cfg: &Config) -> Result<(Option<Model>, Rig)> {
     Ok((model, rig))
 }
 
+/// What `serve --check` does: validates the configuration and opens and checks every file it
+/// names (model, rig, labels, rename table, NatNet and Vicon marker maps), as `serve` would
+/// at start. The first problem, naming the file and the line.
+pub fn check(cfg: &Config) -> Result<()> {
+    cfg.validate()
+        .map_err(|(k, w)| Error::Usage(format!("{k}: {w}")))?;
+    for (key, path) in cfg.files() {
+        if !path.exists() {
+            return Err(Error::input(
+                &path,
+                "",
+                format!("named by {key} but does not exist"),
+            ));
+        }
+    }
+    let (model, rig) = load_assets(cfg)?;
+    Core::new(
+        &rig,
+        model.as_ref(),
+        &cfg.expression.emotion,
+        cfg.expression.intensity as f32,
+        cfg.expression.seed,
+        Timing {
+            rate_hz: cfg.resample.rate_hz,
+            delay_s: 0.0,
+            hold_s: 0.0,
+            ease_s: 0.0,
+            max_gap_s: 0.0,
+        },
+    )?;
+    if !cfg.output.rename.is_empty() {
+        let p = PathBuf::from(&cfg.output.rename);
+        let text = std::fs::read_to_string(&p).map_err(|e| Error::read(&p, e))?;
+        crate::rig::naming::parse_renames(&text, &rig.shapes).map_err(|e| e.in_file(&p))?;
+    }
+    labels_file(cfg)?;
+    vicon_map(cfg, &rig.markers)?;
+    natnet_map(cfg, rig.markers.len())?;
+    Ok(())
+}
+
+/// The `input.labels` file's labels, if one is named (a file that cannot be read is an error).
+fn labels_file(cfg: &Config) -> Result<Option<Vec<String>>> {
+    if cfg.input.labels.is_empty() {
+        return Ok(None);
+    }
+    let p = PathBuf::from(&cfg.input.labels);
+    let text = std::fs::read_to_string(&p).map_err(|e| Error::read(&p, e))?;
+    let labels: Vec<String> = text
+        .lines()
+        .map(|l| l.trim().to_string())
+        .filter(|l| !l.is_empty())
+        .collect();
+    if labels.is_empty() {
+        return Err(Error::input(&p, "", "names no marker (one label per line)"));
+    }
+    Ok(Some(labels))
+}
+
 fn allowed(allow: &[String], src: SocketAddr) -> bool {
     allow.is_empty()
         || allow.iter().any(|a| match a.parse::<SocketAddr>() {
@@ -171,6 +230,11 @@ pub async fn serve(
         crate::rig::naming::parse_renames(&text, &rig.shapes).map_err(|e| e.in_file(&p))?
     };
     let names = crate::rig::naming::output_names(&rig.shapes, preset, &renames);
+    // Every file the configuration names is read now, whichever input uses it: a bad one is
+    // refused at start, as `serve --check` refuses it.
+    labels_file(&cfg)?;
+    vicon_map(&cfg, &rig.markers)?;
+    natnet_map(&cfg, rig.markers.len())?;
 
     let stats = Arc::new(Stats::default());
     let stop = Arc::new(AtomicBool::new(false));
@@ -692,21 +756,15 @@ async fn ingest_loop(
     let mut xyz = vec![0f32; MAX_MARKERS * 3];
     let mut frame = Box::new(InFrame::empty());
     let mut map: Option<(u32, Vec<Option<usize>>)> = None;
-    if !cfg.input.labels.is_empty() {
-        if let Ok(text) = std::fs::read_to_string(&cfg.input.labels) {
-            let labels: Vec<String> = text
-                .lines()
-                .map(|l| l.trim().to_string())
-                .filter(|l| !l.is_empty())
-                .collect();
-            map = Some((
-                mkf1::marker_set_id(&labels),
-                labels
-                    .iter()
-                    .map(|l| rig_labels.iter().position(|r| r == l))
-                    .collect(),
-            ));
-        }
+    // Checked at start (serve refuses a labels file it cannot read).
+    if let Ok(Some(labels)) = labels_file(&cfg) {
+        map = Some((
+            mkf1::marker_set_id(&labels),
+            labels
+                .iter()
+                .map(|l| rig_labels.iter().position(|r| r == l))
+                .collect(),
+        ));
     }
     let mut stream: Option<u32> = (cfg.input.stream_id >= 0).then_some(cfg.input.stream_id as u32);
     let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
