@@ -90,33 +90,13 @@ fn a_closed_stdout_is_no_panic() {
 /// configured for Vicon input takes every frame of it.
 #[test]
 fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
-    use std::io::BufRead;
     let _one = common::serial();
     let a = StageAssets::get();
     let frames = expressd::formats::read_c3d_file(&a.take)
         .unwrap()
         .take
         .frames() as u64;
-    let mut server = common::Kill(
-        expressd()
-            .arg("replay")
-            .arg(&a.take)
-            .args(["--format", "vicon", "--to", "127.0.0.1:0", "--speed", "2"])
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap(),
-    );
-    let mut err = std::io::BufReader::new(server.0.stderr.take().unwrap());
-    let mut line = String::new();
-    err.read_line(&mut line).unwrap();
-    // "expressd: serving T as Vicon DataStream subject "Face" on 127.0.0.1:PORT (waiting ...)"
-    let at = line
-        .split(" on ")
-        .last()
-        .and_then(|r| r.split_whitespace().next())
-        .unwrap_or_else(|| panic!("{line}"))
-        .to_string();
+    let (mut server, at) = common::vicon_server(&a.take, &["--speed", "2"]);
     let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let d = common::Served::start(
         a,

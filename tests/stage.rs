@@ -356,3 +356,48 @@ fn every_sighup_reloads_and_systemd_hears_each_state() {
     );
     assert_eq!(log.matches("reloaded").count(), 4, "{log}");
 }
+
+/// A Vicon subject whose markers are all named otherwise than the rig's: one line names both
+/// sides and the map that would join them, and the status line shows no rig marker seen.
+#[test]
+fn markers_that_match_no_rig_marker_are_named() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let mut t = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+    t.labels = (0..t.labels.len()).map(|k| format!("F{k:02}")).collect();
+    let renamed = dir.path().join("renamed.c3d");
+    expressd::formats::write_c3d_file(&renamed, &t).unwrap();
+    let (_server, at) = common::vicon_server(&renamed, &["--loop"]);
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(
+        a,
+        &osc,
+        0.2,
+        &[("input", &format!("format = \"vicon\"\nserver = \"{at}\""))],
+    );
+    let said = d
+        .wait_line(
+            |l| l.contains("none of the streamed markers"),
+            Duration::from_secs(5),
+        )
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    assert!(
+        said.contains("Face:F00") && said.contains(&a.markers[0]),
+        "{said}"
+    );
+    assert!(said.contains("input.vicon_map"), "{said}");
+    let status = d
+        .wait_line(|l| l.contains("rig markers seen"), Duration::from_secs(3))
+        .unwrap();
+    assert!(
+        status.contains(&format!("rig markers seen 0/{}", a.markers.len())),
+        "{status}"
+    );
+    let log = d.stop();
+    assert_eq!(
+        log.matches("none of the streamed markers").count(),
+        1,
+        "said once"
+    );
+}

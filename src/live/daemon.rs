@@ -237,6 +237,9 @@ pub async fn serve(
     natnet_map(&cfg, rig.markers.len())?;
 
     let stats = Arc::new(Stats::default());
+    stats
+        .markers_rig
+        .store(rig.markers.len() as u64, Ordering::Relaxed);
     let stop = Arc::new(AtomicBool::new(false));
     let start = Instant::now();
     let (in_prod, in_cons) = HeapRb::<InFrame>::new(INPUT_RING).split();
@@ -378,7 +381,7 @@ pub async fn serve(
             input,
             cfg.clone(),
             map,
-            rig.markers.len(),
+            rig.markers.clone(),
             in_prod,
             stats.clone(),
             start,
@@ -738,6 +741,13 @@ fn take_in_order(
 /// never waits.
 fn deliver(ring: &mut impl Producer<Item = InFrame>, frame: &InFrame, stats: &Stats) {
     stats.frames_in.fetch_add(1, Ordering::Relaxed);
+    // How many of the rig's markers this frame carries, for the status line.
+    let m = stats.markers_rig.load(Ordering::Relaxed) as usize;
+    let seen = frame.xyz[..3 * m.min(MAX_MARKERS)]
+        .chunks_exact(3)
+        .filter(|p| p[0].is_finite())
+        .count();
+    stats.markers_seen.store(seen as u64, Ordering::Relaxed);
     if ring.try_push(*frame).is_err() {
         stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
     }
@@ -1116,6 +1126,7 @@ async fn vicon_loop(
     let mut frame = Box::new(InFrame::empty());
     let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
     let mut said_seq = [false; 4];
+    let mut said_unmatched = false;
     let mut session = 0u64;
     'connect: loop {
         if *stop.borrow() {
@@ -1235,7 +1246,9 @@ async fn vicon_loop(
                 ) {
                     continue;
                 }
-                vicon_frame(&f, &map, rig.len(), start, &mut frame);
+                if vicon_frame(&f, &map, rig.len(), start, &mut frame) == 0 {
+                    say_unmatched(&f, &rig, &mut said_unmatched);
+                }
                 deliver(&mut ring, &frame, &stats);
             }
         }
@@ -1249,15 +1262,17 @@ fn vicon_frame(
     markers: usize,
     start: Instant,
     frame: &mut InFrame,
-) {
+) -> usize {
     frame.xyz[..markers * 3].fill(f32::NAN);
+    let mut matched = 0;
     for s in &f.subjects {
         for (name, pos) in &s.markers {
-            let Some(p) = pos else { continue };
             if let Some(&(_, _, r)) = map
                 .iter()
                 .find(|(sub, m, _)| m == name && sub.as_ref().is_none_or(|x| *x == s.name))
             {
+                matched += 1;
+                let Some(p) = pos else { continue };
                 let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
                 for a in 0..3 {
                     frame.xyz[3 * r + a] = q[a] as f32;
@@ -1269,6 +1284,37 @@ fn vicon_frame(
     frame.recv_s = start.elapsed().as_secs_f64();
     frame.capture_us = (f.frame_id as f64 * 1e6 / rate) as u64;
     frame.frame_number = f.frame_id;
+    matched
+}
+
+/// Says once that a Vicon stream's markers match none of the rig's, naming some of each.
+fn say_unmatched(f: &super::vicon::Frame, rig: &[String], said: &mut bool) {
+    if *said || f.subjects.iter().all(|s| s.markers.is_empty()) {
+        return;
+    }
+    *said = true;
+    let few = |v: Vec<String>| {
+        let n = v.len();
+        let mut t: Vec<String> = v.into_iter().take(6).collect();
+        if n > 6 {
+            t.push(format!("... ({n} in all)"));
+        }
+        t.join(", ")
+    };
+    let theirs: Vec<String> = f
+        .subjects
+        .iter()
+        .flat_map(|s| {
+            s.markers
+                .iter()
+                .map(move |(m, _)| format!("{}:{m}", s.name))
+        })
+        .collect();
+    eprintln!(
+        "expressd: Vicon: none of the streamed markers is a rig marker, so no weight moves: the stream has {}; the rig expects {}; map them with input.vicon_map (lines subject,marker,rig_label) (said once; the status line shows the rig markers seen)",
+        few(theirs),
+        few(rig.to_vec())
+    );
 }
 
 /// The passive form: DataStream packets as UDP datagrams (the server's multicast re-send, or
@@ -1278,12 +1324,14 @@ async fn vicon_udp_loop(
     sock: tokio::net::UdpSocket,
     cfg: Config,
     map: ViconMap,
-    markers: usize,
+    rig: Vec<String>,
     mut ring: impl Producer<Item = InFrame>,
     stats: Arc<Stats>,
     start: Instant,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
+    let markers = rig.len();
+    let mut said_unmatched = false;
     let mut buf = vec![0u8; 65_536];
     let mut dec = super::vicon::Decoder::new();
     let mut frame = Box::new(InFrame::empty());
@@ -1333,7 +1381,9 @@ async fn vicon_udp_loop(
         ) {
             continue;
         }
-        vicon_frame(&f, &map, markers, start, &mut frame);
+        if vicon_frame(&f, &map, markers, start, &mut frame) == 0 {
+            say_unmatched(&f, &rig, &mut said_unmatched);
+        }
         deliver(&mut ring, &frame, &stats);
     }
 }
@@ -1599,13 +1649,22 @@ async fn status_loop(
             }
         }
         eprintln!(
-            "expressd: in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | expression {}",
+            "expressd: in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | rig markers seen {} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | expression {}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
             stats.drop_input_ring.load(Ordering::Relaxed),
             stats.drop_output_ring.load(Ordering::Relaxed),
             stats.late.load(Ordering::Relaxed),
             stats.bad_total(),
+            if a > fin {
+                format!(
+                    "{}/{}",
+                    stats.markers_seen.load(Ordering::Relaxed),
+                    stats.markers_rig.load(Ordering::Relaxed)
+                )
+            } else {
+                "- (no input)".to_string()
+            },
             stats.ignored_text(),
             stats.restarts.load(Ordering::Relaxed),
             ms(percentile(&dl, 0.5)),

@@ -110,6 +110,10 @@ pub struct Stats {
     /// Every emotion's intensity (`f32` bits; the first [`MIX`]), as of the last control
     /// message, for the status line's mix.
     pub mix: [AtomicU32; MIX],
+    /// The rig's markers, and how many of them the newest input frame carried.
+    pub markers_rig: AtomicU64,
+    /// See `markers_rig`.
+    pub markers_seen: AtomicU64,
     /// Fader lines that were not values (or named no emotion).
     pub fader_ignored: AtomicU64,
 }

@@ -448,3 +448,30 @@ pub fn output_within(cmd: &mut std::process::Command, secs: f64) -> std::process
         }
     }
 }
+
+/// `expressd replay TAKE --format vicon` on a port of its own: the server and its address.
+pub fn vicon_server(take: &std::path::Path, extra: &[&str]) -> (Kill, String) {
+    use std::io::BufRead;
+    let mut server = Kill(
+        std::process::Command::new(bin())
+            .arg("replay")
+            .arg(take)
+            .args(["--format", "vicon", "--to", "127.0.0.1:0"])
+            .args(extra)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut err = std::io::BufReader::new(server.0.stderr.take().unwrap());
+    let mut line = String::new();
+    err.read_line(&mut line).unwrap();
+    // "expressd: serving T as Vicon DataStream subject "Face" on 127.0.0.1:PORT (waiting ...)"
+    let at = line
+        .split(" on ")
+        .last()
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("{line}"))
+        .to_string();
+    (server, at)
+}
