@@ -240,7 +240,7 @@ pub fn serve_client(
 ) -> std::io::Result<u64> {
     stream.set_nodelay(true)?;
     stream.write_all(&object_enums(&OFFERED))?;
-    stream.set_read_timeout(Some(Duration::from_millis(5)))?;
+    stream.set_read_timeout(Some(Duration::from_millis(1)))?;
     let mut wants: BTreeSet<u32> = BTreeSet::new();
     let mut push = false;
     let mut buf = Vec::new();
