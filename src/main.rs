@@ -60,6 +60,10 @@ enum Cmd {
         /// labels naming temples, ears, nose bridge, upper forehead).
         #[arg(long, num_args = 1..)]
         stable: Option<Vec<String>>,
+        /// Leave out damaged takes (truncated files, alignments past their frames) with a
+        /// warning, instead of refusing the corpus.
+        #[arg(long)]
+        skip_bad: bool,
     },
     /// Draw each emotion's trajectories in the eigen-space (SVG).
     Plot {
@@ -320,6 +324,7 @@ fn run(cli: Cli) -> expressd::Result<()> {
             tier,
             ignore,
             stable,
+            skip_bad,
         } => {
             if dims == 0 {
                 return Err(expressd::Error::Usage("--dims must be at least 1".into()));
@@ -329,6 +334,7 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 tier,
                 ignore,
                 stable,
+                skip_bad,
                 progress: true,
                 ..Default::default()
             };

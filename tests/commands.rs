@@ -202,3 +202,49 @@ fn serve_check_refuses_the_map_files_serve_refuses() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// A truncated take is refused by name (it moved the model's eigenvalues with exit 0); with
+/// `--skip-bad` it is left out, saying so; an emotion folder with no takes is named.
+#[test]
+fn analyze_refuses_a_truncated_take_and_names_what_it_leaves_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    expressd::performer::write_corpus_with(&corpus, 4, 3, false, false).unwrap();
+    let victim = corpus.join("happy/utt002.c3d");
+    let bytes = std::fs::read(&victim).unwrap();
+    std::fs::write(&victim, &bytes[..bytes.len() / 2]).unwrap();
+    std::fs::create_dir(corpus.join("surprised")).unwrap();
+    let model = dir.path().join("m.json");
+    let run = |skip: bool| {
+        let mut c = expressd();
+        c.arg("analyze").arg(&corpus).arg("-o").arg(&model);
+        if skip {
+            c.arg("--skip-bad");
+        }
+        c.output().unwrap()
+    };
+    let out = run(false);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("utt002.c3d") && err.contains("truncated") && err.contains("--skip-bad"),
+        "{err}"
+    );
+    assert!(!model.exists(), "no model from a damaged corpus");
+    let out = run(true);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("left out") && err.contains("utt002.c3d"),
+        "{err}"
+    );
+    assert!(
+        err.contains("surprised") && err.contains("no .c3d takes"),
+        "{err}"
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("happy 3"),
+        "three happy takes are left: {stdout}"
+    );
+}

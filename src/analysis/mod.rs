@@ -56,6 +56,9 @@ pub struct Options {
     pub progress: bool,
     /// Keep each pair's PIEMS in the result (for checks; costs memory).
     pub keep_piems: bool,
+    /// Leave out a take that is damaged (a truncated file, an alignment past its frames)
+    /// with a warning, instead of refusing the corpus.
+    pub skip_bad: bool,
 }
 
 impl Default for Options {
@@ -71,6 +74,7 @@ impl Default for Options {
             pca: empca::Options::default(),
             progress: false,
             keep_piems: false,
+            skip_bad: false,
         }
     }
 }
@@ -222,7 +226,14 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         .map(|p| ("neutral".to_string(), p.clone()))
         .collect();
     for e in &emotions {
-        for p in takes_in(&dir.join(e))? {
+        let takes = takes_in(&dir.join(e))?;
+        if takes.is_empty() {
+            summary.warnings.push(format!(
+                "{} holds no .c3d takes: emotion {e:?} is left out of the model",
+                dir.join(e).display()
+            ));
+        }
+        for p in takes {
             all.push((e.clone(), p));
         }
     }
@@ -233,7 +244,31 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     let mut reference_labels: Option<(Vec<String>, PathBuf, f64)> = None;
     for (emotion, path) in &all {
         load_bar.set_message(format!("{emotion}/{}", stem(path)));
-        let mut take = formats::read_c3d_file(path)?.take;
+        let c3d = formats::read_c3d_file(path)?;
+        // A damaged take would warp and subtract wrongly and corrupt the whole model: refuse
+        // it (or, with skip_bad, leave it out and say so).
+        let damaged = c3d
+            .info
+            .warnings
+            .iter()
+            .find(|w| w.starts_with("truncated"))
+            .cloned();
+        let mut take = c3d.take;
+        if let Some(w) = damaged {
+            let e = Error::input(
+                path,
+                "",
+                format!("{w}; a damaged take would corrupt the model (--skip-bad leaves it out)"),
+            );
+            if opts.skip_bad {
+                summary
+                    .warnings
+                    .push(format!("left out {}: {w}", path.display()));
+                load_bar.inc(1);
+                continue;
+            }
+            return Err(e);
+        }
         let ap = alignment_for(path).ok_or_else(|| {
             Error::input(
                 path,
@@ -271,6 +306,28 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
                 &ap,
                 format!("tier {:?}", tier.name),
                 "holds no phones (only silences)",
+            ));
+        }
+        let last = phones.last().map_or(0.0, |p| p.end);
+        let frames = take.frames();
+        if last * take.rate_hz > frames as f64 + 1.0 {
+            let w = format!(
+                "its phones run to {last:.3} s (frame {:.0}) but {} holds {frames} frames ({:.3} s)",
+                last * take.rate_hz,
+                path.display(),
+                frames as f64 / take.rate_hz
+            );
+            if opts.skip_bad {
+                summary
+                    .warnings
+                    .push(format!("left out {}: {w}", path.display()));
+                load_bar.inc(1);
+                continue;
+            }
+            return Err(Error::input(
+                &ap,
+                format!("tier {:?}", tier.name),
+                format!("{w} (--skip-bad leaves the take out)"),
             ));
         }
         match &reference_labels {
