@@ -139,3 +139,26 @@ pub fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let s = serde_json::to_string(value).map_err(|e| Error::Other(e.to_string()))?;
     std::fs::write(path, s).map_err(|e| Error::write(path, e))
 }
+
+/// Checks that a JSON file is the kind of expressd file expected (its `format` field), so a rig
+/// given where a model belongs (or any other JSON) says which kind was expected and which it
+/// got, rather than a missing field.
+pub fn expect_kind(bytes: &[u8], want: &str, what: &str) -> std::result::Result<(), ParseError> {
+    let v: serde_json::Value = parse_json(bytes)?;
+    let kind = |f: &str| match f {
+        "expressd-piees" => "an expression model (from expressd analyze)",
+        "expressd-rig" => "a rig (from expressd corpus or rig fit)",
+        _ => "another kind of JSON file",
+    };
+    match v.get("format").and_then(|f| f.as_str()) {
+        Some(f) if f == want => Ok(()),
+        Some(f) => Err(ParseError::new(
+            "format",
+            format!("expected {what}, but this is {} ({f:?})", kind(f)),
+        )),
+        None => Err(ParseError::new(
+            "format",
+            format!("expected {what}, but this JSON has no \"format\" field: it is not an expressd file"),
+        )),
+    }
+}

@@ -29,7 +29,20 @@ pub fn inspect(path: &Path) -> Result<Report> {
     if let Some(r) = crate::extra_inspectors(path, &bytes)? {
         return Ok(r);
     }
-    inspect_alignment(&bytes).map_err(|e| e.in_file(path))
+    inspect_alignment(&bytes).map_err(|e| {
+        if e.what.contains("not UTF-8") || e.what.contains("comma-separated") || e.what.contains("expected \"start end label\"") {
+            Error::input(
+                path,
+                "",
+                format!(
+                    "is not a kind of file expressd knows ({}): tried C3D, Praat TextGrid, HTK label and master label files, xlabel, and expressd model and rig JSON",
+                    e.what
+                ),
+            )
+        } else {
+            e.in_file(path)
+        }
+    })
 }
 
 fn looks_like_c3d(bytes: &[u8]) -> bool {

@@ -149,6 +149,7 @@ impl Model {
 
     /// Parses and validates model JSON.
     pub fn from_slice(bytes: &[u8]) -> std::result::Result<Model, ParseError> {
+        crate::error::expect_kind(bytes, FORMAT, "an expression model (from expressd analyze)")?;
         let m: Model = crate::error::parse_json(bytes)?;
         m.validate()?;
         Ok(m)

@@ -248,3 +248,86 @@ fn analyze_refuses_a_truncated_take_and_names_what_it_leaves_out() {
         "three happy takes are left: {stdout}"
     );
 }
+
+fn inspect(file: &std::path::Path) -> (Option<i32>, String, String) {
+    let out = expressd().arg("inspect").arg(file).output().unwrap();
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Festival/xlabel label files (CMU ARCTIC's) are read as alignments; files of no known kind
+/// are named as such; a rig where a model belongs (and back) says which was expected.
+#[test]
+fn inspect_reads_xlabel_and_names_files_it_does_not_know() {
+    let dir = tempfile::tempdir().unwrap();
+    let lab = dir.path().join("arctic_a0001.lab");
+    std::fs::write(
+        &lab,
+        "separator ;\nnfields 1\n#\n    0.16500 125 pau\n    0.24000 125 ao\n    0.30500 125 th\n",
+    )
+    .unwrap();
+    let (code, out, err) = inspect(&lab);
+    assert_eq!(code, Some(0), "{err}");
+    assert!(out.contains("xlabel") && out.contains("pau ao th"), "{out}");
+    let out = expressd()
+        .args(["inspect", "--json"])
+        .arg(&lab)
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["format"], "xlabel");
+    assert_eq!(
+        v["tiers"][0]["entries"][1],
+        serde_json::json!([0.165, 0.24, "ao"])
+    );
+
+    let csv = dir.path().join("curve.csv");
+    std::fs::write(&csv, "time_s,intensity\n0,0.2\n1.5,0.9\n").unwrap();
+    let (code, _, err) = inspect(&csv);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("curve.csv") && err.contains("not a kind of file") && err.contains("CSV"),
+        "{err}"
+    );
+
+    let bin = dir.path().join("packet.bin");
+    std::fs::write(&bin, [7u8, 0, 0xff, 0xfe, 0x80, 0x81, 0x00, 0xc3, 0x28]).unwrap();
+    let (code, _, err) = inspect(&bin);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(
+        err.contains("not a kind of file") && err.contains("tried C3D, Praat TextGrid"),
+        "{err}"
+    );
+
+    let a = StageAssets::get();
+    let out = expressd()
+        .arg("plot")
+        .arg(&a.rig)
+        .arg("-o")
+        .arg(dir.path().join("p.svg"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("expected an expression model") && err.contains("this is a rig"),
+        "{err}"
+    );
+    let out = expressd()
+        .args(["solve", "--rig"])
+        .arg(&a.model)
+        .arg(&a.take)
+        .arg("-o")
+        .arg(dir.path().join("w.csv"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("expected a rig") && err.contains("this is an expression model"),
+        "{err}"
+    );
+}

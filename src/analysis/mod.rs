@@ -283,7 +283,9 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         let (fmt, al) = alignment::parse(&bytes).map_err(|e| e.in_file(&ap))?;
         let tier = if matches!(
             fmt,
-            alignment::AlignmentFormat::HtkLab | alignment::AlignmentFormat::HtkMlf
+            alignment::AlignmentFormat::HtkLab
+                | alignment::AlignmentFormat::HtkMlf
+                | alignment::AlignmentFormat::Xlabel
         ) {
             al.tiers.first()
         } else {

@@ -71,6 +71,9 @@ pub enum AlignmentFormat {
     HtkLab,
     /// HTK master label file.
     HtkMlf,
+    /// Festival / ESPS xlabel (`separator ;` header, `#`, then `end_time colour label` lines),
+    /// as CMU ARCTIC ships its phone labels.
+    Xlabel,
 }
 
 impl AlignmentFormat {
@@ -81,6 +84,7 @@ impl AlignmentFormat {
             AlignmentFormat::TextGridShort => "textgrid-short",
             AlignmentFormat::HtkLab => "htk-lab",
             AlignmentFormat::HtkMlf => "htk-mlf",
+            AlignmentFormat::Xlabel => "xlabel",
         }
     }
 }
@@ -145,10 +149,87 @@ pub fn parse(bytes: &[u8]) -> Result<(AlignmentFormat, Alignment), ParseError> {
             ));
         }
         Ok((AlignmentFormat::HtkMlf, all.swap_remove(0).1))
+    } else if let Some(body) = xlabel_body(&text) {
+        Ok((AlignmentFormat::Xlabel, parse_xlabel(&text, body)?))
+    } else if head.lines().next().is_some_and(|l| l.contains(',')) {
+        Err(ParseError::new(
+            "line 1",
+            "comma-separated values (a CSV file, such as an intensity curve), not an alignment",
+        ))
     } else {
         Ok((
             AlignmentFormat::HtkLab,
             crate::formats::htk::parse_lab_str(&text)?,
         ))
     }
+}
+
+/// Where an xlabel file's segments start (the line after its `#` header end), if it is one:
+/// a `#` line within the first 32 lines, after header lines such as `separator ;`.
+fn xlabel_body(text: &str) -> Option<usize> {
+    let mut header = false;
+    for (i, line) in text.lines().enumerate().take(32) {
+        let l = line.trim();
+        if l == "#" {
+            return header.then_some(i + 1);
+        }
+        let key = l.split_whitespace().next().unwrap_or("");
+        if matches!(
+            key,
+            "separator" | "nfields" | "signal" | "type" | "color" | "font"
+        ) {
+            header = true;
+        }
+    }
+    None
+}
+
+/// Parses xlabel segments: `end_time colour label`; each starts where the previous ended (the
+/// first at 0).
+fn parse_xlabel(text: &str, body: usize) -> Result<Alignment, ParseError> {
+    let mut entries = Vec::new();
+    let mut prev = 0.0f64;
+    for (i, line) in text.lines().enumerate().skip(body) {
+        let mut f = line.split_whitespace();
+        let Some(t) = f.next() else { continue };
+        let end: f64 = t
+            .parse()
+            .ok()
+            .filter(|v: &f64| v.is_finite())
+            .ok_or_else(|| {
+                ParseError::new(
+                    format!("line {}", i + 1),
+                    format!(
+                        "expected \"end_time colour label\", found {:?}",
+                        line.trim()
+                    ),
+                )
+            })?;
+        let _colour = f.next();
+        let label = f.collect::<Vec<_>>().join(" ");
+        if end < prev {
+            return Err(ParseError::new(
+                format!("line {}", i + 1),
+                format!("time {end} is before the previous segment's end {prev}"),
+            ));
+        }
+        entries.push(Segment {
+            start: prev,
+            end,
+            label,
+        });
+        prev = end;
+    }
+    if entries.is_empty() {
+        return Err(ParseError::new("", "an xlabel header but no segments"));
+    }
+    Ok(Alignment {
+        xmin: 0.0,
+        xmax: prev,
+        tiers: vec![Tier {
+            name: "phones".into(),
+            kind: TierKind::Interval,
+            entries,
+        }],
+    })
 }

@@ -123,6 +123,7 @@ impl Rig {
 
     /// Parses and validates rig JSON.
     pub fn from_slice(bytes: &[u8]) -> std::result::Result<Rig, ParseError> {
+        crate::error::expect_kind(bytes, FORMAT, "a rig (from expressd corpus or rig fit)")?;
         let r: Rig = crate::error::parse_json(bytes)?;
         r.validate()?;
         Ok(r)
