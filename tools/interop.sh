@@ -76,6 +76,9 @@ systemd-analyze verify "$work/expressd.service"
 score=$(systemd-analyze security --offline=true "$work/expressd.service" 2>/dev/null | sed -n 's/.*Overall exposure level for expressd.service: \([0-9.]*\).*/\1/p')
 echo "systemd-analyze: unit verifies; exposure $score"
 awk -v s="$score" 'BEGIN { exit !(s != "" && s <= 2.0) }' || { echo "interop: exposure $score is above 2.0" >&2; exit 1; }
+# Every system call the daemon makes with its documented options is allowed by the unit's
+# filter or fails with EPERM (never SIGSYS).
+bash tools/syscall_check.sh "$bin"
 
 # A 70,000-frame take read back by py-c3d and ezc3d, value for value.
 export EXPRESSD_REQUIRE_INTEROP=1
