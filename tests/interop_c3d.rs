@@ -2,6 +2,8 @@
 //! and ezc3d (`tools/c3d_readback.py`). With `EXPRESSD_REQUIRE_INTEROP=1` (as CI sets) a missing
 //! Python reader is a failure, not a skip.
 
+mod common;
+
 use expressd::formats::{c3d, Take};
 use std::process::Command;
 
@@ -31,14 +33,6 @@ fn long_take() -> Take {
     t
 }
 
-fn python_has(module: &str) -> bool {
-    Command::new("python3")
-        .args(["-c", &format!("import {module}")])
-        .output()
-        .map(|o| o.status.success())
-        .unwrap_or(false)
-}
-
 #[test]
 fn seventy_thousand_frames_read_back_identically_everywhere() {
     let take = long_take();
@@ -56,13 +50,7 @@ fn seventy_thousand_frames_read_back_identically_everywhere() {
         .zip(&take.data)
         .all(|(a, b)| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())));
 
-    let required = std::env::var("EXPRESSD_REQUIRE_INTEROP").is_ok_and(|v| v == "1");
-    if !(python_has("c3d") && python_has("ezc3d")) {
-        assert!(
-            !required,
-            "py-c3d and ezc3d are required (EXPRESSD_REQUIRE_INTEROP=1) but not importable"
-        );
-        eprintln!("skipped the py-c3d/ezc3d read-back: `pip install c3d ezc3d` to run it");
+    if !common::python_has("c3d, ezc3d") {
         return;
     }
     let values = dir.path().join("long.f32");

@@ -311,17 +311,7 @@ fn an_independent_decoder_agrees_on_every_frame() {
     let Some(dir) = common::shared("natnet") else {
         return;
     };
-    let ok = std::process::Command::new("python3")
-        .args(["-c", "import natnet"])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !ok {
-        assert!(
-            std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
-            "the PyPI natnet package is required"
-        );
-        eprintln!("skipped: pip install natnet for the cross-check");
+    if !common::python_has("natnet") {
         return;
     }
     let pcap = dir.join("traffic.pcapng");
@@ -406,7 +396,7 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
     let d = match common::Daemon::start(cfg, Some((None, rig))) {
         Ok(d) => d,
         Err(e) => {
-            eprintln!("skipped: this machine cannot join multicast on loopback ({e})");
+            common::skip(&format!("this machine cannot join multicast on loopback ({e})"));
             return;
         }
     };

@@ -2,6 +2,8 @@
 //! missing at most the last second, every frame in it bit-identical to what was sent. Both
 //! read back by expressd and by py-c3d.
 
+mod common;
+
 use expressd::formats::Take;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -34,17 +36,7 @@ fn same(a: &[f32], b: &[f32]) -> bool {
 }
 
 fn py_check(path: &std::path::Path, take: &Take, frames: usize) {
-    let have = Command::new("python3")
-        .args(["-c", "import c3d, ezc3d"])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !have {
-        assert!(
-            std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
-            "py-c3d required"
-        );
-        eprintln!("skipped the py-c3d read-back: pip install c3d ezc3d");
+    if !common::python_has("c3d, ezc3d") {
         return;
     }
     let dir = path.parent().unwrap();

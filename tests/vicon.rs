@@ -312,7 +312,7 @@ mod passive {
         let d = match super::common::Daemon::start(cfg, Some((None, rig))) {
             Ok(d) => d,
             Err(e) => {
-                eprintln!("skipped: {e}");
+                super::common::skip(&e.to_string());
                 return None;
             }
         };

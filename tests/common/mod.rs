@@ -11,10 +11,10 @@ pub fn shared(sub: &str) -> Option<PathBuf> {
     if p.exists() {
         Some(p)
     } else {
-        eprintln!(
-            "skipped: {} is absent (the shared test data is not beside this checkout)",
+        skip(&format!(
+            "{} is absent (the shared test data is not beside this checkout)",
             p.display()
-        );
+        ));
         None
     }
 }
@@ -90,7 +90,7 @@ pub fn tool(name: &str) -> bool {
             std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
             "{name} is required (EXPRESSD_REQUIRE_INTEROP=1) but not on the PATH"
         );
-        eprintln!("skipped: {name} is not installed");
+        skip(&format!("{name} is not installed"));
     }
     found
 }
@@ -474,4 +474,37 @@ pub fn vicon_server(take: &std::path::Path, extra: &[&str]) -> (Kill, String) {
         .unwrap_or_else(|| panic!("{line}"))
         .to_string();
     (server, at)
+}
+
+/// Says that (part of) a test was skipped, in one line the user sees: written to stderr
+/// directly, which the test harness does not capture (`eprintln!` it would hide).
+pub fn skip(why: &str) {
+    use std::io::Write;
+    let _ = writeln!(
+        std::io::stderr().lock(),
+        "skipped: {why} (in {})",
+        std::thread::current().name().unwrap_or("a test")
+    );
+}
+
+/// Whether python3 can import these modules (comma-separated); its error output is kept out
+/// of the test's. Without them the caller skips, saying so, unless `EXPRESSD_REQUIRE_INTEROP=1`
+/// (as CI sets), where that fails.
+pub fn python_has(modules: &str) -> bool {
+    let ok = std::process::Command::new("python3")
+        .args(["-c", &format!("import {modules}")])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !ok {
+        assert!(
+            std::env::var("EXPRESSD_REQUIRE_INTEROP").as_deref() != Ok("1"),
+            "python module(s) {modules} are required (EXPRESSD_REQUIRE_INTEROP=1) but not importable"
+        );
+        skip(&format!(
+            "python module {modules} missing (tools/interop.sh installs it)"
+        ));
+    }
+    ok
 }
