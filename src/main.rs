@@ -436,12 +436,19 @@ fn run(cli: Cli) -> expressd::Result<()> {
             )?;
             expressd::formats::write_c3d_file(&output, &r.take)?;
             for (e, s) in &r.stats {
+                let stuck = if s.stuck == 0 {
+                    "every patch had candidates that joined within the tolerance".to_string()
+                } else {
+                    format!(
+                        "{} of them ({:.1}%) had no candidate that joined within the tolerance and took the nearest one (a larger corpus gives more to choose from)",
+                        s.stuck,
+                        100.0 * s.stuck as f64 / s.patches.max(1) as f64
+                    )
+                };
                 println!(
-                    "{e}: {} frames, {} patches, no qualified candidate for {} ({:.1}%)",
-                    s.frames,
+                    "{e}: expression grown over the take's {:.2} s in {} patches; {stuck}",
+                    (s.frames.max(1) - 1) as f64 / m.rate_hz,
                     s.patches,
-                    s.stuck,
-                    100.0 * s.stuck as f64 / s.patches.max(1) as f64
                 );
             }
             if r.unfitted > 0 {

@@ -331,3 +331,41 @@ fn inspect_reads_xlabel_and_names_files_it_does_not_know() {
         "{err}"
     );
 }
+
+/// `synth` reports what it wrote (the frame count of the file, the grown span in the take's
+/// seconds) and says what a patch without a qualified candidate means.
+#[test]
+fn synth_reports_the_frames_it_writes() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("h.c3d");
+    let out = expressd()
+        .args(["synth", "--model"])
+        .arg(&a.model)
+        .arg("--neutral")
+        .arg(&a.take)
+        .args(["--expression", "happy", "-o"])
+        .arg(&o)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}");
+    let t = expressd::formats::read_c3d_file(&o).unwrap().take;
+    let n = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+    assert_eq!(t.frames(), n.frames());
+    assert!(
+        text.contains(&format!("({} frames at 120 Hz)", t.frames())),
+        "{text}"
+    );
+    assert!(
+        text.contains(&format!(
+            "over the take's {:.2} s",
+            n.duration_s() - 1.0 / 120.0
+        )),
+        "{text}"
+    );
+    assert!(
+        text.contains("joined within the tolerance"),
+        "what a stuck patch means: {text}"
+    );
+}

@@ -396,7 +396,9 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
     let d = match common::Daemon::start(cfg, Some((None, rig))) {
         Ok(d) => d,
         Err(e) => {
-            common::skip(&format!("this machine cannot join multicast on loopback ({e})"));
+            common::skip(&format!(
+                "this machine cannot join multicast on loopback ({e})"
+            ));
             return;
         }
     };
