@@ -358,10 +358,7 @@ fn synth_reports_the_frames_it_writes() {
         "{text}"
     );
     assert!(
-        text.contains(&format!(
-            "over the take's {:.2} s",
-            n.duration_s() - 1.0 / 120.0
-        )),
+        text.contains(&format!("over the take's {:.2} s", n.duration_s())),
         "{text}"
     );
     assert!(
