@@ -98,3 +98,54 @@ fn utf16_textgrid_inspects() {
     assert_eq!(v["tiers"][2]["kind"], "point");
     assert_eq!(v["tiers"][1]["entries"][1][2], "mary");
 }
+
+/// A POINT:LABELS record whose offset to the next parameter is wrong (as some OptiTrack
+/// exports write it) is read as its own length says, with a warning naming the repair.
+#[test]
+fn a_wrong_parameter_offset_is_repaired_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("t.c3d");
+    let labels: Vec<String> = ["FH1", "FH2", "JAW", "CHIN"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut t = expressd::formats::Take::new(labels.clone(), 120.0, 10);
+    t.data
+        .iter_mut()
+        .enumerate()
+        .for_each(|(i, v)| *v = i as f32);
+    expressd::formats::write_c3d_file(&p, &t).unwrap();
+    let good = expressd::formats::read_c3d_file(&p).unwrap();
+    assert!(good.info.warnings.is_empty());
+    let mut bytes = std::fs::read(&p).unwrap();
+    let at = bytes
+        .windows(8)
+        .position(|w| w[0] == 6 && &w[2..8] == b"LABELS")
+        .expect("a LABELS record");
+    let off_at = at + 8;
+    for wrong in [3i16, 30_000] {
+        let mut b = bytes.clone();
+        let o = i16::from_le_bytes([b[off_at], b[off_at + 1]]);
+        b[off_at..off_at + 2].copy_from_slice(&(o + wrong).to_le_bytes());
+        let bad = dir.path().join(format!("bad{wrong}.c3d"));
+        std::fs::write(&bad, &b).unwrap();
+        let r = expressd::formats::read_c3d_file(&bad).unwrap();
+        assert_eq!(r.take, good.take, "offset +{wrong}: read as the good file");
+        assert!(
+            r.info
+                .warnings
+                .iter()
+                .any(|w| w.contains("parameter LABELS") && w.contains("offset")),
+            "{:?}",
+            r.info.warnings
+        );
+        let out = expressd().args(["inspect"]).arg(&bad).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{err}");
+        assert!(
+            err.contains("LABELS") && err.contains("offset"),
+            "inspect says so: {err}"
+        );
+    }
+    bytes.clear();
+}

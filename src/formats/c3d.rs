@@ -164,6 +164,26 @@ struct Param<'a> {
 struct Params<'a> {
     proc: Processor,
     map: HashMap<(String, String), Param<'a>>,
+    /// Repairs made while reading the section.
+    warnings: Vec<String>,
+}
+
+/// Whether a parameter or group record could start at `at`: a name of 1..=32 printable
+/// characters and a non-zero group id.
+fn plausible_record(bytes: &[u8], at: usize, end: usize) -> bool {
+    let (Some(&nc), Some(&id)) = (bytes.get(at), bytes.get(at + 1)) else {
+        return false;
+    };
+    let n = (nc as i8).unsigned_abs() as usize;
+    if at + 2 + n > end {
+        return false;
+    }
+    let name = &bytes[at + 2..at + 2 + n];
+    (1..=32).contains(&n)
+        && id != 0
+        && name
+            .iter()
+            .all(|&b| b.is_ascii_alphanumeric() || b == b'_' || b == b' ')
 }
 
 fn err(place: impl Into<String>, what: impl Into<String>) -> ParseError {
@@ -186,6 +206,7 @@ impl<'a> Params<'a> {
         let mut map = HashMap::new();
         let mut groups: HashMap<i8, String> = HashMap::new();
         let mut pending: Vec<(i8, String, Param<'a>)> = Vec::new();
+        let mut warnings = Vec::new();
         let end = end.min(bytes.len());
         let mut at = start + 4;
         while at + 2 <= end {
@@ -213,11 +234,14 @@ impl<'a> Params<'a> {
             } else {
                 off_at + offset as usize
             };
-            if next > end && offset > 0 {
-                return Err(err(
+            let past_end = || {
+                err(
                     format!("parameter {name}, byte {off_at}"),
                     "offset to the next parameter points past the parameter section",
-                ));
+                )
+            };
+            if next > end && offset > 0 && id < 0 {
+                return Err(past_end());
             }
             if id < 0 {
                 groups.insert(-id, name);
@@ -266,6 +290,27 @@ impl<'a> Params<'a> {
                             "data run past the end of the file",
                         )
                     })?;
+                // Where the record really ends: data, a description length, the description.
+                let desc_at = data_at + count;
+                let own_end = desc_at + 1 + bytes.get(desc_at).copied().unwrap_or(0) as usize;
+                if offset > 0
+                    && next != own_end
+                    && own_end < end
+                    && !plausible_record(bytes, next, end)
+                    && plausible_record(bytes, own_end, end)
+                {
+                    // Some writers (OptiTrack exports of POINT:LABELS among them) get the offset
+                    // wrong; the record's own length finds the next one.
+                    warnings.push(format!(
+                        "parameter {name}: its offset to the next parameter points to byte {next}, but the parameter ends at byte {own_end}; read on from its end"
+                    ));
+                    pending.push((id, name, Param { dtype, dims, data }));
+                    at = own_end;
+                    continue;
+                }
+                if next > end && offset > 0 {
+                    return Err(past_end());
+                }
                 pending.push((id, name, Param { dtype, dims, data }));
             }
             if offset <= 0 {
@@ -280,7 +325,11 @@ impl<'a> Params<'a> {
                 .unwrap_or_else(|| format!("#{gid}"));
             map.insert((group, name), p);
         }
-        Ok(Params { proc, map })
+        Ok(Params {
+            proc,
+            map,
+            warnings,
+        })
     }
 
     fn get(&self, group: &str, name: &str) -> Option<&Param<'a>> {
@@ -447,7 +496,7 @@ pub fn read_info(bytes: &[u8]) -> Result<C3dInfo, ParseError> {
         }
     }
     labels.truncate(points);
-    let mut warnings = Vec::new();
+    let mut warnings = params.warnings.clone();
     while labels.len() < points {
         labels.push(format!("Point{}", labels.len() + 1));
     }
