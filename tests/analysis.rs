@@ -304,13 +304,50 @@ fn bad_corpora_are_refused_naming_the_file() {
     );
 
     let d = fresh("phones");
-    std::fs::copy(d.join("sad/utt001.TextGrid"), d.join("sad/utt002.TextGrid")).unwrap();
+    // Another sentence's phones, from a take no longer than this one (a longer one's would
+    // run past this take's frames, which is refused before the phones are compared).
+    let frames = |e: &str, k: usize| {
+        expressd::formats::read_c3d_file(&d.join(format!("{e}/utt{k:03}.c3d")))
+            .map(|c| c.take.frames())
+            .unwrap_or(usize::MAX)
+    };
+    let here = frames("sad", 2);
+    let (de, dk) = ["sad", "neutral", "happy", "angry"]
+        .iter()
+        .flat_map(|e| (1..=3).map(move |k| (*e, k)))
+        .find(|&(e, k)| k != 2 && frames(e, k) <= here)
+        .expect("a shorter take of another sentence");
+    std::fs::copy(
+        d.join(format!("{de}/utt{dk:03}.TextGrid")),
+        d.join("sad/utt002.TextGrid"),
+    )
+    .unwrap();
     let (code, err) = run_analyze(&d);
     assert_eq!(code, 2, "{err}");
     assert!(
         err.contains("sad/utt002.TextGrid")
             && err.contains("neutral/utt002.TextGrid")
             && err.contains("do not correspond"),
+        "{err}"
+    );
+    // The longer one's phones run past the take: refused, naming both.
+    let d = fresh("past");
+    let (le, lk) = ["sad", "neutral", "happy", "angry"]
+        .iter()
+        .flat_map(|e| (1..=3).map(move |k| (*e, k)))
+        .find(|&(e, k)| k != 2 && frames(e, k) != usize::MAX && frames(e, k) > here + 2)
+        .expect("a longer take of another sentence");
+    std::fs::copy(
+        d.join(format!("{le}/utt{lk:03}.TextGrid")),
+        d.join("sad/utt002.TextGrid"),
+    )
+    .unwrap();
+    let (code, err) = run_analyze(&d);
+    assert_eq!(code, 2, "{err}");
+    assert!(
+        err.contains("sad/utt002.TextGrid")
+            && err.contains("sad/utt002.c3d")
+            && err.contains("run to"),
         "{err}"
     );
 

@@ -366,3 +366,59 @@ fn synth_reports_the_frames_it_writes() {
         "what a stuck patch means: {text}"
     );
 }
+
+/// The README's tour, exactly as written there (between its `<!-- tour -->` marks), run in an
+/// empty folder with this build's `expressd` on the PATH: every line succeeds and leaves what
+/// it says.
+#[test]
+fn the_readme_tour_runs_as_pasted() {
+    let readme =
+        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/README.md")).unwrap();
+    let tour = readme
+        .split("<!-- tour -->")
+        .nth(1)
+        .and_then(|t| t.split("<!-- /tour -->").next())
+        .expect("the README's tour marks");
+    let script: String = tour
+        .lines()
+        .filter(|l| !l.starts_with("```"))
+        .collect::<Vec<_>>()
+        .join("\n");
+    assert!(script.contains("expressd corpus") && script.contains("expressd rig fit"));
+    let dir = tempfile::tempdir().unwrap();
+    let bin_dir = common::bin().parent().unwrap().to_path_buf();
+    let path = format!(
+        "{}:{}",
+        bin_dir.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let out = Command::new("sh")
+        .args(["-e", "-c", &script])
+        .current_dir(dir.path())
+        .env("PATH", path)
+        .output()
+        .unwrap();
+    let (o, e) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "the tour stopped:\n{o}\n{e}");
+    for f in [
+        "corpus/rig.json",
+        "model.json",
+        "piees.svg",
+        "curve.csv",
+        "happy.c3d",
+        "happy.weights.csv",
+        "fitted.json",
+    ] {
+        assert!(dir.path().join(f).exists(), "{f} after the tour: {o}");
+    }
+    assert!(
+        o.contains("PIEES model")
+            && o.contains("wrote happy.c3d")
+            && o.contains("fitted 52 shapes"),
+        "{o}"
+    );
+    assert!(o.contains("sent "), "the replay line: {o}");
+}
