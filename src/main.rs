@@ -56,8 +56,9 @@ enum Cmd {
         /// Markers to leave out (default: the eyelid markers, labels containing "LID").
         #[arg(long, num_args = 1..)]
         ignore: Option<Vec<String>>,
-        /// Markers rigid with the skull, for head stabilisation (default: the corpus rig's, or
-        /// labels naming temples, ears, nose bridge, upper forehead).
+        /// Markers rigid with the skull, for head stabilisation: labels, comma lists or globs
+        /// ('FH_U*'). Default: the corpus rig's, or labels naming temples, ears, nose bridge,
+        /// upper forehead, else the markers that stay most rigid with each other.
         #[arg(long, num_args = 1..)]
         stable: Option<Vec<String>>,
         /// Leave out damaged takes (truncated files, alignments past their frames) with a
@@ -212,7 +213,8 @@ enum RigCmd {
         /// Rig file to write.
         #[arg(short, long)]
         output: PathBuf,
-        /// Markers rigid with the skull (default: labels naming temples, ears, nose bridge, upper forehead).
+        /// Markers rigid with the skull: labels, comma lists or globs (default: labels naming
+        /// temples, ears, nose bridge, upper forehead, else the markers that stay most rigid).
         #[arg(long, num_args = 1..)]
         stable: Option<Vec<String>>,
     },
@@ -531,6 +533,9 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 });
             }
             let rep = fit_rig(&takes, stable.as_deref())?;
+            for n in &rep.notes {
+                eprintln!("note: {n}");
+            }
             rep.rig.save(&output)?;
             println!(
                 "fitted {} shapes over {} markers from {} frames: residual {:.3} mm rms (worst marker {} at {:.3} mm)",

@@ -243,3 +243,207 @@ mod tests {
         assert_eq!(t.point(6, 0), Some([6.0, 0.0, 0.0]));
     }
 }
+
+/// Expands `--stable` arguments into labels: each may be a comma list, and each item a label
+/// or a glob (`*` any run, `?` one character) matched against `labels`. An item that matches
+/// nothing is an error naming it.
+pub fn expand_stable(args: &[String], labels: &[String]) -> Result<Vec<String>, String> {
+    let mut out: Vec<String> = Vec::new();
+    for item in args.iter().flat_map(|a| a.split(',')).map(str::trim) {
+        if item.is_empty() {
+            continue;
+        }
+        let hits: Vec<&String> = if item.contains(['*', '?']) {
+            labels.iter().filter(|l| glob(item, l)).collect()
+        } else {
+            labels.iter().filter(|l| *l == item).collect()
+        };
+        if hits.is_empty() {
+            return Err(format!(
+                "--stable {item:?} matches no marker of the takes (they have {})",
+                labels
+                    .iter()
+                    .take(12)
+                    .cloned()
+                    .collect::<Vec<_>>()
+                    .join(", ")
+                    + if labels.len() > 12 { ", ..." } else { "" }
+            ));
+        }
+        for h in hits {
+            if !out.contains(h) {
+                out.push(h.clone());
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Whether `name` matches the glob `pat` (`*` any run, `?` one character; case-sensitive).
+fn glob(pat: &str, name: &str) -> bool {
+    let (p, n): (Vec<char>, Vec<char>) = (pat.chars().collect(), name.chars().collect());
+    let (mut pi, mut ni, mut star, mut mark) = (0, 0, None, 0);
+    while ni < n.len() {
+        if pi < p.len() && (p[pi] == '?' || p[pi] == n[ni]) {
+            pi += 1;
+            ni += 1;
+        } else if pi < p.len() && p[pi] == '*' {
+            star = Some(pi);
+            mark = ni;
+            pi += 1;
+        } else if let Some(s) = star {
+            pi = s + 1;
+            mark += 1;
+            ni = mark;
+        } else {
+            return false;
+        }
+    }
+    p[pi..].iter().all(|&c| c == '*')
+}
+
+/// Frames sampled across the takes to judge rigidity.
+pub const FRAMES: usize = 1500;
+
+/// The markers that stay most rigid with each other across `takes` (all with the same
+/// markers): the spread of each pair's distance over up to [`FRAMES`] frames (its 2-98%
+/// range, so capture spikes do not count but blinks do); pairs closer than 20 mm do not count
+/// (a fit on a tight cluster is unstable).
+/// Returns the indices and the worst spread in mm; `None` when no 3 markers qualify.
+pub fn rigid_markers(takes: &[&crate::formats::Take], want: usize) -> Option<(Vec<usize>, f64)> {
+    let m = takes.first()?.markers();
+    let total: usize = takes.iter().map(|t| t.frames()).sum();
+    let step = total.div_ceil(FRAMES).max(1);
+    // Per pair, its distance in each sampled frame (NaN where either marker is hidden).
+    let pairs = m * (m.saturating_sub(1)) / 2;
+    let idx = |i: usize, j: usize| i * m - i * (i + 1) / 2 + (j - i - 1);
+    let mut dist: Vec<Vec<f32>> = vec![Vec::new(); pairs];
+    let mut k = 0usize;
+    for t in takes {
+        for f in 0..t.frames() {
+            k += 1;
+            if k % step != 0 {
+                continue;
+            }
+            let fr = t.frame(f);
+            for i in 0..m {
+                let a = &fr[3 * i..3 * i + 3];
+                for j in i + 1..m {
+                    let b = &fr[3 * j..3 * j + 3];
+                    let d = ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2))
+                        .sqrt();
+                    if d.is_finite() {
+                        dist[idx(i, j)].push(d);
+                    }
+                }
+            }
+        }
+    }
+    // Spread per pair, robust to single-frame capture spikes but not to motion that comes and
+    // goes (a blink): the 2-98% range, as a standard deviation. Pairs seen in too few frames, or too close, do not qualify.
+    let seen_min = (dist.iter().map(|d| d.len()).max().unwrap_or(0) / 2).max(2);
+    let spreads: Vec<f64> = dist
+        .iter_mut()
+        .map(|d| {
+            if d.len() < seen_min {
+                return f64::INFINITY;
+            }
+            d.sort_by(f32::total_cmp);
+            let q = |p: f64| d[((d.len() - 1) as f64 * p).round() as usize] as f64;
+            if q(0.5) < 20.0 {
+                return f64::INFINITY;
+            }
+            (q(0.98) - q(0.02)) / 4.108
+        })
+        .collect();
+    let spread = |i: usize, j: usize| -> f64 {
+        let (a, b) = if i < j { (i, j) } else { (j, i) };
+        spreads[idx(a, b)]
+    };
+    // A group of markers that moves together (a brow, a lip) is rigid within itself; the skull's
+    // markers are rigid with many others. So each marker is scored by its `want`-th smallest
+    // spread to the others, and the best-scored are chosen.
+    let k = want.max(3);
+    let mut scored: Vec<(usize, f64)> = (0..m)
+        .map(|i| {
+            let mut sp: Vec<f64> = (0..m).filter(|&j| j != i).map(|j| spread(i, j)).collect();
+            sp.sort_by(f64::total_cmp);
+            (i, sp.get(k - 1).copied().unwrap_or(f64::INFINITY))
+        })
+        .filter(|(_, s)| s.is_finite())
+        .collect();
+    scored.sort_by(|a, b| a.1.total_cmp(&b.1));
+    // From the best-scored marker, add the one whose worst spread to those chosen is least.
+    let mut chosen: Vec<usize> = vec![scored.first()?.0];
+    let mut worst = 0.0f64;
+    while chosen.len() < k {
+        let next = scored
+            .iter()
+            .map(|&(c, _)| c)
+            .filter(|c| !chosen.contains(c))
+            .map(|c| (c, chosen.iter().map(|&x| spread(x, c)).fold(0.0, f64::max)))
+            .filter(|(_, s)| s.is_finite())
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        match next {
+            Some((c, s)) => {
+                chosen.push(c);
+                worst = worst.max(s);
+            }
+            None => break,
+        }
+    }
+    (chosen.len() >= 3).then(|| {
+        chosen.sort_unstable();
+        (chosen, worst)
+    })
+}
+
+#[cfg(test)]
+mod rigid_tests {
+    use super::*;
+
+    #[test]
+    fn globs_and_comma_lists_expand_to_labels() {
+        let labels: Vec<String> = ["FOR1", "FOR2", "FOR3", "JAW", "CHIN"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        assert_eq!(
+            expand_stable(&["FOR*".into()], &labels).unwrap(),
+            ["FOR1", "FOR2", "FOR3"]
+        );
+        assert_eq!(
+            expand_stable(&["JAW,FOR?".into(), "CHIN".into()], &labels).unwrap(),
+            ["JAW", "FOR1", "FOR2", "FOR3", "CHIN"]
+        );
+        assert!(expand_stable(&["NOSE*".into()], &labels)
+            .unwrap_err()
+            .contains("NOSE*"));
+        assert!(glob("*", "") && glob("a*c", "abbc") && !glob("a?c", "abbc"));
+    }
+}
+
+/// The stable markers to use when none are named: those whose labels name rigid places, else
+/// (when fewer than 3 do) the ones that stay most rigid across `takes`, with a note saying
+/// which were chosen and how.
+pub fn choose_stable(
+    labels: &[String],
+    takes: &[&crate::formats::Take],
+) -> (Vec<String>, Option<String>) {
+    let named = default_stable_labels(labels);
+    if named.len() >= 3 {
+        return (named, None);
+    }
+    match rigid_markers(takes, 8) {
+        Some((idx, worst)) => {
+            let chosen: Vec<String> = idx.iter().map(|&i| labels[i].clone()).collect();
+            let note = format!(
+                "no marker is labelled as a rigid place (temple, tragus, nose bridge, nasion, ear, upper forehead), so the stable markers are the {} that stay most rigid with each other: {} (their distances vary by at most {worst:.2} mm); name others with --stable",
+                chosen.len(),
+                chosen.join(", ")
+            );
+            (chosen, Some(note))
+        }
+        None => (named, None),
+    }
+}

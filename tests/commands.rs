@@ -422,3 +422,122 @@ fn the_readme_tour_runs_as_pasted() {
     );
     assert!(o.contains("sent "), "the replay line: {o}");
 }
+
+/// A face whose forehead markers have no telling names: analyze and rig fit choose the markers
+/// that stay most rigid with each other (and say which); `--stable` takes globs and lists.
+#[test]
+fn stable_markers_are_found_by_geometry_when_no_label_names_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let corpus = dir.path().join("corpus");
+    expressd::performer::write_corpus_with(&corpus, 3, 5, false, true).unwrap();
+    std::fs::remove_file(corpus.join("rig.json")).unwrap();
+    // The same corpus with telling names, stabilised on the markers they name.
+    let named = dir.path().join("named.json");
+    let out = expressd()
+        .arg("analyze")
+        .arg(&corpus)
+        .arg("-o")
+        .arg(&named)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // The eyelid markers the named run leaves out, by their new names.
+    let mut ignore: Vec<String> = Vec::new();
+    for e in ["neutral", "happy", "angry", "sad"] {
+        for entry in std::fs::read_dir(corpus.join(e)).unwrap() {
+            let p = entry.unwrap().path();
+            if p.extension().is_some_and(|x| x == "c3d") {
+                let mut t = expressd::formats::read_c3d_file(&p).unwrap().take;
+                if ignore.is_empty() {
+                    ignore = (0..t.labels.len())
+                        .filter(|&k| t.labels[k].contains("LID"))
+                        .map(|k| format!("F{k:03}"))
+                        .collect();
+                }
+                t.labels = (0..t.labels.len()).map(|k| format!("F{k:03}")).collect();
+                expressd::formats::write_c3d_file(&p, &t).unwrap();
+            }
+        }
+    }
+    let model = dir.path().join("m.json");
+    let out = expressd()
+        .arg("analyze")
+        .arg(&corpus)
+        .arg("-o")
+        .arg(&model)
+        .arg("--ignore")
+        .args(&ignore)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("stay most rigid"), "{err}");
+    let m = expressd::model::Model::load(&model).unwrap();
+    assert!(m.stable_markers.len() >= 3);
+    // The expression space found is as large as the one the named markers give: the variance
+    // in its dimensions within 10% (on 3 sentences the split between the dimensions moves
+    // more than the whole).
+    let n = expressd::model::Model::load(&named).unwrap();
+    let (vm, vn) = (
+        m.eigenvalues.iter().sum::<f64>(),
+        n.eigenvalues.iter().sum::<f64>(),
+    );
+    assert!(
+        (vm - vn).abs() <= 0.1 * vn,
+        "eigenvalues {:?} against {:?} with named markers",
+        m.eigenvalues,
+        n.eigenvalues
+    );
+    // rig fit chooses them the same way.
+    let pair = format!(
+        "{}:{}",
+        corpus.join("neutral/utt001.c3d").display(),
+        corpus.join("neutral/utt001.weights.csv").display()
+    );
+    let out = expressd()
+        .args(["rig", "fit", &pair, "-o"])
+        .arg(dir.path().join("rig.json"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("note:") && err.contains("stay most rigid"),
+        "{err}"
+    );
+    // Globs and comma lists name them too.
+    let glob = format!("{},F00?", m.stable_markers[0]);
+    let out = expressd()
+        .arg("analyze")
+        .arg(&corpus)
+        .arg("-o")
+        .arg(dir.path().join("m2.json"))
+        .args(["--stable", &glob])
+        .arg("--ignore")
+        .args(&ignore)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    let m2 = expressd::model::Model::load(&dir.path().join("m2.json"));
+    assert!(out.status.success(), "{err}");
+    let want = 10 + usize::from(!m.stable_markers[0].starts_with("F00"));
+    assert_eq!(
+        m2.unwrap().stable_markers.len(),
+        want,
+        "F000..F009 and the first chosen"
+    );
+    let out = expressd()
+        .arg("analyze")
+        .arg(&corpus)
+        .arg("-o")
+        .arg(dir.path().join("m3.json"))
+        .args(["--stable", "NOSE*"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("\"NOSE*\" matches no marker"));
+}

@@ -20,9 +20,7 @@ pub mod empca;
 use crate::error::{Error, Result};
 use crate::formats::{self, alignment, Take};
 use crate::model::{EmotionTakes, Model, TakeCoords, FORMAT};
-use crate::stabilise::{
-    default_stable_labels, fill_gaps, remove_spikes, smooth_take, stabilise_take, Stabiliser,
-};
+use crate::stabilise::{fill_gaps, remove_spikes, smooth_take, stabilise_take, Stabiliser};
 use align::{match_phones, speech_phones, Phone, TimeMap};
 use nalgebra::DMatrix;
 use std::collections::BTreeMap;
@@ -370,9 +368,14 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     // --- Stable markers and their reference.
     let rig = load_rig_reference(&dir.join("rig.json"));
     let stable: Vec<String> = match (&opts.stable, &rig) {
-        (Some(s), _) => s.clone(),
+        (Some(s), _) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
         (None, Some((sl, _))) if sl.iter().all(|l| labels.contains(l)) => sl.clone(),
-        _ => default_stable_labels(&labels),
+        _ => {
+            let takes: Vec<&Take> = raw.iter().map(|r| &r.3).collect();
+            let (chosen, note) = crate::stabilise::choose_stable(&labels, &takes);
+            summary.warnings.extend(note);
+            chosen
+        }
     };
     let stable_idx: Vec<usize> = stable
         .iter()

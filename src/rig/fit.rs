@@ -10,7 +10,7 @@
 use super::{Rig, FORMAT};
 use crate::error::{Error, Result};
 use crate::formats::Take;
-use crate::stabilise::{default_stable_labels, stabilise_take, Stabiliser};
+use crate::stabilise::{stabilise_take, Stabiliser};
 use nalgebra::{DMatrix, DVector};
 
 /// A take with the weights recorded alongside it.
@@ -35,6 +35,8 @@ pub struct FitReport {
     pub worst_marker: (String, f64),
     /// Frames used.
     pub frames: usize,
+    /// What the fit chose for the user (stable markers found by rigidity, ...).
+    pub notes: Vec<String>,
 }
 
 /// Reads a weights CSV (`frame,time_s,<shape>...`).
@@ -112,9 +114,15 @@ pub fn fit_rig(takes: &[TrainingTake], stable: Option<&[String]>) -> Result<FitR
             )));
         }
     }
+    let mut notes = Vec::new();
     let stable: Vec<String> = match stable {
-        Some(s) => s.to_vec(),
-        None => default_stable_labels(&labels),
+        Some(s) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
+        None => {
+            let all: Vec<&crate::formats::Take> = takes.iter().map(|t| &t.take).collect();
+            let (chosen, note) = crate::stabilise::choose_stable(&labels, &all);
+            notes.extend(note);
+            chosen
+        }
     };
     let st_idx: Vec<usize> = stable
         .iter()
@@ -265,5 +273,6 @@ pub fn fit_rig(takes: &[TrainingTake], stable: Option<&[String]>) -> Result<FitR
         rms_mm: (ss / cnt.max(1) as f64).sqrt(),
         worst_marker: worst,
         frames,
+        notes,
     })
 }
