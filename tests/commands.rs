@@ -96,14 +96,28 @@ fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
         .unwrap()
         .take
         .frames() as u64;
-    let (mut server, at) = common::vicon_server(&a.take, &["--speed", "2"]);
+    let (mut server, at) = common::vicon_server(&a.take, &[]);
     let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    let d = common::Served::start(
+    let mut d = common::Served::start(
         a,
         &osc,
-        0.0,
+        0.25,
         &[("input", &format!("format = \"vicon\"\nserver = \"{at}\""))],
     );
+    // While it streams, its frames are live: the status line measures their latency (a stream
+    // timed wrongly is held as stalled and has none).
+    let mut lines = Vec::new();
+    while lines.len() < 8 {
+        match d.wait_line(|l| l.contains("latency beyond delay"), Duration::from_secs(2)) {
+            Some(l) => lines.push(l),
+            None => break,
+        }
+    }
+    // From the second second on (status every 0.25 s).
+    assert!(lines.len() >= 8, "{}", d.log.join("\n"));
+    for l in &lines[4..8] {
+        assert!(l.contains("latency beyond delay p50 0"), "{l}");
+    }
     let status = server.0.wait().unwrap();
     let mut out = String::new();
     std::io::Read::read_to_string(server.0.stdout.as_mut().unwrap(), &mut out).unwrap();

@@ -1057,7 +1057,8 @@ async fn natnet_loop(
             }
         }
         frame.recv_s = start.elapsed().as_secs_f64();
-        frame.capture_us = (f.timestamp.max(0.0) * 1e6) as u64;
+        // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
+        frame.capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
         frame.frame_number = f.frame as u32;
         deliver(&mut ring, &frame, &stats);
     }
@@ -1282,7 +1283,9 @@ fn vicon_frame(
     }
     let rate = f.rate_hz.unwrap_or(120.0);
     frame.recv_s = start.elapsed().as_secs_f64();
-    frame.capture_us = (f.frame_id as f64 * 1e6 / rate) as u64;
+    // 0 means "unknown" to the pipeline (its frames would be timed by arrival), and frame 0's
+    // time is 0: the stream's clock starts at 1 us instead, so every frame is on one clock.
+    frame.capture_us = ((f.frame_id as f64 * 1e6 / rate) as u64).max(1);
     frame.frame_number = f.frame_id;
     matched
 }
