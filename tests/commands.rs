@@ -108,7 +108,10 @@ fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
     // timed wrongly is held as stalled and has none).
     let mut lines = Vec::new();
     while lines.len() < 8 {
-        match d.wait_line(|l| l.contains("latency beyond delay"), Duration::from_secs(2)) {
+        match d.wait_line(
+            |l| l.contains("latency beyond delay"),
+            Duration::from_secs(2),
+        ) {
             Some(l) => lines.push(l),
             None => break,
         }
@@ -554,4 +557,45 @@ fn stable_markers_are_found_by_geometry_when_no_label_names_them() {
         .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("\"NOSE*\" matches no marker"));
+}
+
+/// `replay --format natnet` into a daemon with `[input] format = "natnet"`: every frame of the
+/// take arrives, and its markers are the rig's.
+#[test]
+fn replay_sends_natnet_to_a_daemon_that_takes_every_frame() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let frames = expressd::formats::read_c3d_file(&a.take)
+        .unwrap()
+        .take
+        .frames() as u64;
+    let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = common::Served::start(a, &osc, 0.25, &[("input", "format = \"natnet\"")]);
+    let out = expressd()
+        .arg("replay")
+        .arg(&a.take)
+        .args([
+            "--format",
+            "natnet",
+            "--speed",
+            "2",
+            "--to",
+            &d.input.to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let seen = d.wait_line(|l| l.contains("rig markers seen"), Duration::from_secs(2));
+    let log = d.stop();
+    let stop = log.lines().find(|l| l.contains("stopped:")).unwrap();
+    assert!(
+        stop.contains(&format!("stopped: {frames} frames in")),
+        "{stop}"
+    );
+    let seen = seen.unwrap();
+    assert!(!seen.contains("rig markers seen 0/"), "{seen}");
 }
