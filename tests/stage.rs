@@ -401,3 +401,69 @@ fn markers_that_match_no_rig_marker_are_named() {
         "said once"
     );
 }
+
+fn osc_message(addr: &str, args: Vec<rosc::OscType>) -> Vec<u8> {
+    rosc::encoder::encode(&rosc::OscPacket::Message(rosc::OscMessage {
+        addr: addr.into(),
+        args,
+    }))
+    .unwrap()
+}
+
+/// Control traffic the daemon cannot use is named once and counted where the user sees it; the
+/// status line shows the mix levels; a run without input says so instead of "NaN".
+#[test]
+fn ignored_control_is_named_and_counted_and_the_mix_is_shown() {
+    use rosc::OscType::{Float, String as S};
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(a, &osc, 0.1, &[("control", "listen = \"127.0.0.1:0\"")]);
+    let line = d
+        .log
+        .iter()
+        .find(|l| l.contains("OSC control on"))
+        .unwrap()
+        .clone();
+    let ctl: std::net::SocketAddr = line
+        .split("OSC control on ")
+        .nth(1)
+        .and_then(|r| r.split([';', ' ']).next())
+        .unwrap()
+        .parse()
+        .unwrap();
+    let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
+    for _ in 0..3 {
+        tx.send_to(
+            &osc_message("/expressd/expression", vec![S("joyful".into())]),
+            ctl,
+        )
+        .unwrap();
+        tx.send_to(&osc_message("/expressd/bogus", vec![Float(1.0)]), ctl)
+            .unwrap();
+    }
+    tx.send_to(
+        &osc_message("/expressd/mix", vec![S("sad".into()), Float(0.3)]),
+        ctl,
+    )
+    .unwrap();
+    let mix = d
+        .wait_line(|l| l.contains("+ sad 0.30"), Duration::from_secs(3))
+        .unwrap_or_else(|| panic!("mix in the status line: {}", d.log.join("\n")));
+    assert!(mix.contains("expression happy 1.00 + sad 0.30"), "{mix}");
+    assert!(mix.contains("ignored control 6"), "{mix}");
+    let log = d.stop();
+    assert_eq!(log.matches("\"joyful\"").count(), 1, "named once: {log}");
+    assert_eq!(
+        log.matches("/expressd/bogus").count(),
+        1,
+        "named once: {log}"
+    );
+    let stop = log.lines().find(|l| l.contains("stopped:")).unwrap();
+    assert!(stop.contains("ignored control 6"), "{stop}");
+    assert!(!stop.contains("NaN"), "{stop}");
+    assert!(
+        stop.contains("latency beyond delay - (no input frame"),
+        "{stop}"
+    );
+}
