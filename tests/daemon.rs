@@ -892,13 +892,13 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
 
 /// The synthesis thread of this process, by name: its `/proc` directory.
 fn synth_thread_dir() -> Option<std::path::PathBuf> {
-    for e in std::fs::read_dir("/proc/self/task").ok()? {
-        let p = e.ok()?.path();
-        if std::fs::read_to_string(p.join("comm")).ok()?.trim() == "expressd-synth" {
-            return Some(p);
-        }
-    }
-    None
+    // A thread of another test may end while this looks: skip what cannot be read.
+    std::fs::read_dir("/proc/self/task")
+        .ok()?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| {
+            std::fs::read_to_string(p.join("comm")).is_ok_and(|c| c.trim() == "expressd-synth")
+        })
 }
 
 /// The synthesis thread of this process, by name: its `/proc` status.
