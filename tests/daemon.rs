@@ -382,16 +382,7 @@ fn collect_vmc_n(sock: &UdpSocket, until: Instant, shapes: usize) -> Vec<(Instan
     let mut buf = vec![0u8; 65_536];
     while Instant::now() < until {
         let Ok(n) = sock.recv(&mut buf) else { continue };
-        let (_, p) = rosc::decoder::decode_udp(&buf[..n]).expect("valid OSC");
-        let mut stack = vec![p];
-        let mut msgs = Vec::new();
-        while let Some(p) = stack.pop() {
-            match p {
-                rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
-                rosc::OscPacket::Message(m) => msgs.push(m),
-            }
-        }
-        for m in msgs {
+        for m in common::osc_messages(&buf[..n]) {
             match m.addr.as_str() {
                 "/VMC/Ext/Blend/Val" => {
                     if let Some(rosc::OscType::Float(v)) = m.args.get(1) {

@@ -181,6 +181,24 @@ fn stem(p: &Path) -> String {
         .unwrap_or_default()
 }
 
+/// A damaged take: with `skip_bad`, noted as left out (the caller goes on without it);
+/// otherwise the error that refuses the corpus.
+fn leave_out(
+    opts: &Options,
+    summary: &mut Summary,
+    path: &Path,
+    why: &str,
+    e: Error,
+) -> Result<()> {
+    if !opts.skip_bad {
+        return Err(e);
+    }
+    summary
+        .warnings
+        .push(format!("left out {}: {why}", path.display()));
+    Ok(())
+}
+
 /// Runs the analysis on a corpus folder.
 pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     let t0 = Instant::now();
@@ -258,14 +276,9 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
                 "",
                 format!("{w}; a damaged take would corrupt the model (--skip-bad leaves it out)"),
             );
-            if opts.skip_bad {
-                summary
-                    .warnings
-                    .push(format!("left out {}: {w}", path.display()));
-                load_bar.inc(1);
-                continue;
-            }
-            return Err(e);
+            leave_out(opts, &mut summary, path, &w, e)?;
+            load_bar.inc(1);
+            continue;
         }
         let ap = alignment_for(path).ok_or_else(|| {
             Error::input(
@@ -317,18 +330,14 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
                 path.display(),
                 frames as f64 / take.rate_hz
             );
-            if opts.skip_bad {
-                summary
-                    .warnings
-                    .push(format!("left out {}: {w}", path.display()));
-                load_bar.inc(1);
-                continue;
-            }
-            return Err(Error::input(
+            let e = Error::input(
                 &ap,
                 format!("tier {:?}", tier.name),
                 format!("{w} (--skip-bad leaves the take out)"),
-            ));
+            );
+            leave_out(opts, &mut summary, path, &w, e)?;
+            load_bar.inc(1);
+            continue;
         }
         match &reference_labels {
             None => reference_labels = Some((take.labels.clone(), path.clone(), take.rate_hz)),

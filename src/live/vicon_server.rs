@@ -240,7 +240,10 @@ pub fn serve_client(
 ) -> std::io::Result<u64> {
     stream.set_nodelay(true)?;
     stream.write_all(&object_enums(&OFFERED))?;
-    stream.set_read_timeout(Some(Duration::from_millis(1)))?;
+    // Waiting for the client's request, reads block up to 5 ms; while streaming they do not
+    // block at all (a socket's read timeout is counted in the kernel's ticks, 4 ms here, and
+    // waiting that long between frames held a 120 Hz take to 84-116 frames a second).
+    stream.set_read_timeout(Some(Duration::from_millis(5)))?;
     let mut wants: BTreeSet<u32> = BTreeSet::new();
     let mut push = false;
     let mut buf = Vec::new();
@@ -318,14 +321,18 @@ pub fn serve_client(
         if let Some(w) = due.checked_sub(start.elapsed()) {
             std::thread::sleep(w);
         }
-        if !read_client(
+        // What the client sent since the last frame, without waiting (writes still block).
+        stream.set_nonblocking(true)?;
+        let open = read_client(
             &mut stream,
             &mut buf,
             &mut tmp,
             &mut wants,
             &mut push,
             &mut pings,
-        )? {
+        );
+        stream.set_nonblocking(false)?;
+        if !open? {
             break;
         }
         let mut statics = sent % opts.statics_every.max(1) == 0;

@@ -376,16 +376,7 @@ pub fn collect_vmc(
     let mut buf = vec![0u8; 65_536];
     while std::time::Instant::now() < until {
         let Ok(n) = sock.recv(&mut buf) else { continue };
-        let (_, p) = rosc::decoder::decode_udp(&buf[..n]).expect("valid OSC");
-        let mut stack = vec![p];
-        let mut msgs = Vec::new();
-        while let Some(p) = stack.pop() {
-            match p {
-                rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
-                rosc::OscPacket::Message(m) => msgs.push(m),
-            }
-        }
-        for m in msgs {
+        for m in osc_messages(&buf[..n]) {
             match m.addr.as_str() {
                 "/VMC/Ext/Blend/Val" => {
                     if let Some(rosc::OscType::Float(v)) = m.args.get(1) {
@@ -507,4 +498,18 @@ pub fn python_has(modules: &str) -> bool {
         ));
     }
     ok
+}
+
+/// The messages of one OSC datagram, bundles opened, in order.
+pub fn osc_messages(d: &[u8]) -> Vec<rosc::OscMessage> {
+    let (_, p) = rosc::decoder::decode_udp(d).expect("valid OSC");
+    let mut stack = vec![p];
+    let mut msgs = Vec::new();
+    while let Some(p) = stack.pop() {
+        match p {
+            rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
+            rosc::OscPacket::Message(m) => msgs.push(m),
+        }
+    }
+    msgs
 }
