@@ -53,9 +53,17 @@ fn main() {
     expressd::formats::write_c3d_file(&take_path, &take).unwrap();
     let (inp, outp) = (free_port(), free_port());
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
-    let synth_cpu: i64 = common::env_or("EXPRESSD_LIVE_SYNTH_CPU", -1);
-    let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "spin".to_string());
-    let rehearse_us: i64 = common::env_or("EXPRESSD_LIVE_REHEARSE_US", 150);
+    let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
+    // Spinning needs a processor set aside for it: the last one, unless told.
+    let synth_cpu: i64 = common::env_or(
+        "EXPRESSD_LIVE_SYNTH_CPU",
+        if wait == "spin" {
+            std::thread::available_parallelism().map_or(0, |n| n.get() as i64 - 1)
+        } else {
+            -1
+        },
+    );
+    let rehearse_us: i64 = common::env_or("EXPRESSD_LIVE_REHEARSE_US", 0);
     // The noise floor runs under the daemon's conditions: the same wait between ticks and,
     // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
     let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
@@ -133,7 +141,7 @@ fn main() {
     let last = common::summary_line(&text);
     println!(
         "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}, rehearse_us = {rehearse_us}{}",
-        if latency_us < 0 && synth_cpu < 0 && wait == "spin" && rehearse_us == 150 {
+        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" && rehearse_us == 0 {
             " (the defaults)"
         } else {
             ""

@@ -930,7 +930,7 @@ fn spin_wait_polls_only_while_frames_arrive() {
     let mut s = Pacer::new(Wait::Sleep);
     s.input_arrived(now);
     assert!(!s.spinning(now), "sleep mode never spins");
-    assert_eq!(Wait::default(), Wait::Spin);
+    assert_eq!(Wait::default(), Wait::Sleep);
 }
 
 #[test]
@@ -942,6 +942,10 @@ fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time(
         let mut c = cfg(osc.local_addr().unwrap().port());
         c.output.rate_hz = 120.0;
         c.realtime.wait = wait.into();
+        if wait == "spin" {
+            // Spinning is for a processor set aside for it.
+            c.realtime.synth_cpu = 0;
+        }
         let daemon =
             common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
         let to = daemon.bound.input;

@@ -257,9 +257,9 @@ pub struct Realtime {
     pub cpu_dma_latency_us: i64,
     /// Pin the synthesis thread to this processor (-1 = wherever the scheduler puts it).
     pub synth_cpu: i64,
-    /// How the synthesis thread waits between ticks: "spin" (while frames arrive it polls the
-    /// clock, so its processor never idles; costs that processor's whole time during a
-    /// performance, and it sleeps once frames stop), or "sleep".
+    /// How the synthesis thread waits between ticks: "sleep" (the default), or "spin" (while
+    /// frames arrive it polls the clock, so its processor never idles; costs that processor's
+    /// whole time during a performance; only with `synth_cpu` set, for an isolated processor).
     pub wait: String,
     /// Rehearse each tick this many microseconds before its deadline on a twin of the core, so
     /// the tick itself finds its code and memory ready (0 = no rehearsal).
@@ -271,8 +271,8 @@ impl Default for Realtime {
         Realtime {
             cpu_dma_latency_us: -1,
             synth_cpu: -1,
-            wait: "spin".into(),
-            rehearse_us: 150,
+            wait: "sleep".into(),
+            rehearse_us: 0,
         }
     }
 }
@@ -459,6 +459,12 @@ impl Config {
                     "{}: use 0 (no rehearsal) or microseconds up to 2000 and under half a tick ({half_tick_us:.0} us at resample.rate_hz = {})",
                     rt.rehearse_us, self.resample.rate_hz
                 ),
+            );
+        }
+        if rt.wait == "spin" && rt.synth_cpu < 0 {
+            return err(
+                "realtime.wait",
+                "\"spin\" keeps a processor busy all the time frames flow: it is for an isolated processor, so set realtime.synth_cpu to one (else use \"sleep\")".into(),
             );
         }
         if !(-1..1024).contains(&rt.synth_cpu) {

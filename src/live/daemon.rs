@@ -305,7 +305,7 @@ pub async fn serve(
             .parse()
             .map_err(|e| Error::Usage(format!("realtime.wait: {e}")))?;
         if wait == pipeline::Wait::Spin {
-            eprintln!("expressd: while frames arrive, the synthesis thread polls the clock between ticks and keeps its processor busy (realtime.wait = \"spin\"; \"sleep\" for many daemons on one machine or a laptop on battery)");
+            eprintln!("expressd: while frames arrive, the synthesis thread polls the clock between ticks and keeps processor {} busy (realtime.wait = \"spin\", for an isolated processor; \"sleep\" is the default)", cfg.realtime.synth_cpu);
         }
         let rehearsal = (cfg.realtime.rehearse_us > 0).then(|| {
             pipeline::Rehearsal::new(

@@ -3,10 +3,10 @@
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
 //! only system calls are the clocks and the sleep towards the next absolute deadline (short of
 //! it by as much as sleeps lately ran over, the rest polling the clock; with `[realtime] wait =
-//! "spin"`, the default, polling all the way while frames arrive). The same holds for each
-//! tick's rehearsal on a twin of the core shortly before the deadline ([`Rehearsal`],
-//! `[realtime] rehearse_us`), which readies the tick's code and memory and leaves its results
-//! unchanged. Input frames arrive through a
+//! "spin"`, an opt-in for an isolated processor, polling all the way while frames arrive). The
+//! same holds for each tick's rehearsal on a twin of the core shortly before the deadline
+//! ([`Rehearsal`], `[realtime] rehearse_us`, off by default), which readies the tick's code and
+//! memory and leaves its results unchanged. Input frames arrive through a
 //! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
 //! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
 //! drops the frame and counts it (it never waits). Tests prove the allocation part with a
@@ -517,13 +517,13 @@ pub fn thread_cpu_ns() -> u64 {
 /// How the synthesis thread waits for its next tick (`[realtime] wait`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Wait {
-    /// Sleep to the deadline: the processor may idle between ticks.
+    /// Sleep to the deadline: the processor may idle between ticks (the default).
+    #[default]
     Sleep,
     /// While frames arrive, poll the clock until the deadline: the thread's processor never
-    /// idles during a performance, so its caches and the thread's place on it are kept; costs
-    /// that processor's whole time while frames flow. With no frame for [`SPIN_QUIET`], it
+    /// idles during a performance; costs that processor's whole time while frames flow (for an
+    /// isolated processor, `[realtime] synth_cpu`). With no frame for [`SPIN_QUIET`], it
     /// sleeps as [`Wait::Sleep`] does until frames come again.
-    #[default]
     Spin,
 }
 

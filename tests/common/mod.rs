@@ -11,6 +11,11 @@ pub fn shared(sub: &str) -> Option<PathBuf> {
     if p.exists() {
         Some(p)
     } else {
+        assert!(
+            std::env::var("EXPRESSD_REQUIRE_SHARED_DATA").as_deref() != Ok("1"),
+            "{} is required (EXPRESSD_REQUIRE_SHARED_DATA=1) but absent",
+            p.display()
+        );
         skip(&format!(
             "{} is absent (the shared test data is not beside this checkout)",
             p.display()
