@@ -92,10 +92,7 @@ fn a_closed_stdout_is_no_panic() {
 fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
     let _one = common::serial();
     let a = StageAssets::get();
-    let frames = expressd::formats::read_c3d_file(&a.take)
-        .unwrap()
-        .take
-        .frames() as u64;
+    let frames = a.neutral.frames() as u64;
     let (mut server, at) = common::vicon_server(&a.take, &[]);
     let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut d = common::Served::start(
@@ -132,10 +129,10 @@ fn replay_serves_vicon_to_a_daemon_that_takes_every_frame() {
     assert!(out.contains(&format!("sent {frames} frames")), "{out}");
     std::thread::sleep(Duration::from_millis(100));
     let log = d.stop();
-    let stop = log.lines().find(|l| l.contains("stopped:")).unwrap();
-    assert!(
-        stop.contains(&format!("stopped: {frames} frames in")),
-        "every frame of the take: {stop}"
+    assert_eq!(
+        common::stopped_count(&log, "frames in"),
+        frames,
+        "every frame of the take: {log}"
     );
 }
 
@@ -372,7 +369,7 @@ fn synth_reports_the_frames_it_writes() {
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}");
     let t = expressd::formats::read_c3d_file(&o).unwrap().take;
-    let n = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+    let n = &a.neutral;
     assert_eq!(t.frames(), n.frames());
     assert!(
         text.contains(&format!("({} frames at 120 Hz)", t.frames())),
@@ -569,10 +566,7 @@ fn stable_markers_are_found_by_geometry_when_no_label_names_them() {
 fn replay_sends_natnet_to_a_daemon_that_takes_every_frame() {
     let _one = common::serial();
     let a = StageAssets::get();
-    let frames = expressd::formats::read_c3d_file(&a.take)
-        .unwrap()
-        .take
-        .frames() as u64;
+    let frames = a.neutral.frames() as u64;
     let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut d = common::Served::start(a, &osc, 0.25, &[("input", "format = \"natnet\"")]);
     let out = expressd()
@@ -595,11 +589,7 @@ fn replay_sends_natnet_to_a_daemon_that_takes_every_frame() {
     );
     let seen = d.wait_line(|l| l.contains("rig markers seen"), Duration::from_secs(2));
     let log = d.stop();
-    let stop = log.lines().find(|l| l.contains("stopped:")).unwrap();
-    assert!(
-        stop.contains(&format!("stopped: {frames} frames in")),
-        "{stop}"
-    );
+    assert_eq!(common::stopped_count(&log, "frames in"), frames, "{log}");
     let seen = seen.unwrap();
     assert!(!seen.contains("rig markers seen 0/"), "{seen}");
 }

@@ -142,7 +142,7 @@ struct Sender {
 
 impl Sender {
     fn new(to: std::net::SocketAddr, a: &StageAssets) -> Sender {
-        let t = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+        let t = &a.neutral;
         let s = Sender {
             sock: UdpSocket::bind("127.0.0.1:0").unwrap(),
             to,
@@ -181,24 +181,6 @@ impl Sender {
     }
 }
 
-/// A number in the stop line: `... 123 <what>,`.
-fn stopped_count(log: &str, what: &str) -> u64 {
-    let line = log
-        .lines()
-        .find(|l| l.contains("expressd: stopped:"))
-        .unwrap_or_else(|| panic!("no stop line: {log}"));
-    let at = line
-        .find(what)
-        .unwrap_or_else(|| panic!("{what:?} not in {line}"));
-    line[..at]
-        .trim_end()
-        .rsplit([' ', ':'])
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap_or_else(|_| panic!("{what:?} in {line}"))
-}
-
 /// A sender that starts again (a second `expressd replay`, a new source port, numbers back
 /// to 0) flows at once; a lone far-ahead frame number does not lock out the frames after it;
 /// frames whose marker count is not their set's are malformed. Each is counted and named.
@@ -208,10 +190,7 @@ fn a_restarted_sender_flows_at_once_and_a_stray_number_does_not_lock_the_stream(
     let a = StageAssets::get();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut d = Served::start(a, &osc, 0.25, &[]);
-    let take_frames = expressd::formats::read_c3d_file(&a.take)
-        .unwrap()
-        .take
-        .frames() as u64;
+    let take_frames = a.neutral.frames() as u64;
     // One sender: 120 frames, one frame a million ahead, 120 more.
     let mut s1 = Sender::new(d.input, a);
     s1.frames(0..120);
@@ -248,13 +227,17 @@ fn a_restarted_sender_flows_at_once_and_a_stray_number_does_not_lock_the_stream(
         );
     }
     let log = d.stop();
-    let frames_in = stopped_count(&log, "frames in");
+    let frames_in = common::stopped_count(&log, "frames in");
     let want = 240 + 120 + 2 * take_frames;
     assert_eq!(frames_in, want, "every frame of every sender is taken");
-    assert_eq!(stopped_count(&log, "late"), 0);
-    assert_eq!(stopped_count(&log, "malformed"), 3);
+    assert_eq!(common::stopped_count(&log, "late"), 0);
+    assert_eq!(common::stopped_count(&log, "malformed"), 3);
     assert!(log.contains("far-ahead 1"), "{log}");
-    assert_eq!(stopped_count(&log, "restarts"), 3, "s2 and the two replays");
+    assert_eq!(
+        common::stopped_count(&log, "restarts"),
+        3,
+        "s2 and the two replays"
+    );
     assert!(
         log.contains("new input sequence from frame 0: the frames come from a new sender"),
         "{log}"
@@ -364,7 +347,7 @@ fn markers_that_match_no_rig_marker_are_named() {
     let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
-    let mut t = expressd::formats::read_c3d_file(&a.take).unwrap().take;
+    let mut t = a.neutral.clone();
     t.labels = (0..t.labels.len()).map(|k| format!("F{k:02}")).collect();
     let renamed = dir.path().join("renamed.c3d");
     expressd::formats::write_c3d_file(&renamed, &t).unwrap();

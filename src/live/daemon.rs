@@ -138,7 +138,7 @@ pub fn check(cfg: &Config) -> Result<()> {
     }
     labels_file(cfg)?;
     vicon_map(cfg, &rig.markers)?;
-    natnet_map(cfg, rig.markers.len())?;
+    natnet_map(cfg, &rig.markers)?;
     Ok(())
 }
 
@@ -233,8 +233,8 @@ pub async fn serve(
     // Every file the configuration names is read now, whichever input uses it: a bad one is
     // refused at start, as `serve --check` refuses it.
     labels_file(&cfg)?;
-    vicon_map(&cfg, &rig.markers)?;
-    natnet_map(&cfg, rig.markers.len())?;
+    let vicon_markers = vicon_map(&cfg, &rig.markers)?;
+    let natnet_markers = natnet_map(&cfg, &rig.markers)?;
 
     let stats = Arc::new(Stats::default());
     stats
@@ -376,11 +376,10 @@ pub async fn serve(
     };
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let ingest = if cfg.input.format == "vicon" && cfg.input.server.is_empty() {
-        let map = vicon_map(&cfg, &rig.markers)?;
         tokio::spawn(vicon_udp_loop(
             input,
             cfg.clone(),
-            map,
+            vicon_markers,
             rig.markers.clone(),
             in_prod,
             stats.clone(),
@@ -388,10 +387,9 @@ pub async fn serve(
             stop_rx.clone(),
         ))
     } else if cfg.input.format == "vicon" {
-        let map = vicon_map(&cfg, &rig.markers)?;
         tokio::spawn(vicon_loop(
             cfg.clone(),
-            map,
+            vicon_markers,
             rig.markers.clone(),
             in_prod,
             stats.clone(),
@@ -399,11 +397,10 @@ pub async fn serve(
             stop_rx.clone(),
         ))
     } else if cfg.input.format == "natnet" {
-        let map = natnet_map(&cfg, rig.markers.len())?;
         tokio::spawn(natnet_loop(
             input,
             cfg.clone(),
-            map,
+            natnet_markers,
             rig.markers.len(),
             in_prod,
             stats.clone(),
@@ -690,49 +687,63 @@ fn reload(
     sd_notify("READY=1");
 }
 
-/// Frame-number order through `seq`: true when frame `n` from `origin` is to be taken. A new
-/// sequence (the sender started again) is counted and named once per cause, and marks the
-/// frame; late and lone far-ahead frames are counted and refused.
-fn take_in_order(
-    seq: &mut super::sequence::Sequence,
-    origin: u64,
-    n: u32,
-    now_s: f64,
-    frame: &mut InFrame,
-    stats: &Stats,
-    said: &mut [bool; 4],
-) -> bool {
-    use super::sequence::{Restart, Verdict};
-    match seq.accept(origin, n, now_s) {
-        Verdict::Take => {
-            frame.restart = false;
-            true
+/// Frame-number order of one input (see [`super::sequence`]), with what it has said.
+struct InputOrder {
+    seq: super::sequence::Sequence,
+    said: [bool; 4],
+}
+
+impl InputOrder {
+    fn new(cfg: &Config) -> Self {
+        InputOrder {
+            seq: super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3),
+            said: [false; 4],
         }
-        Verdict::Restart(r) => {
-            stats.restarts.fetch_add(1, Ordering::Relaxed);
-            let k = match r {
-                Restart::Origin => 0,
-                Restart::Back => 1,
-                Restart::Ahead => 2,
-                Restart::Pause => 3,
-            };
-            if !said[k] {
-                said[k] = true;
-                eprintln!(
-                    "expressd: new input sequence from frame {n}: {} (counted as restarts; said once)",
-                    r.name()
-                );
+    }
+
+    /// True when frame `n` from `origin`, received now, is to be taken. A new sequence (the
+    /// sender started again) is counted and named once per cause, and marks the frame; late
+    /// and lone far-ahead frames are counted and refused.
+    fn take(
+        &mut self,
+        origin: u64,
+        n: u32,
+        start: Instant,
+        frame: &mut InFrame,
+        stats: &Stats,
+    ) -> bool {
+        use super::sequence::{Restart, Verdict};
+        match self.seq.accept(origin, n, start.elapsed().as_secs_f64()) {
+            Verdict::Take => {
+                frame.restart = false;
+                true
             }
-            frame.restart = true;
-            true
-        }
-        Verdict::Late => {
-            stats.late.fetch_add(1, Ordering::Relaxed);
-            false
-        }
-        Verdict::FarAhead => {
-            stats.far_ahead.fetch_add(1, Ordering::Relaxed);
-            false
+            Verdict::Restart(r) => {
+                stats.restarts.fetch_add(1, Ordering::Relaxed);
+                let k = match r {
+                    Restart::Origin => 0,
+                    Restart::Back => 1,
+                    Restart::Ahead => 2,
+                    Restart::Pause => 3,
+                };
+                if !self.said[k] {
+                    self.said[k] = true;
+                    eprintln!(
+                        "expressd: new input sequence from frame {n}: {} (counted as restarts; said once)",
+                        r.name()
+                    );
+                }
+                frame.restart = true;
+                true
+            }
+            Verdict::Late => {
+                stats.late.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+            Verdict::FarAhead => {
+                stats.far_ahead.fetch_add(1, Ordering::Relaxed);
+                false
+            }
         }
     }
 }
@@ -777,8 +788,7 @@ async fn ingest_loop(
         ));
     }
     let mut stream: Option<u32> = (cfg.input.stream_id >= 0).then_some(cfg.input.stream_id as u32);
-    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
-    let mut said_seq = [false; 4];
+    let mut order = InputOrder::new(&cfg);
     let mut said = [false; 12];
     let mut once = |k: usize, msg: &str| {
         if !said[k] {
@@ -877,15 +887,12 @@ async fn ingest_loop(
             );
             continue;
         }
-        let now = start.elapsed().as_secs_f64();
-        if !take_in_order(
-            &mut seq,
+        if !order.take(
             super::sequence::origin_of(src),
             h.frame_number,
-            now,
+            start,
             &mut frame,
             &stats,
-            &mut said_seq,
         ) {
             continue;
         }
@@ -905,21 +912,17 @@ async fn ingest_loop(
 /// The NatNet marker table: (model id, marker id) -> rig marker index.
 fn natnet_map(
     cfg: &Config,
-    markers: usize,
+    rig: &[String],
 ) -> Result<std::collections::HashMap<(u16, u16), usize>> {
     let mut map = std::collections::HashMap::new();
     if cfg.input.natnet_map.is_empty() {
-        for k in 0..markers {
+        for k in 0..rig.len() {
             map.insert((1u16, k as u16 + 1), k);
         }
         return Ok(map);
     }
     let path = PathBuf::from(&cfg.input.natnet_map);
     let text = std::fs::read_to_string(&path).map_err(|e| Error::read(&path, e))?;
-    let rig = match load_assets_rig_labels(cfg) {
-        Some(l) => l,
-        None => return Err(Error::input(&path, "", "needs the rig's labels")),
-    };
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
@@ -952,18 +955,6 @@ fn natnet_map(
     Ok(map)
 }
 
-fn load_assets_rig_labels(cfg: &Config) -> Option<Vec<String>> {
-    if cfg.rig.path.is_empty() {
-        crate::live::builtin::assets(false)
-            .ok()
-            .map(|a| a.1.markers)
-    } else {
-        Rig::load(std::path::Path::new(&cfg.rig.path))
-            .ok()
-            .map(|r| r.markers)
-    }
-}
-
 #[allow(clippy::too_many_arguments)]
 async fn natnet_loop(
     sock: tokio::net::UdpSocket,
@@ -981,8 +972,7 @@ async fn natnet_loop(
     let y_up = cfg.input.up_axis == "y";
     let mut buf = vec![0u8; 65_536];
     let mut frame = Box::new(InFrame::empty());
-    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
-    let mut said_seq = [false; 4];
+    let mut order = InputOrder::new(&cfg);
     let (mut said_bad, mut said_unknown) = (false, false);
     let mut draining = None;
     loop {
@@ -1023,15 +1013,12 @@ async fn natnet_loop(
                 continue;
             }
         };
-        let now = start.elapsed().as_secs_f64();
-        if !take_in_order(
-            &mut seq,
+        if !order.take(
             super::sequence::origin_of(src),
             f.frame as u32,
-            now,
+            start,
             &mut frame,
             &stats,
-            &mut said_seq,
         ) {
             continue;
         }
@@ -1125,8 +1112,7 @@ async fn vicon_loop(
         }
     };
     let mut frame = Box::new(InFrame::empty());
-    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
-    let mut said_seq = [false; 4];
+    let mut order = InputOrder::new(&cfg);
     let mut said_unmatched = false;
     let mut session = 0u64;
     'connect: loop {
@@ -1235,16 +1221,7 @@ async fn vicon_loop(
                     once(6, "Vicon: waiting for subject table".to_string());
                     continue;
                 }
-                let now = start.elapsed().as_secs_f64();
-                if !take_in_order(
-                    &mut seq,
-                    session,
-                    f.frame_id,
-                    now,
-                    &mut frame,
-                    &stats,
-                    &mut said_seq,
-                ) {
+                if !order.take(session, f.frame_id, start, &mut frame, &stats) {
                     continue;
                 }
                 if vicon_frame(&f, &map, rig.len(), start, &mut frame) == 0 {
@@ -1338,8 +1315,7 @@ async fn vicon_udp_loop(
     let mut buf = vec![0u8; 65_536];
     let mut dec = super::vicon::Decoder::new();
     let mut frame = Box::new(InFrame::empty());
-    let mut seq = super::sequence::Sequence::new(cfg.resample.hold_ms * 1e-3);
-    let mut said_seq = [false; 4];
+    let mut order = InputOrder::new(&cfg);
     let (mut said_wait, mut said_bad) = (false, false);
     let mut draining = None;
     loop {
@@ -1372,15 +1348,12 @@ async fn vicon_udp_loop(
             }
             continue;
         }
-        let now = start.elapsed().as_secs_f64();
-        if !take_in_order(
-            &mut seq,
+        if !order.take(
             super::sequence::origin_of(src),
             f.frame_id,
-            now,
+            start,
             &mut frame,
             &stats,
-            &mut said_seq,
         ) {
             continue;
         }

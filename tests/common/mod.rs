@@ -117,6 +117,8 @@ pub struct StageAssets {
     pub take: PathBuf,
     /// Its first frame held for 4 s (C3D): a still face, whose neutral solve is constant.
     pub still: PathBuf,
+    /// The neutral take itself.
+    pub neutral: expressd::formats::Take,
     /// The rig's shape names.
     pub shapes: Vec<String>,
     /// The rig's marker labels.
@@ -147,6 +149,7 @@ impl StageAssets {
             expressd::formats::write_c3d_file(&still, &held).unwrap();
             StageAssets {
                 still,
+                neutral: t,
                 model: m,
                 rig: corpus.join("rig.json"),
                 take,
@@ -517,4 +520,22 @@ pub fn osc_messages(d: &[u8]) -> Vec<rosc::OscMessage> {
         }
     }
     msgs
+}
+
+/// A number in the daemon's stop line: `... 123 <what>,` (`what` is "frames in", "late", ...).
+pub fn stopped_count(log: &str, what: &str) -> u64 {
+    let line = log
+        .lines()
+        .find(|l| l.contains("expressd: stopped:"))
+        .unwrap_or_else(|| panic!("no stop line: {log}"));
+    let at = line
+        .find(what)
+        .unwrap_or_else(|| panic!("{what:?} not in {line}"));
+    line[..at]
+        .trim_end()
+        .rsplit([' ', ':'])
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap_or_else(|_| panic!("{what:?} in {line}"))
 }
