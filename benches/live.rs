@@ -1,8 +1,9 @@
 //! The live pipeline under load: a 10-minute, 102-marker, 120 Hz take replayed at 10x into the
 //! real daemon (a separate process), OSC read back from a real socket. Prints frames in and
-//! out, drops (target 0), synthesis cost per tick p50/p99 (target p99 under 50 us),
-//! receive-to-send latency beyond the resampler delay p99 (target under 1 ms), the daemon's peak
-//! RSS (target under 64 MB) and the CPU time its synthesis and OSC threads used.
+//! out, drops (target 0), frames sent over 2 ms after their grid instant (target 0),
+//! receive-to-send latency beyond the resampler delay p99 (target under 1 ms), the CPU the whole
+//! daemon used while the take streamed (target under 2% of one core at 1x), synthesis cost per
+//! tick p50/p99 (reported), the daemon's peak RSS and the CPU time of its threads.
 //!
 //! The per-tick figure depends on the machine as much as on the code, so the harness also
 //! measures the machine's noise floor just before and just after the run: a fixed amount of
@@ -14,8 +15,7 @@
 //! Run: `cargo bench --bench live` (EXPRESSD_LIVE_MINUTES for a shorter take). The daemon runs
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
 //! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`), EXPRESSD_LIVE_WAIT
-//! (its `wait`, "spin" or "sleep") or EXPRESSD_LIVE_REHEARSE_US (its `rehearse_us`, 150; 0 for
-//! no rehearsal) say otherwise;
+//! (its `wait`, "spin" or "sleep") say otherwise;
 //! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
 
 mod common;
@@ -63,7 +63,6 @@ fn main() {
             -1
         },
     );
-    let rehearse_us: i64 = common::env_or("EXPRESSD_LIVE_REHEARSE_US", 0);
     // The noise floor runs under the daemon's conditions: the same wait between ticks and,
     // if the daemon asks for one, the same PM QoS latency request (held only while it runs).
     let floor_us: f64 = common::env_or("EXPRESSD_LIVE_FLOOR_US", 14.0);
@@ -77,7 +76,7 @@ fn main() {
     };
     let (floor_before, held_before) = floor();
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\nrehearse_us = {rehearse_us}\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );
@@ -110,6 +109,7 @@ fn main() {
         n
     });
     let t0 = Instant::now();
+    let cpu0 = common::process_cpu_s(pid);
     let mut replay = Command::new(bin)
         .arg("replay")
         .arg(&take_path)
@@ -128,6 +128,7 @@ fn main() {
         std::thread::sleep(Duration::from_millis(250));
     }
     let wall = t0.elapsed().as_secs_f64();
+    let streaming_cpu = common::process_cpu_s(pid) - cpu0;
     std::thread::sleep(Duration::from_millis(300));
     peak = peak.max(status_kb(pid, "VmHWM:"));
     let (threads, alive) = (common::thread_cpu_s(pid), born.elapsed().as_secs_f64());
@@ -140,8 +141,8 @@ fn main() {
     let text = std::fs::read_to_string(&log).unwrap();
     let last = common::summary_line(&text);
     println!(
-        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}, rehearse_us = {rehearse_us}{}",
-        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" && rehearse_us == 0 {
+        "  [realtime] cpu_dma_latency_us = {latency_us}, synth_cpu = {synth_cpu}, wait = {wait:?}{}",
+        if latency_us < 0 && synth_cpu < 0 && wait == "sleep" {
             " (the defaults)"
         } else {
             ""
@@ -166,6 +167,10 @@ fn main() {
     println!(
         "  OSC datagrams received: {datagrams} (60 Hz output, bundles of 2 datagrams per frame)"
     );
+    println!(
+        "  CPU of the whole daemon while the take streamed: {streaming_cpu:.2} s in {wall:.1} s ({:.2}% of one core)",
+        100.0 * streaming_cpu / wall
+    );
     println!("  peak RSS of the daemon: {:.1} MB", peak as f64 / 1024.0);
     for (name, cpu) in threads
         .iter()
@@ -176,7 +181,7 @@ fn main() {
             100.0 * cpu / alive
         );
     }
-    for (when, (work, p50, p99), held) in [
+    for (when, ((work, p50, p99), woke), held) in [
         ("before", floor_before, held_before),
         ("after", floor_after, held_after),
     ] {
@@ -190,7 +195,7 @@ fn main() {
             floor_how += &format!(", cpu_dma_latency held at {latency_us} us");
         }
         println!(
-            "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s, {floor_how}: CPU p50 {p50:.1} p99 {p99:.1} us"
+            "  noise floor {when} the run: fixed work of {work:.1} us (its fastest), paced at 120 Hz for 10 s, {floor_how}: CPU p50 {p50:.1} p99 {p99:.1} us; woke after its deadline p99 {woke:.1} us"
         );
     }
 }

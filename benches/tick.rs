@@ -1,25 +1,22 @@
 //! The whole per-frame path of the live daemon, without sockets: the synthesis thread's `Core`
 //! (resample, head fit, expression from the patch samplers, solve) driven tick by tick on a
 //! performer take with its occlusions, one 120 Hz input frame per tick. Prints the cost per
-//! tick p50/p99/p99.9/max as the thread's own CPU time and as wall time (target p99 under
-//! 50 us), the same by kind of tick (the visible marker set changed, a solve of 5+ iterations,
+//! tick p50/p99/p99.9/max as the thread's own CPU time and as wall time (reported, not a
+//! target: what a stage sees is the live bench's latency), the same by kind of tick (the visible marker set changed, a solve of 5+ iterations,
 //! the rest), and the solver's work.
 //!
 //! Run: `cargo bench --bench tick` (EXPRESSD_TICK_FRAMES to change the length, default 72,000;
 //! EXPRESSD_TICK_SPEED input frames per tick, default 1). Back to back, every tick finds its
 //! memory in cache. To see what the daemon's pacing costs, the bench waits for each 120 Hz
-//! deadline as the daemon's thread does (`Pacer`): EXPRESSD_TICK_PACED=1 as `wait = "sleep"`,
-//! EXPRESSD_TICK_PACED=spin as `wait = "spin"`, each tick rehearsed before its deadline as the
-//! daemon's `[realtime] rehearse_us` does (EXPRESSD_TICK_REHEARSE_US, default 150; 0 for none;
-//! the rehearsals' own cost is printed apart). EXPRESSD_TICK_EVICT_KB=N writes N KB of other
+//! deadline as the daemon's thread does: EXPRESSD_TICK_PACED=1 with one absolute sleep, as
+//! `wait = "sleep"`, EXPRESSD_TICK_PACED=spin polling the clock, as `wait = "spin"`.
+//! EXPRESSD_TICK_EVICT_KB=N writes N KB of other
 //! memory before each tick, as other work on the processor would (4096 empties a 2 MB
 //! second-level cache).
 
 mod common;
 
-use expressd::live::pipeline::{
-    thread_cpu_ns, Core, InFrame, OutFrame, Pacer, Rehearsal, Timing, Wait,
-};
+use expressd::live::pipeline::{thread_cpu_ns, Core, InFrame, OutFrame, Timing};
 use std::time::Instant;
 
 fn pct(v: &mut [u64], q: f64) -> f64 {
@@ -54,21 +51,9 @@ fn main() {
     let mut kinds: [Vec<u64>; 3] = std::array::from_fn(|_| Vec::with_capacity(frames));
     let mut last_vis = 0;
     let paced = std::env::var("EXPRESSD_TICK_PACED").ok();
-    let mut pacer = paced.as_deref().map(|how| {
+    if paced.is_some() {
         expressd::live::realtime::tight_timer_slack();
-        Pacer::new(if how == "spin" {
-            Wait::Spin
-        } else {
-            Wait::Sleep
-        })
-    });
-    // Paced, each tick is rehearsed as the daemon's `[realtime] rehearse_us` does (150 us
-    // before the deadline by default; EXPRESSD_TICK_REHEARSE_US=0 for none).
-    let rehearse_us: u64 = common::env_or("EXPRESSD_TICK_REHEARSE_US", 150);
-    let mut rehearsal = (pacer.is_some() && rehearse_us > 0)
-        .then(|| Rehearsal::new(&core, std::time::Duration::from_micros(rehearse_us)));
-    let mut rehearsal_cpu = Vec::with_capacity(frames);
-    let mut late_rehearsal = false;
+    }
     let evict_kb: usize = common::env_or("EXPRESSD_TICK_EVICT_KB", 0);
     let mut other = vec![0u64; evict_kb * 128];
     let start = Instant::now();
@@ -90,30 +75,15 @@ fn main() {
                 part = (part + 1) % parts.len();
             }
         }
-        if let Some(pacer) = &mut pacer {
-            // As the daemon's thread waits (`[realtime] wait`), keeping the core warm while it
-            // polls the clock.
-            let deadline = start + std::time::Duration::from_secs_f64(t);
-            match rehearsal.as_mut() {
-                Some(r) => {
-                    let cpu =
-                        pacer.wait_rehearsing(deadline, &core, r, k as u64, t + 0.0105, |r| {
-                            for f in &batch {
-                                r.push(f);
-                            }
-                        });
-                    match cpu {
-                        Some(c) => rehearsal_cpu.push(c),
-                        // Too late to rehearse: the twin gets the frames all the same, and
-                        // runs the tick after it (as the daemon's thread does).
-                        None => {
-                            batch.iter().for_each(|f| r.push(f));
-                            late_rehearsal = true;
-                        }
-                    }
+        let deadline = start + std::time::Duration::from_secs_f64(t);
+        match paced.as_deref() {
+            None => {}
+            Some("spin") => {
+                while Instant::now() < deadline {
+                    std::hint::spin_loop();
                 }
-                None => pacer.wait_until(deadline, &core),
             }
+            Some(_) => expressd::live::realtime::sleep_until(deadline),
         }
         // One store per cache line of the other memory.
         for v in other.iter_mut().step_by(8) {
@@ -124,16 +94,9 @@ fn main() {
         for f in &batch {
             core.push(f);
         }
-        if let Some(pacer) = &mut pacer {
-            // Frames arrive every tick: spinning, the pacer polls all the way.
-            pacer.input_arrived(w0);
-        }
         core.tick(k as u64, t + 0.0105, &mut out);
         let c1 = thread_cpu_ns();
         wall.push(w0.elapsed().as_nanos() as u64);
-        if let (true, Some(r)) = (std::mem::take(&mut late_rehearsal), rehearsal.as_mut()) {
-            r.catch_up(k as u64, t + 0.0105);
-        }
         cpu.push(c1 - c0);
         let vis = core.solver().visibility_changes();
         let kind = if vis != last_vis {
@@ -162,13 +125,9 @@ fn main() {
     println!(
         "per-frame path: {frames} ticks, {speed} input frame(s) per tick, 102 markers, 52 shapes, one emotion at intensity 1; {}{}",
         match paced.as_deref() {
-            None => "back to back".to_string(),
-            Some("spin") => "paced at 120 Hz, spinning".to_string(),
-            Some(_) => "paced at 120 Hz, sleeping".to_string(),
-        } + &match &rehearsal {
-            Some(r) => format!(", each tick rehearsed {} us before its deadline", r.lead().as_micros()),
-            None if pacer.is_some() => ", no rehearsal".to_string(),
-            None => String::new(),
+            None => "back to back",
+            Some("spin") => "paced at 120 Hz, spinning",
+            Some(_) => "paced at 120 Hz, sleeping",
         },
         if evict_kb > 0 { format!(", {evict_kb} KB of other memory written before each tick") } else { String::new() }
     );
@@ -194,14 +153,6 @@ fn main() {
         })
         .collect();
     println!("  by kind of tick (thread CPU): {}", by_kind.join("; "));
-    if !rehearsal_cpu.is_empty() {
-        println!(
-            "  rehearsals (thread CPU, before the deadline, not in the figures below): {} of {frames} ticks, p50 {:.1} us  p99 {:.1} us",
-            rehearsal_cpu.len(),
-            pct(&mut rehearsal_cpu, 0.5),
-            pct(&mut rehearsal_cpu, 0.99)
-        );
-    }
     for (name, v) in [("thread CPU", &mut cpu), ("wall", &mut wall)] {
         println!(
             "  {name:>10}: p50 {:.1} us  p99 {:.1} us  p99.9 {:.1} us  max {:.1} us",

@@ -652,9 +652,8 @@ fn run(cli: Cli) -> expressd::Result<()> {
                 "- (no input frame reached the output)".to_string()
             };
             eprintln!(
-                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late, {}, {} restarts, {} send errors, {} ticks skipped; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us){}; latency beyond delay {latency}",
-                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
-                if s.rehearsal_cpu_us.0.is_finite() { format!(", rehearsed before each deadline in CPU p50 {:.1} p99 {:.1} us", s.rehearsal_cpu_us.0, s.rehearsal_cpu_us.1) } else { String::new() },
+                "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed, {} late, {}, {} restarts, {} send errors, {} ticks skipped, {} sent over 2 ms late; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us); latency beyond delay {latency}",
+                s.frames_in, s.frames_out, s.ring_drops, s.bad, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.sent_late, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
             );
             Ok(())
         }

@@ -45,14 +45,6 @@ impl Stabiliser {
         }
     }
 
-    /// Asks the processor to keep the fit's markers in cache (a hint: no effect on results).
-    pub fn keep_warm(&self) {
-        crate::prefetch::prefetch_slice(&self.indices);
-        crate::prefetch::prefetch_slice(&self.reference);
-        crate::prefetch::prefetch_slice(&self.from);
-        crate::prefetch::prefetch_slice(&self.to);
-    }
-
     /// Reference positions of the stable markers.
     pub fn reference(&self) -> &[[f32; 3]] {
         &self.reference

@@ -41,34 +41,12 @@ fn unknown_keys_and_bad_values_are_errors_naming_the_line() {
         ("wait = \"sleep\"", "wait = \"busy\"", "realtime.wait"),
         // Spinning keeps a processor busy: only on one set aside for it.
         ("wait = \"sleep\"", "wait = \"spin\"", "realtime.synth_cpu"),
-        (
-            "rehearse_us = 0",
-            "rehearse_us = -1",
-            "realtime.rehearse_us",
-        ),
-        // Past half a 120 Hz tick (4,167 us) and past 2,000.
-        (
-            "rehearse_us = 0",
-            "rehearse_us = 5000",
-            "realtime.rehearse_us",
-        ),
     ] {
         let e = Config::parse(&documented().replace(from, to), Path::new("x.toml"))
             .unwrap_err()
             .to_string();
         assert!(e.contains(key), "{e}");
     }
-    // Under 2,000 but past half a tick at 960 Hz (521 us).
-    let text = documented()
-        .replace("rehearse_us = 0", "rehearse_us = 600")
-        .replace("rate_hz = 120.0", "rate_hz = 960.0");
-    let e = Config::parse(&text, Path::new("x.toml"))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        e.contains("realtime.rehearse_us") && e.contains("half a tick"),
-        "{e}"
-    );
 }
 
 #[test]

@@ -9,7 +9,7 @@ use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
 use expressd::live::pipeline::{
-    Command, Core, InFrame, OutFrame, Pacer, Rehearsal, State, Timing, Wait, SPIN_QUIET,
+    Command, Core, InFrame, OutFrame, State, Timing, Wait, SPIN_QUIET,
 };
 use expressd::live::replay::{replay, ReplayOptions};
 use expressd::live::resample::{ResampleParams, Resampler};
@@ -59,12 +59,6 @@ fn timing() -> Timing {
     }
 }
 
-/// A core on the test rig and model, "happy" at intensity 0.7, seed 5: the one the
-/// determinism tests compare runs of.
-fn happy_core(a: &Assets) -> Core {
-    Core::new(&a.rig, Some(&a.model), "happy", 0.7, 5, timing()).unwrap()
-}
-
 /// Makes `f` frame `k` of the take on the exact 120 Hz grid; returns its time.
 fn grid_frame(f: &mut InFrame, take: &Take, k: usize) -> f64 {
     let t = k as f64 / 120.0;
@@ -92,114 +86,6 @@ fn run_core(
         res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
     }
     res
-}
-
-#[test]
-fn keeping_the_core_warm_between_ticks_changes_no_output() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let a = assets();
-    let mut plain = happy_core(a);
-    let mut warmed = happy_core(a);
-    let x = run_core(&mut plain, &a.neutral, |_, _| {});
-    let y = run_core(&mut warmed, &a.neutral, |_, c| {
-        c.keep_warm();
-        c.keep_warm();
-    });
-    assert_eq!(x, y);
-    assert!(
-        x.iter().flatten().any(|&w| w > 0.05),
-        "the take moved no shape"
-    );
-}
-
-#[test]
-fn rehearsing_each_tick_on_a_twin_changes_no_output() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let a = assets();
-    let mut plain = happy_core(a);
-    let mut real = happy_core(a);
-    let mut r = Rehearsal::new(&real, Duration::from_micros(100));
-    let mut pacer = Pacer::new(Wait::Spin);
-    let x = run_core(&mut plain, &a.neutral, |k, c| {
-        if k == 300 {
-            c.command(Command::Intensity(0.2));
-        }
-    });
-    let (mut rehearsed, mut same) = (0, 0);
-    let mut f = InFrame::empty();
-    let mut out = OutFrame::empty();
-    let mut y = Vec::new();
-    for k in 0..a.neutral.frames() {
-        let t = grid_frame(&mut f, &a.neutral, k);
-        // As the thread does: the twin is given the frame before its rehearsal, the core at
-        // the deadline; commands reach both at the deadline.
-        let deadline = Instant::now() + Duration::from_micros(400);
-        let was = pacer
-            .wait_rehearsing(deadline, &real, &mut r, k as u64, t, |r| r.push(&f))
-            .is_some();
-        if was {
-            rehearsed += 1;
-        } else {
-            r.push(&f);
-        }
-        real.push(&f);
-        if k == 300 {
-            real.command(Command::Intensity(0.2));
-            r.command(Command::Intensity(0.2));
-        }
-        real.tick(k as u64, t, &mut out);
-        if !was {
-            r.catch_up(k as u64, t);
-        }
-        // Before the command, the twin was in the core's state, tick for tick: its rehearsal
-        // (or its catching up) was this tick.
-        if k < 300 {
-            assert_eq!(r.output().weights, out.weights, "tick {k}");
-            same += 1;
-        }
-        y.push(
-            out.weights[..out.n]
-                .iter()
-                .map(|&w| w as f64)
-                .collect::<Vec<_>>(),
-        );
-    }
-    assert_eq!(x, y);
-    assert!(
-        rehearsed * 4 > a.neutral.frames(),
-        "only {rehearsed} of {} ticks were rehearsed",
-        a.neutral.frames()
-    );
-    assert_eq!(same, 300.min(a.neutral.frames()));
-    assert!(
-        x.iter().flatten().any(|&w| w > 0.05),
-        "the take moved no shape"
-    );
-}
-
-#[test]
-fn the_pacer_returns_at_its_deadline_both_ways() {
-    let a = assets();
-    let core = happy_core(a);
-    for wait in [Wait::Sleep, Wait::Spin] {
-        let mut pacer = Pacer::new(wait);
-        for ms in [1u64, 5, 9] {
-            let deadline = Instant::now() + Duration::from_millis(ms);
-            pacer.wait_until(deadline, &core);
-            let now = Instant::now();
-            assert!(now >= deadline, "{wait:?}: returned before the deadline");
-            // Generous: a loaded test machine may run the thread late, never early.
-            assert!(
-                now - deadline < Duration::from_millis(200),
-                "{wait:?}: {:?} late",
-                now - deadline
-            );
-        }
-        // A deadline already past: at once.
-        let t0 = Instant::now();
-        pacer.wait_until(t0 - Duration::from_millis(3), &core);
-        assert!(t0.elapsed() < Duration::from_millis(200));
-    }
 }
 
 #[test]
@@ -912,28 +798,6 @@ fn synth_thread_busy(over: Duration) -> f64 {
 }
 
 #[test]
-fn spin_wait_polls_only_while_frames_arrive() {
-    let now = Instant::now();
-    let mut p = Pacer::new(Wait::Spin);
-    assert!(!p.spinning(now), "no frame yet: sleeps");
-    p.input_arrived(now);
-    assert!(p.spinning(now));
-    assert!(p.spinning(now + SPIN_QUIET - Duration::from_millis(1)));
-    assert!(
-        !p.spinning(now + SPIN_QUIET),
-        "quiet for SPIN_QUIET: sleeps"
-    );
-    // A frame arriving later starts it spinning again; a clock read before it stays spinning.
-    p.input_arrived(now + Duration::from_secs(5));
-    assert!(p.spinning(now + Duration::from_secs(5)));
-    assert!(p.spinning(now));
-    let mut s = Pacer::new(Wait::Sleep);
-    s.input_arrived(now);
-    assert!(!s.spinning(now), "sleep mode never spins");
-    assert_eq!(Wait::default(), Wait::Sleep);
-}
-
-#[test]
 fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
@@ -941,7 +805,7 @@ fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time(
         let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut c = cfg(osc.local_addr().unwrap().port());
         c.output.rate_hz = 120.0;
-        c.realtime.wait = wait.into();
+        c.realtime.wait = if wait == "spin" { Wait::Spin } else { Wait::Sleep };
         if wait == "spin" {
             // Spinning is for a processor set aside for it.
             c.realtime.synth_cpu = 0;

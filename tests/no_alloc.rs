@@ -175,16 +175,8 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
     use std::sync::Arc;
     use std::time::{Duration, Instant};
     let (_dir, model, rig, take) = live_fixture();
-    for (wait, rehearse) in [
-        (Wait::Sleep, false),
-        (Wait::Spin, false),
-        (Wait::Sleep, true),
-        (Wait::Spin, true),
-    ] {
+    for wait in [Wait::Sleep, Wait::Spin] {
         let core = Core::new(&rig, Some(&model), "sad", 0.8, 3, Timing::default()).unwrap();
-        // The twin is made before the thread starts (cloning allocates); its ticks are counted.
-        let rehearsal =
-            rehearse.then(|| pipeline::Rehearsal::new(&core, Duration::from_micros(150)));
         let (mut in_prod, in_cons) = ringbuf::HeapRb::<InFrame>::new(64).split();
         let (out_prod, mut out_cons) = ringbuf::HeapRb::<OutFrame>::new(256).split();
         let (ctl_tx, ctl_rx) = crossbeam_channel::bounded(16);
@@ -195,9 +187,7 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
             let (stats, stop) = (stats.clone(), stop.clone());
             std::thread::spawn(move || {
                 let before = allocations();
-                pipeline::run(
-                    wait, core, rehearsal, in_cons, ctl_rx, out_prod, stats, start, stop,
-                );
+                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop);
                 allocations() - before
             })
         };
@@ -230,18 +220,9 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
         }
         assert!(outs >= 40, "{wait:?}: only {outs} frames came out");
         assert!(live >= 20, "{wait:?}: only {live} frames were live");
-        let rehearsals: u64 = stats.rehearsal_cpu.snapshot().iter().sum();
-        if rehearse {
-            assert!(
-                rehearsals * 4 >= outs as u64,
-                "{wait:?}: {rehearsals} rehearsals in {outs} ticks"
-            );
-        } else {
-            assert_eq!(rehearsals, 0);
-        }
         assert_eq!(
             allocated, 0,
-            "{wait:?}, rehearsing {rehearse}: the synthesis thread allocated {allocated} times in {outs} ticks"
+            "{wait:?}: the synthesis thread allocated {allocated} times in {outs} ticks"
         );
     }
 }

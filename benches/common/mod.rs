@@ -86,25 +86,36 @@ pub fn status_kb(pid: u32, key: &str) -> u64 {
 
 /// CPU time (user + system, seconds) each thread of process `pid` has used, by thread name.
 pub fn thread_cpu_s(pid: u32) -> Vec<(String, f64)> {
-    // SAFETY: sysconf has no memory arguments.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
     let mut out = Vec::new();
     let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
         return out;
     };
     for e in dir.flatten() {
         let stat = std::fs::read_to_string(e.path().join("stat")).unwrap_or_default();
-        // The name is in parentheses and may hold spaces; the fields after it are plain.
-        let (Some(a), Some(b)) = (stat.find('('), stat.rfind(')')) else {
-            continue;
-        };
-        let f: Vec<&str> = stat[b + 1..].split_whitespace().collect();
-        // utime and stime are fields 14 and 15 of stat, 12 and 13 after the name.
-        let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
-        out.push((stat[a + 1..b].to_string(), (t(11) + t(12)) / hz));
+        if let Some(v) = stat_cpu(&stat) {
+            out.push(v);
+        }
     }
     out.sort_by(|x, y| x.0.cmp(&y.0));
     out
+}
+
+/// The CPU time (user and system) a whole process has used, seconds, from /proc/PID/stat.
+pub fn process_cpu_s(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    stat_cpu(&stat).map_or(0.0, |v| v.1)
+}
+
+/// The name and the CPU time (utime + stime, seconds) in a /proc stat file.
+fn stat_cpu(stat: &str) -> Option<(String, f64)> {
+    // SAFETY: sysconf has no memory arguments.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+    // The name is in parentheses and may hold spaces; the fields after it are plain.
+    let (a, b) = (stat.find('(')?, stat.rfind(')')?);
+    let f: Vec<&str> = stat[b + 1..].split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of stat, 12 and 13 after the name.
+    let t = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    Some((stat[a + 1..b].to_string(), (t(11) + t(12)) / hz))
 }
 
 /// The daemon's closing summary line ("stopped: ...") from its log, or "(no summary)".
@@ -157,9 +168,11 @@ fn fixed_work(rounds: u64, buf: &mut [f64; 512]) -> f64 {
 /// amount of arithmetic that takes `target_us` on a warm, quiet processor (its fastest of
 /// 200 runs back to back), run `seconds` long paced at 120 Hz, waiting between runs as the
 /// synthesis thread does: sleeping, or spinning when `spin`. Returns (work in µs at its
-/// fastest, p50, p99, in µs). The work never changes, so everything above its fastest time is
-/// the machine: caches and processors the wait gave to others, interrupts, the host.
-pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> (f64, f64, f64) {
+/// fastest, p50, p99, in µs) and how late the waits ended after their deadlines, p99, µs (the
+/// machine's wake-up latency, the floor under any latency figure). The work never changes, so
+/// everything above its fastest time is the machine: caches and processors the wait gave to
+/// others, interrupts, the host.
+pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> ((f64, f64, f64), f64) {
     use expressd::live::pipeline::thread_cpu_ns;
     use std::time::{Duration, Instant};
     let mut buf = [0.0f64; 512];
@@ -181,6 +194,7 @@ pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> (f64, f64, f64) 
     let work_us = fastest(rounds, &mut buf, &mut sink) as f64 / 1e3;
     let n = (seconds * 120.0).max(1.0) as usize;
     let mut v = Vec::with_capacity(n);
+    let mut woke = Vec::with_capacity(n);
     let start = Instant::now();
     for k in 0..n {
         let deadline = start + Duration::from_secs_f64((k + 1) as f64 / 120.0);
@@ -188,15 +202,17 @@ pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> (f64, f64, f64) 
             while Instant::now() < deadline {
                 std::hint::spin_loop();
             }
-        } else if let Some(d) = deadline.checked_duration_since(Instant::now()) {
-            std::thread::sleep(d);
+        } else {
+            expressd::live::realtime::sleep_until(deadline);
         }
+        woke.push(Instant::now().saturating_duration_since(deadline).as_nanos() as u64);
         let c0 = thread_cpu_ns();
         sink += fixed_work(std::hint::black_box(rounds), &mut buf);
         v.push(thread_cpu_ns() - c0);
     }
     std::hint::black_box(sink);
     v.sort_unstable();
-    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
-    (work_us, at(0.5), at(0.99))
+    woke.sort_unstable();
+    let at = |v: &[u64], q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
+    ((work_us, at(&v, 0.5), at(&v, 0.99)), at(&woke, 0.99))
 }

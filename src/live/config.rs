@@ -260,10 +260,7 @@ pub struct Realtime {
     /// How the synthesis thread waits between ticks: "sleep" (the default), or "spin" (while
     /// frames arrive it polls the clock, so its processor never idles; costs that processor's
     /// whole time during a performance; only with `synth_cpu` set, for an isolated processor).
-    pub wait: String,
-    /// Rehearse each tick this many microseconds before its deadline on a twin of the core, so
-    /// the tick itself finds its code and memory ready (0 = no rehearsal).
-    pub rehearse_us: i64,
+    pub wait: super::pipeline::Wait,
 }
 
 impl Default for Realtime {
@@ -271,8 +268,7 @@ impl Default for Realtime {
         Realtime {
             cpu_dma_latency_us: -1,
             synth_cpu: -1,
-            wait: "sleep".into(),
-            rehearse_us: 0,
+            wait: super::pipeline::Wait::Sleep,
         }
     }
 }
@@ -282,8 +278,12 @@ impl Config {
     pub fn parse(text: &str, source: &Path) -> Result<Config> {
         let c: Config = toml::from_str(text).map_err(|e| {
             let place = e.span().map(|s| {
-                let line = text[..s.start.min(text.len())].matches('\n').count() + 1;
-                format!("line {line}")
+                let before = &text[..s.start.min(text.len())];
+                let line = before.matches('\n').count() + 1;
+                match key_at(text, before.len()) {
+                    Some(k) => format!("line {line} ({k})"),
+                    None => format!("line {line}"),
+                }
             });
             Error::input(source, place.unwrap_or_default(), e.message().to_string())
         })?;
@@ -448,20 +448,7 @@ impl Config {
                 ),
             );
         }
-        if let Err(e) = rt.wait.parse::<super::pipeline::Wait>() {
-            return err("realtime.wait", e);
-        }
-        let half_tick_us = 0.5e6 / self.resample.rate_hz;
-        if !(0..=2000).contains(&rt.rehearse_us) || rt.rehearse_us as f64 >= half_tick_us {
-            return err(
-                "realtime.rehearse_us",
-                format!(
-                    "{}: use 0 (no rehearsal) or microseconds up to 2000 and under half a tick ({half_tick_us:.0} us at resample.rate_hz = {})",
-                    rt.rehearse_us, self.resample.rate_hz
-                ),
-            );
-        }
-        if rt.wait == "spin" && rt.synth_cpu < 0 {
+        if rt.wait == super::pipeline::Wait::Spin && rt.synth_cpu < 0 {
             return err(
                 "realtime.wait",
                 "\"spin\" keeps a processor busy all the time frames flow: it is for an isolated processor, so set realtime.synth_cpu to one (else use \"sleep\")".into(),
@@ -503,6 +490,26 @@ pub fn parse_version(s: &str) -> Option<crate::live::natnet::Version> {
         a.parse().ok()?,
         b.parse().ok()?,
     ))
+}
+
+/// The dotted key (`section.key`) of the `key = value` line holding byte `at` of a TOML text.
+fn key_at(text: &str, at: usize) -> Option<String> {
+    let start = text[..at].rfind('\n').map_or(0, |i| i + 1);
+    let line = text[start..].lines().next()?;
+    let key = line.split_once('=')?.0.trim();
+    let section = text[..start]
+        .lines()
+        .rev()
+        .find_map(|l| {
+            let l = l.trim();
+            l.strip_prefix('[')?.strip_suffix(']').map(|s| s.trim_matches(['[', ']']))
+        })
+        .unwrap_or("");
+    Some(if section.is_empty() {
+        key.to_string()
+    } else {
+        format!("{section}.{key}")
+    })
 }
 
 /// The keys that SIGHUP applies to a running daemon; every other key is read at start.

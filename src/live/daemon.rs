@@ -8,7 +8,7 @@ use super::config::Config;
 use super::mkf1::{self, Reject};
 use super::osc::{parse_control, Control, Encoder, FrameInfo};
 use super::pipeline::{
-    self, Command, Core, InFrame, OutFrame, RecentMedian, State, Timing, MAX_MARKERS,
+    self, Command, Core, InFrame, OutFrame, State, Timing, MAX_MARKERS,
 };
 use super::stats::{percentile, Stats};
 use crate::error::{Error, Result};
@@ -74,9 +74,6 @@ pub struct Summary {
     pub synth_us: (f64, f64),
     /// Synthesis CPU time per tick, p50 and p99, microseconds.
     pub synth_cpu_us: (f64, f64),
-    /// CPU time of each tick's rehearsal before its deadline, p50 and p99, microseconds (NaN
-    /// with no rehearsal).
-    pub rehearsal_cpu_us: (f64, f64),
     /// Receive-to-send latency beyond the resampling delay, p50 and p99, milliseconds.
     pub latency_ms: (f64, f64),
     /// Datagrams a target refused.
@@ -84,6 +81,8 @@ pub struct Summary {
     /// Output ticks skipped because the machine stalled the synthesis thread for more than
     /// four periods (it goes on from the present rather than bursting the backlog).
     pub skipped_ticks: u64,
+    /// Output frames sent more than 2 ms after their tick's grid instant.
+    pub sent_late: u64,
 }
 
 /// Loads the configured model and rig, or the built-in ones.
@@ -299,20 +298,10 @@ pub async fn serve(
     let synth = {
         let (stats, stop) = (stats.clone(), stop.clone());
         let cpu = cfg.realtime.synth_cpu;
-        let wait: pipeline::Wait = cfg
-            .realtime
-            .wait
-            .parse()
-            .map_err(|e| Error::Usage(format!("realtime.wait: {e}")))?;
+        let wait = cfg.realtime.wait;
         if wait == pipeline::Wait::Spin {
             eprintln!("expressd: while frames arrive, the synthesis thread polls the clock between ticks and keeps processor {} busy (realtime.wait = \"spin\", for an isolated processor; \"sleep\" is the default)", cfg.realtime.synth_cpu);
         }
-        let rehearsal = (cfg.realtime.rehearse_us > 0).then(|| {
-            pipeline::Rehearsal::new(
-                &core,
-                Duration::from_micros(cfg.realtime.rehearse_us as u64),
-            )
-        });
         std::thread::Builder::new()
             .name("expressd-synth".into())
             .spawn(move || {
@@ -323,9 +312,7 @@ pub async fn serve(
                         Err(e) => eprintln!("expressd: realtime.synth_cpu: {e}; it runs unpinned"),
                     }
                 }
-                pipeline::run(
-                    wait, core, rehearsal, in_cons, ctl_rx, out_prod, stats, start, stop,
-                )
+                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop)
             })
             .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
     };
@@ -505,17 +492,16 @@ pub async fn serve(
         stats.latency.snapshot(),
         stats.synth_cpu.snapshot(),
     );
-    let reh = stats.rehearsal_cpu.snapshot();
     let p = |c: &[u64; super::stats::BINS], q: f64, scale: f64| {
         percentile(c, q).map_or(f64::NAN, |v| v / scale)
     };
     Ok(Summary {
         synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
         synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
-        rehearsal_cpu_us: (p(&reh, 0.5, 1e3), p(&reh, 0.99, 1e3)),
         latency_ms: (p(&lat, 0.5, 1e6), p(&lat, 0.99, 1e6)),
         send_errors: stats.send_errors.load(Ordering::Relaxed),
         skipped_ticks: stats.overruns.load(Ordering::Relaxed),
+        sent_late: stats.sent_late.load(Ordering::Relaxed),
         frames_in: stats.frames_in.load(Ordering::Relaxed),
         frames_out: stats.frames_out.load(Ordering::Relaxed),
         bad: stats.bad_total(),
@@ -1452,16 +1438,12 @@ fn send_loop(
     let mut last_names = Instant::now() - Duration::from_secs(2);
     let mut said_down = false;
     let mut dests: Vec<SocketAddr> = Vec::new();
-    // When frames are ready after their deadline, and how late this thread's sleeps end.
-    let mut ready = RecentMedian::new(SEND_SETTLE);
-    let mut oversleep = RecentMedian::new(Duration::ZERO);
     let mut last_tick = None;
     loop {
         let mut any = false;
         while let Some(f) = ring.try_pop() {
             any = true;
             last_tick = Some(f.tick);
-            ready.record(f.done_s - f.t_s);
             stats.emotion.store(f.emotion, Ordering::Relaxed);
             stats
                 .intensity
@@ -1537,6 +1519,9 @@ fn send_loop(
                 stats.latency.record((lat.max(0.0) * 1e9) as u64);
             }
             stats.frames_out.fetch_add(1, Ordering::Relaxed);
+            if start.elapsed().as_secs_f64() - f.t_s > super::stats::SENT_LATE.as_secs_f64() {
+                stats.sent_late.fetch_add(1, Ordering::Relaxed);
+            }
             acc[..n].fill(0.0);
             count = 0;
         }
@@ -1544,28 +1529,17 @@ fn send_loop(
             break;
         }
         // The synthesis thread writes a frame per tick on the grid `start + k * tick`. Wake for
-        // the next frame that will be sent (the ones decimated away are read with it) at the
-        // time frames have lately been ready, then look again every `SEND_POLL` until it is
-        // there. (Polling all the time woke this thread thousands of times a second, and each
-        // wake-up is a timer interrupt that may land on the synthesis thread's processor
-        // mid-tick.)
-        let now = Instant::now();
-        let wait = match last_tick {
-            Some(last) => {
-                let due = start + tick.mul_f64(next_sent(last, step) as f64) + ready.get();
-                // Go to sleep early by as much as sleeps have lately run over.
-                due.checked_duration_since(now + oversleep.get()).unwrap_or(
-                    if now.duration_since(due) < SEND_LATE {
-                        SEND_POLL
-                    } else {
-                        SEND_POLL_LATE
-                    },
-                )
-            }
-            None => SEND_POLL_LATE,
+        // the next frame that will be sent (the ones decimated away are read with it)
+        // `SEND_MARGIN` after its deadline, then look again every `SEND_POLL` until it is there.
+        let due = match last_tick {
+            Some(last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
+            None => Instant::now() + SEND_POLL,
         };
-        std::thread::sleep(wait);
-        oversleep.record(now.elapsed().saturating_sub(wait).as_secs_f64());
+        if due > Instant::now() {
+            super::realtime::sleep_until(due);
+        } else {
+            std::thread::sleep(SEND_POLL);
+        }
     }
 }
 
@@ -1576,14 +1550,11 @@ fn next_sent(last: u64, step: u64) -> u64 {
     k + (step - 1 - k % step) % step
 }
 
-/// Where the sender looks for the first frame, after its deadline, before it has seen any.
-const SEND_SETTLE: Duration = Duration::from_micros(150);
-/// How often the sender looks again for a frame that is not there yet.
-const SEND_POLL: Duration = Duration::from_micros(50);
-/// Past this, a frame is late (the synthesis thread was held up): look less often.
-const SEND_LATE: Duration = Duration::from_millis(1);
-/// How often the sender looks for a late frame, or before the first.
-const SEND_POLL_LATE: Duration = Duration::from_micros(200);
+/// How long after a tick's deadline the sender wakes for its frame: more than the tick takes
+/// (p99 of the tick's cost is under 0.2 ms on the machines in BENCHMARKS.md).
+const SEND_MARGIN: Duration = Duration::from_micros(300);
+/// How often the sender looks again for a frame that is not there yet (or before the first).
+const SEND_POLL: Duration = Duration::from_micros(200);
 
 fn enc_is_vmc(e: &Encoder) -> bool {
     e.names().is_empty() || e.is_vmc()

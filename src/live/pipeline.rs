@@ -1,12 +1,9 @@
 //! The synthesis thread.
 //!
 //! Contract: after start, a tick allocates nothing, takes no lock and never waits on I/O. Its
-//! only system calls are the clocks and the sleep towards the next absolute deadline (short of
-//! it by as much as sleeps lately ran over, the rest polling the clock; with `[realtime] wait =
-//! "spin"`, an opt-in for an isolated processor, polling all the way while frames arrive). The
-//! same holds for each tick's rehearsal on a twin of the core shortly before the deadline
-//! ([`Rehearsal`], `[realtime] rehearse_us`, off by default), which readies the tick's code and
-//! memory and leaves its results unchanged. Input frames arrive through a
+//! only system calls are the clocks and one absolute sleep to the next deadline (with
+//! `[realtime] wait = "spin"`, an opt-in for an isolated processor, it polls the clock instead
+//! while frames arrive). Input frames arrive through a
 //! `ringbuf` SPSC ring and control messages through a bounded `crossbeam-channel`, both read
 //! with non-blocking `try_` calls; weights leave through a second SPSC ring, and a full ring
 //! drops the frame and counts it (it never waits). Tests prove the allocation part with a
@@ -89,9 +86,6 @@ pub struct OutFrame {
     pub emotion: usize,
     /// Whether the input is live, stalled (held or easing), or absent.
     pub state: State,
-    /// When the tick finished, seconds since start (NaN until the synthesis thread sets it):
-    /// the sender learns from it when frames are ready.
-    pub done_s: f64,
 }
 
 impl OutFrame {
@@ -109,7 +103,6 @@ impl OutFrame {
             intensity: 0.0,
             emotion: 0,
             state: State::Neutral,
-            done_s: f64::NAN,
         }
     }
 }
@@ -167,9 +160,7 @@ impl Default for Timing {
 }
 
 /// Everything one tick needs, preallocated. Deterministic: the same inputs and commands give
-/// the same output, which is how the tests drive it without threads. A clone is an independent
-/// core in the same state (what [`Rehearsal`] runs).
-#[derive(Clone)]
+/// the same output, which is how the tests drive it without threads.
 pub struct Core {
     timing: Timing,
     resampler: Resampler,
@@ -344,33 +335,8 @@ impl Core {
         }
     }
 
-    /// Asks the processor to keep everything the next pushes and tick read in cache (about
-    /// 100 KB at 10x). A thread polling the clock to its next tick calls this every
-    /// [`WARM_EVERY`], so that what else runs on the processor's core between ticks leaves
-    /// less of it out of cache (the tick still starts cold when the host takes the processor
-    /// away for longer). A hint: no effect on results; allocates nothing.
-    pub fn keep_warm(&self) {
-        use crate::prefetch::prefetch_slice;
-        self.resampler.keep_warm();
-        prefetch_slice(&self.frame);
-        prefetch_slice(&self.face);
-        prefetch_slice(&self.offset);
-        prefetch_slice(&self.rig_neutral);
-        prefetch_slice(&self.model_to_rig);
-        prefetch_slice(&self.last_weights);
-        prefetch_slice(&self.intensities);
-        prefetch_slice(&self.arrivals);
-        if let Some(e) = &self.engine {
-            e.keep_warm(&self.intensities);
-        }
-        self.solver.keep_warm();
-    }
-
     /// One output frame at time `t` (seconds since start). Allocates nothing.
     pub fn tick(&mut self, tick: u64, t: f64, out: &mut OutFrame) {
-        // The solve comes last and reads the most memory: start bringing it in now, while the
-        // resampler, the samplers and the head fit run.
-        self.solver.prefetch();
         let state = self
             .resampler
             .sample(t - self.timing.delay_s, &mut self.frame);
@@ -515,9 +481,10 @@ pub fn thread_cpu_ns() -> u64 {
 }
 
 /// How the synthesis thread waits for its next tick (`[realtime] wait`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Wait {
-    /// Sleep to the deadline: the processor may idle between ticks (the default).
+    /// Sleep to the absolute deadline: the processor idles between ticks (the default).
     #[default]
     Sleep,
     /// While frames arrive, poll the clock until the deadline: the thread's processor never
@@ -532,240 +499,58 @@ pub enum Wait {
 /// frames are 17 ms apart), short enough that a stopped performance stops costing a processor.
 pub const SPIN_QUIET: Duration = Duration::from_secs(1);
 
-impl std::str::FromStr for Wait {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Self, String> {
-        match s {
-            "sleep" => Ok(Wait::Sleep),
-            "spin" => Ok(Wait::Spin),
-            other => Err(format!("{other:?}: use \"sleep\" or \"spin\"")),
-        }
-    }
-}
-
-/// The median of the last 32 durations recorded (clamped to 0..10 ms), so that one outlier
-/// does not move it: how long a thread's sleeps run over, how long after its deadline a frame
-/// is ready. Fixed size: recording allocates nothing.
+/// Waits for the synthesis thread's deadlines as `[realtime] wait` says. Allocates nothing.
 #[derive(Debug, Clone)]
-pub struct RecentMedian {
-    recent: [f64; 32],
-    n: usize,
-    next: usize,
-    median: Duration,
-}
-
-impl RecentMedian {
-    /// Empty: `get` gives `before_any` until something is recorded.
-    pub fn new(before_any: Duration) -> Self {
-        RecentMedian {
-            recent: [0.0; 32],
-            n: 0,
-            next: 0,
-            median: before_any,
-        }
-    }
-
-    /// Records one duration, seconds (not finite: ignored).
-    pub fn record(&mut self, s: f64) {
-        if !s.is_finite() {
-            return;
-        }
-        self.recent[self.next] = s.clamp(0.0, 0.01);
-        self.next = (self.next + 1) % self.recent.len();
-        self.n = (self.n + 1).min(self.recent.len());
-        let mut v = self.recent;
-        let v = &mut v[..self.n];
-        let mid = v.len() / 2;
-        let (_, m, _) = v.select_nth_unstable_by(mid, f64::total_cmp);
-        self.median = Duration::from_secs_f64(*m);
-    }
-
-    /// The median of what was recorded lately.
-    pub fn get(&self) -> Duration {
-        self.median
-    }
-}
-
-/// The most the synthesis thread wakes before a deadline to poll the clock to it. It bounds the
-/// processor time polling may take (3% of one at 120 Hz) however late sleeps end: on a crowded
-/// machine they run over by milliseconds, mostly waiting for a processor, and polling longer
-/// would only crowd it more.
-pub const MAX_EARLY: Duration = Duration::from_micros(250);
-
-/// How often a thread polling the clock to its next tick asks for the tick's memory again
-/// ([`Core::keep_warm`]). Each time costs about a microsecond of a processor the thread holds
-/// anyway.
-pub const WARM_EVERY: Duration = Duration::from_micros(200);
-
-/// Waits for the synthesis thread's deadlines as `[realtime] wait` says, keeping the core's
-/// memory in cache while it polls. Allocates nothing.
-#[derive(Debug, Clone)]
-pub struct Pacer {
+struct Pacer {
     wait: Wait,
-    oversleep: RecentMedian,
     /// When the last input frame came ([`Pacer::input_arrived`]).
     last_input: Option<Instant>,
 }
 
 impl Pacer {
-    /// A pacer that waits as `wait` says.
-    pub fn new(wait: Wait) -> Self {
+    fn new(wait: Wait) -> Self {
         Pacer {
             wait,
-            oversleep: RecentMedian::new(Duration::ZERO),
             last_input: None,
         }
     }
 
-    /// Tells the pacer that input frames came at `at`: with [`Wait::Spin`], it polls the clock
-    /// between ticks until [`SPIN_QUIET`] after the last of them.
-    pub fn input_arrived(&mut self, at: Instant) {
+    /// Input frames came at `at`: with [`Wait::Spin`], the pacer polls the clock between
+    /// ticks until [`SPIN_QUIET`] after the last of them.
+    fn input_arrived(&mut self, at: Instant) {
         self.last_input = Some(at);
     }
 
-    /// Whether the next wait polls the clock all the way ([`Wait::Spin`] with input frames in
-    /// the last [`SPIN_QUIET`]) rather than sleeping first.
-    pub fn spinning(&self, now: Instant) -> bool {
+    fn spinning(&self, now: Instant) -> bool {
         self.wait == Wait::Spin
             && self
                 .last_input
                 .is_some_and(|at| now.saturating_duration_since(at) < SPIN_QUIET)
     }
 
-    /// Returns at `deadline` (at once if it has passed). Unless [spinning](Pacer::spinning),
-    /// sleeps short of it by as much as sleeps have lately run over (a sleep ends late by the
-    /// machine's wake-up latency: tens to hundreds of microseconds; the thread's timer slack is
-    /// the least there is), up to [`MAX_EARLY`], and polls the clock the rest of the way, as it
-    /// does all the way when spinning. While polling, it calls `core.keep_warm()` every
-    /// [`WARM_EVERY`].
-    pub fn wait_until(&mut self, deadline: Instant, core: &Core) {
+    /// Returns at `deadline` (at once if it has passed): polling the clock when spinning,
+    /// else one absolute sleep (the thread's timer slack is the least there is).
+    fn wait_until(&mut self, deadline: Instant) {
         let now = Instant::now();
         if deadline <= now {
             return;
         }
-        if !self.spinning(now) {
-            let early = self.oversleep.get().min(MAX_EARLY);
-            if let Some(d) = deadline.checked_duration_since(now + early) {
-                std::thread::sleep(d);
-                self.oversleep
-                    .record(now.elapsed().saturating_sub(d).as_secs_f64());
+        if self.spinning(now) {
+            while Instant::now() < deadline {
+                std::hint::spin_loop();
             }
+        } else {
+            super::realtime::sleep_until(deadline);
         }
-        Self::poll_until(deadline, core);
-    }
-
-    /// As [`Pacer::wait_until`], running a rehearsal of tick `tick` (at time `t`) `r.lead()`
-    /// before `deadline`: waits to then, lets `feed` give the twin the frames that have
-    /// arrived, runs the twin's tick, asks for the core's memory again and polls the clock the
-    /// rest of the way (it never sleeps after the rehearsal). When less than the lead is left,
-    /// it only waits; woken past the deadline, it does not rehearse (`feed` is not called).
-    /// Returns the rehearsal's CPU time, nanoseconds, when there was one.
-    pub fn wait_rehearsing(
-        &mut self,
-        deadline: Instant,
-        core: &Core,
-        r: &mut Rehearsal,
-        tick: u64,
-        t: f64,
-        feed: impl FnOnce(&mut Rehearsal),
-    ) -> Option<u64> {
-        let at = deadline.checked_sub(r.lead).unwrap_or(deadline);
-        if Instant::now() >= at {
-            self.wait_until(deadline, core);
-            return None;
-        }
-        self.wait_until(at, core);
-        if Instant::now() >= deadline {
-            // Woken too late to rehearse: the tick goes first.
-            return None;
-        }
-        let c0 = thread_cpu_ns();
-        feed(r);
-        r.twin.tick(tick, t, &mut r.out);
-        let cpu = thread_cpu_ns().saturating_sub(c0);
-        // Polling asks for the core's memory again at once, then every `WARM_EVERY`.
-        Self::poll_until(deadline, core);
-        Some(cpu)
-    }
-
-    /// Polls the clock to `deadline`, calling `core.keep_warm()` every [`WARM_EVERY`].
-    fn poll_until(deadline: Instant, core: &Core) {
-        let mut warm_at = Instant::now();
-        loop {
-            let now = Instant::now();
-            if now >= deadline {
-                break;
-            }
-            if now >= warm_at {
-                core.keep_warm();
-                warm_at = now + WARM_EVERY;
-            }
-            std::hint::spin_loop();
-        }
-    }
-}
-
-/// A rehearsal of each tick shortly before its deadline (`[realtime] rehearse_us`): a twin of
-/// the core (a clone, in the same state) gets the same frames and commands and runs the same
-/// tick first, its output thrown away, so that the real tick finds its code, the processor's
-/// branch history and its memory ready. The real core's results are unchanged by it: the
-/// twin shares nothing with it. Costs a second tick's processor time, spent while the thread
-/// would be waiting. Allocates nothing after [`Rehearsal::new`].
-pub struct Rehearsal {
-    twin: Core,
-    out: OutFrame,
-    lead: Duration,
-}
-
-impl Rehearsal {
-    /// A rehearsal `lead` before each deadline, with a twin of `core` as it is now (call it
-    /// before the first tick: cloning allocates).
-    pub fn new(core: &Core, lead: Duration) -> Self {
-        Rehearsal {
-            twin: core.clone(),
-            out: OutFrame::empty(),
-            lead,
-        }
-    }
-
-    /// How long before each deadline the rehearsal runs.
-    pub fn lead(&self) -> Duration {
-        self.lead
-    }
-
-    /// Gives the twin a frame; give it every frame the core gets, in the same order.
-    pub fn push(&mut self, f: &InFrame) {
-        self.twin.push(f);
-    }
-
-    /// Runs the twin's tick `tick` after the fact, for a tick that was not rehearsed (the
-    /// thread was late), so the twin stays a tick for tick copy of the core.
-    pub fn catch_up(&mut self, tick: u64, t: f64) {
-        self.twin.tick(tick, t, &mut self.out);
-    }
-
-    /// The output of the last rehearsed tick (the same as the tick's own when the twin had the
-    /// same frames and commands).
-    pub fn output(&self) -> &OutFrame {
-        &self.out
-    }
-
-    /// Gives the twin a control message the core gets.
-    pub fn command(&mut self, c: Command) {
-        self.twin.command(c);
     }
 }
 
 /// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
-/// and control without waiting, writing output without waiting. With a `rehearsal`, each tick
-/// is rehearsed by its twin `rehearsal.lead()` before the deadline, on the frames in the ring
-/// by then (they stay in the ring for the tick itself); a tick the thread was too late to
-/// rehearse is run by the twin after its output, so the twin keeps in step.
+/// and control without waiting, writing output without waiting.
 #[allow(clippy::too_many_arguments)]
 pub fn run(
     wait: Wait,
     mut core: Core,
-    mut rehearsal: Option<Rehearsal>,
     mut input: impl Consumer<Item = InFrame>,
     control: crossbeam_channel::Receiver<Command>,
     mut output: impl Producer<Item = OutFrame>,
@@ -784,25 +569,8 @@ pub fn run(
         let t = tick as f64 / core.timing.rate_hz;
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
-        // Frames at the front of the ring the twin has already been given.
-        let mut rehearsed = 0;
-        let mut was_rehearsed = false;
         if deadline > now {
-            match rehearsal.as_mut() {
-                Some(r) => {
-                    let cpu = pacer.wait_rehearsing(deadline, &core, r, tick, t, |r| {
-                        for f in input.iter() {
-                            r.push(f);
-                            rehearsed += 1;
-                        }
-                    });
-                    if let Some(cpu) = cpu {
-                        stats.rehearsal_cpu.record(cpu);
-                        was_rehearsed = true;
-                    }
-                }
-                None => pacer.wait_until(deadline, &core),
-            }
+            pacer.wait_until(deadline);
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
             let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;
@@ -814,9 +582,6 @@ pub fn run(
         let c0 = thread_cpu_ns();
         while let Ok(c) = control.try_recv() {
             core.command(c);
-            if let Some(r) = rehearsal.as_mut() {
-                r.command(c);
-            }
             for (slot, &v) in stats.mix.iter().zip(core.intensities()) {
                 slot.store(v.to_bits(), Ordering::Relaxed);
             }
@@ -827,6 +592,7 @@ pub fn run(
             core.push(f);
             n_in += 1;
         }
+        input.skip(n_in);
         if n_in > 0 {
             pacer.input_arrived(t0);
         }
@@ -834,24 +600,12 @@ pub fn run(
         // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
         let cpu = thread_cpu_ns().saturating_sub(c0);
-        out.done_s = (t0.duration_since(start) + cost).as_secs_f64();
         stats.record_synth(cost.as_nanos() as u64);
         stats.synth_cpu.record(cpu);
         stats.ticks.fetch_add(1, Ordering::Relaxed);
         if output.try_push(out).is_err() {
             stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
         }
-        // After the output, so it costs the tick nothing: the twin gets the frames that came
-        // after its rehearsal (they leave the ring only now), and runs a tick it missed.
-        if let Some(r) = rehearsal.as_mut() {
-            for f in input.iter().take(n_in).skip(rehearsed) {
-                r.push(f);
-            }
-            if !was_rehearsed {
-                r.catch_up(tick, t);
-            }
-        }
-        input.skip(n_in);
         k += 1;
     }
 }
@@ -861,32 +615,33 @@ mod tests {
     use super::*;
 
     #[test]
-    fn recent_median_follows_the_recent_middle_and_ignores_one_outlier() {
-        let mut m = RecentMedian::new(Duration::from_micros(150));
-        assert_eq!(m.get(), Duration::from_micros(150));
-        m.record(f64::NAN);
-        assert_eq!(m.get(), Duration::from_micros(150));
-        for us in [100.0, 300.0, 200.0] {
-            m.record(us * 1e-6);
+    fn the_pacer_returns_at_its_deadline_both_ways() {
+        for wait in [Wait::Sleep, Wait::Spin] {
+            let mut p = Pacer::new(wait);
+            p.input_arrived(Instant::now());
+            assert_eq!(p.spinning(Instant::now()), wait == Wait::Spin);
+            for _ in 0..20 {
+                let deadline = Instant::now() + Duration::from_millis(2);
+                p.wait_until(deadline);
+                let now = Instant::now();
+                assert!(now >= deadline, "{wait:?} returned before its deadline");
+            }
+            // A deadline that has passed returns at once.
+            let past = Instant::now() - Duration::from_millis(5);
+            let t = Instant::now();
+            p.wait_until(past);
+            assert!(t.elapsed() < Duration::from_millis(5));
         }
-        assert_eq!(m.get().as_micros(), 200);
-        // One late tick among the last 32 does not move it.
-        m.record(0.5);
-        let before = m.get();
-        assert!(before <= Duration::from_micros(300), "{before:?}");
-        // The window is 32 long: after 32 of a new value, that is the median.
-        for _ in 0..32 {
-            m.record(40e-6);
-        }
-        assert_eq!(m.get().as_micros(), 40);
-        // Negative and huge durations are clamped to 0..10 ms.
-        for _ in 0..32 {
-            m.record(-1.0);
-        }
-        assert_eq!(m.get(), Duration::ZERO);
-        for _ in 0..32 {
-            m.record(5.0);
-        }
-        assert_eq!(m.get(), Duration::from_millis(10));
+    }
+
+    #[test]
+    fn a_spinning_pacer_sleeps_once_frames_stop() {
+        let mut p = Pacer::new(Wait::Spin);
+        assert!(!p.spinning(Instant::now()), "no frame yet: it sleeps");
+        let at = Instant::now();
+        p.input_arrived(at);
+        assert!(p.spinning(at + SPIN_QUIET / 2));
+        assert!(!p.spinning(at + SPIN_QUIET + Duration::from_millis(1)));
+        assert!(!Pacer::new(Wait::Sleep).spinning(at));
     }
 }

@@ -49,6 +49,40 @@ pub fn tight_timer_slack() -> bool {
     unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) == 0 }
 }
 
+/// Sleeps until `deadline` with one absolute sleep on the monotonic clock (`Instant`'s clock on
+/// Linux), so a tick's deadline does not move with the time spent before the call. Woken by a
+/// signal, it sleeps again to the same instant.
+pub fn sleep_until(deadline: std::time::Instant) {
+    let left = deadline.saturating_duration_since(std::time::Instant::now());
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: clock_gettime writes one timespec through a valid pointer to a local.
+    if unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) } != 0 {
+        std::thread::sleep(left);
+        return;
+    }
+    let ns = ts.tv_nsec as u64 + left.subsec_nanos() as u64;
+    ts.tv_sec += left.as_secs() as libc::time_t + (ns / 1_000_000_000) as libc::time_t;
+    ts.tv_nsec = (ns % 1_000_000_000) as _;
+    loop {
+        // SAFETY: clock_nanosleep reads one timespec through a valid pointer to a local and,
+        // with TIMER_ABSTIME, writes nothing.
+        let r = unsafe {
+            libc::clock_nanosleep(
+                libc::CLOCK_MONOTONIC,
+                libc::TIMER_ABSTIME,
+                &ts,
+                std::ptr::null_mut(),
+            )
+        };
+        if r != libc::EINTR {
+            break;
+        }
+    }
+}
+
 /// Pins the calling thread to processor `cpu`.
 pub fn pin_current_thread(cpu: usize) -> Result<(), String> {
     if cpu >= libc::CPU_SETSIZE as usize {

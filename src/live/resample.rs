@@ -60,12 +60,6 @@ impl Resampler {
         }
     }
 
-    /// Asks the processor to keep the held frames in cache (a hint: no effect on results).
-    pub fn keep_warm(&self) {
-        crate::prefetch::prefetch_slice(&self.times);
-        crate::prefetch::prefetch_slice(&self.data);
-    }
-
     /// Forgets everything received.
     pub fn clear(&mut self) {
         self.len = 0;

@@ -1,6 +1,9 @@
 //! Counters and latency histograms shared by the daemon's threads (atomics only: the
 //! synthesis thread updates them without locking).
 
+/// An output frame sent later than this after its grid instant counts as sent late.
+pub const SENT_LATE: std::time::Duration = std::time::Duration::from_millis(2);
+
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 
 /// Bins per octave (about 4.4% wide).
@@ -91,6 +94,8 @@ pub struct Stats {
     pub frames_out: AtomicU64,
     /// Datagrams a target refused (target down).
     pub send_errors: AtomicU64,
+    /// Output frames sent more than [`SENT_LATE`] after their tick's grid instant.
+    pub sent_late: AtomicU64,
     /// Control messages applied, and rejected.
     pub control_ok: AtomicU64,
     /// Control messages that were not understood.
@@ -99,8 +104,6 @@ pub struct Stats {
     pub synth: Histogram,
     /// Synthesis CPU time per tick (the thread's own cost).
     pub synth_cpu: Histogram,
-    /// CPU time of each tick's rehearsal (`[realtime] rehearse_us`), spent before the deadline.
-    pub rehearsal_cpu: Histogram,
     /// Receive-to-send latency.
     pub latency: Histogram,
     /// The current emotion (index into the engine's emotions), for the status line.

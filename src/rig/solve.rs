@@ -20,8 +20,6 @@
 
 use super::Rig;
 use crate::geometry::Rigid;
-use crate::prefetch::prefetch_slice;
-use crate::scratch::Scratch;
 use crate::stabilise::Stabiliser;
 
 /// Regularisation and iteration settings.
@@ -103,7 +101,7 @@ pub struct Solver {
     chol: Vec<f64>,
     /// Reciprocals of the factor's diagonal.
     chol_inv: Vec<f64>,
-    chol_free: Scratch<usize>,
+    chol_free: Vec<usize>,
     chol_gen: u64,
     chol_valid: bool,
     /// Deletions/insertions applied to the factor since it was last computed afresh.
@@ -115,8 +113,8 @@ pub struct Solver {
     target: Vec<u32>,
     stamp: u32,
     /// Scratch for the factor's new order.
-    order_buf: Scratch<usize>,
-    free: Scratch<usize>,
+    order_buf: Vec<usize>,
+    free: Vec<usize>,
     g: Vec<f64>,
     grad: Vec<f64>,
     rhs: Vec<f64>,
@@ -208,7 +206,7 @@ impl Solver {
             state: vec![LOWER; n],
             chol: vec![0.0; n * n],
             chol_inv: vec![1.0; n],
-            chol_free: Scratch::with_capacity(n),
+            chol_free: Vec::with_capacity(n),
             chol_gen: u64::MAX,
             chol_valid: false,
             chol_updates: 0,
@@ -217,8 +215,8 @@ impl Solver {
             in_chol: vec![false; n],
             target: vec![0; n],
             stamp: 0,
-            order_buf: Scratch::with_capacity(n),
-            free: Scratch::with_capacity(n),
+            order_buf: Vec::with_capacity(n),
+            free: Vec::with_capacity(n),
             g: vec![0.0; n],
             grad: vec![0.0; n],
             rhs: vec![0.0; n],
@@ -231,44 +229,6 @@ impl Solver {
             order,
             w_rig: vec![0.0; n],
         })
-    }
-
-    /// Asks the processor to bring the memory the next frame's solve reads into cache (the
-    /// factor, `B^T B` and B's nonzeros), so that after an idle period the solve does not wait
-    /// on one cache miss at a time. Has no effect on results; allocates nothing.
-    pub fn prefetch(&self) {
-        prefetch_slice(&self.h);
-        prefetch_slice(&self.chol[..self.chol_free.len() * self.n]);
-        prefetch_slice(&self.cs_val);
-        prefetch_slice(&self.cs_row);
-        prefetch_slice(&self.cs_start);
-    }
-
-    /// Asks the processor to keep everything the next frame's solve reads in cache: what
-    /// [`Solver::prefetch`] brings in, and the head fit's markers and the solve's vectors too.
-    /// For a thread polling the clock to its next tick (see `live::pipeline::Pacer`). A hint:
-    /// no effect on results; allocates nothing.
-    pub fn keep_warm(&self) {
-        self.prefetch();
-        self.stab.keep_warm();
-        prefetch_slice(&self.idx);
-        prefetch_slice(&self.visible);
-        prefetch_slice(&self.d);
-        prefetch_slice(&self.g);
-        prefetch_slice(&self.w);
-        prefetch_slice(&self.state);
-        prefetch_slice(&self.grad);
-        prefetch_slice(&self.diag);
-        prefetch_slice(&self.inv_hd);
-        prefetch_slice(&self.rhs);
-        prefetch_slice(&self.sol);
-        prefetch_slice(&self.chol_inv);
-        prefetch_slice(&self.chol_free);
-        prefetch_slice(&self.free);
-        prefetch_slice(&self.target);
-        prefetch_slice(&self.in_chol);
-        prefetch_slice(&self.order);
-        prefetch_slice(&self.w_rig);
     }
 
     /// The current weights (rig shape order).
@@ -1061,7 +1021,7 @@ mod tests {
             s.factor_free();
             // The factor keeps its own order of the same set; factor afresh in that order.
             assert_eq!(s.chol_free, s.free);
-            let mut set = s.free.0.clone();
+            let mut set = s.free.clone();
             set.sort();
             assert_eq!(set, free);
             fresh.free.clear();

@@ -121,21 +121,6 @@ impl Engine {
         &self.disp
     }
 
-    /// Asks the processor to keep what the next [`Engine::step_active`] reads in cache (a
-    /// hint: no effect on results; allocates nothing).
-    pub fn keep_warm(&self, intensities: &[f32]) {
-        use crate::prefetch::prefetch_slice;
-        prefetch_slice(&self.mean);
-        prefetch_slice(&self.basis);
-        prefetch_slice(&self.coords);
-        prefetch_slice(&self.disp);
-        for (e, s) in self.samplers.iter().enumerate() {
-            if intensities.get(e).copied().unwrap_or(0.0) != 0.0 {
-                s.keep_warm();
-            }
-        }
-    }
-
     /// The coordinates each emotion's sampler produced at the last step (`dims` per emotion).
     pub fn last_coords(&self) -> &[f64] {
         &self.coords

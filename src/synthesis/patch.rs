@@ -15,7 +15,6 @@
 //! current one (its boundary zone is final as soon as the patch is laid down), so every frame
 //! costs about the same: no spike every `w_B - w_E` frames for the live thread to absorb.
 
-use crate::scratch::Scratch;
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
 
@@ -93,7 +92,7 @@ pub struct PatchSampler {
     scan: usize,
     per_frame: usize,
     best: (f64, u32),
-    qualified: Scratch<u32>,
+    qualified: Vec<u32>,
     rng: Xoshiro256PlusPlus,
     stats: PatchStats,
 }
@@ -135,7 +134,7 @@ impl PatchSampler {
             dims,
             p,
             source,
-            qualified: Scratch::with_capacity(candidates.len()),
+            qualified: Vec::with_capacity(candidates.len()),
             per_frame: candidates.len().div_ceil(emit),
             candidates,
             cur: vec![0.0; p.patch * dims],
@@ -190,25 +189,6 @@ impl PatchSampler {
         self.pos += 1;
         self.stats.frames += 1;
         self.search(self.per_frame);
-    }
-
-    /// Asks the processor to keep what the next frames read in cache: the current patch, the
-    /// boundary being matched, and the source windows of the candidates the next two frames'
-    /// shares of the search compare (a hint: no effect on results; allocates nothing).
-    pub fn keep_warm(&self) {
-        use crate::prefetch::prefetch_slice;
-        prefetch_slice(&self.cur);
-        prefetch_slice(&self.tail);
-        let d = self.dims;
-        let w = self.p.boundary * d;
-        let end = (self.scan + 2 * self.per_frame).min(self.candidates.len());
-        let next = &self.candidates[self.scan.min(end)..end];
-        prefetch_slice(next);
-        for &s in next {
-            if let Some(src) = self.source.get(s as usize * d..s as usize * d + w) {
-                prefetch_slice(src);
-            }
-        }
     }
 
     fn lay_first(&mut self, start: u32) {
