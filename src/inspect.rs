@@ -1,7 +1,7 @@
 //! `expressd inspect`: what a file holds, for people (text) and programs (`--json`).
 
 use crate::error::{Error, Result};
-use crate::formats::{alignment, c3d, TierKind};
+use crate::formats::{c3d, TierKind};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -26,7 +26,7 @@ pub fn inspect(path: &Path) -> Result<Report> {
     if ext == "c3d" || looks_like_c3d(&bytes) {
         return inspect_c3d(&bytes).map_err(|e| e.in_file(path));
     }
-    if let Some(r) = crate::extra_inspectors(path, &bytes)? {
+    if let Some(r) = inspect_json(path, &bytes)? {
         return Ok(r);
     }
     inspect_alignment(&bytes).map_err(|e| {
@@ -43,6 +43,57 @@ pub fn inspect(path: &Path) -> Result<Report> {
             e.in_file(path)
         }
     })
+}
+
+/// `inspect` for the JSON files expressd writes (model and rig files).
+fn inspect_json(path: &Path, bytes: &[u8]) -> Result<Option<Report>> {
+    let head: Vec<u8> = bytes
+        .iter()
+        .copied()
+        .skip_while(|b| b.is_ascii_whitespace())
+        .take(1)
+        .collect();
+    if head != b"{" {
+        return Ok(None);
+    }
+    let v: serde_json::Value = crate::error::parse_json(bytes).map_err(|e| e.in_file(path))?;
+    match v.get("format").and_then(|f| f.as_str()) {
+        Some(crate::model::FORMAT) => {
+            let m = crate::model::Model::from_slice(bytes).map_err(|e| e.in_file(path))?;
+            let emotions: serde_json::Map<String, serde_json::Value> = m
+                .emotions
+                .iter()
+                .map(|(e, t)| {
+                    (
+                        e.clone(),
+                        serde_json::json!({"takes": t.takes.len(), "frames": m.frames(e)}),
+                    )
+                })
+                .collect();
+            let json = serde_json::json!({
+                "kind": "model", "dims": m.dims, "markers": m.markers.len(), "ignored_markers": m.ignored_markers,
+                "rate_hz": m.rate_hz, "eigenvalues": m.eigenvalues, "total_variance": m.total_variance,
+                "variance_explained": m.variance_explained, "emotions": emotions,
+            });
+            Ok(Some(Report {
+                json,
+                text: m.summary(),
+                warnings: Vec::new(),
+            }))
+        }
+        Some(crate::rig::FORMAT) => {
+            let r = crate::rig::Rig::from_slice(bytes).map_err(|e| e.in_file(path))?;
+            let json = serde_json::json!({
+                "kind": "rig", "markers": r.markers.len(), "shapes": r.shapes, "stable_markers": r.stable_markers,
+            });
+            Ok(Some(Report {
+                json,
+                text: r.summary(),
+                warnings: Vec::new(),
+            }))
+        }
+        _ => Ok(None),
+    }
 }
 
 fn looks_like_c3d(bytes: &[u8]) -> bool {
@@ -102,7 +153,7 @@ fn inspect_c3d(bytes: &[u8]) -> std::result::Result<Report, crate::error::ParseE
 }
 
 fn inspect_alignment(bytes: &[u8]) -> std::result::Result<Report, crate::error::ParseError> {
-    let (format, a) = alignment::parse(bytes)?;
+    let (format, a) = crate::formats::parse_alignment(bytes)?;
     let tiers: Vec<Value> = a
         .tiers
         .iter()

@@ -50,6 +50,58 @@ fn unknown_keys_and_bad_values_are_errors_naming_the_line() {
 }
 
 #[test]
+fn values_are_typed_and_the_files_spellings_of_none_still_read() {
+    use expressd::live::config::InputFormat;
+    let parse =
+        |from: &str, to: &str| Config::parse(&documented().replace(from, to), Path::new("x.toml"));
+    // The documented file's "" and -1 are "none".
+    let d = Config::default();
+    assert_eq!(
+        (
+            d.input.labels.clone(),
+            d.input.stream_id,
+            d.realtime.synth_cpu
+        ),
+        (None, None, None)
+    );
+    // One value at a time, each read as what it is.
+    let c = parse("stream_id = -1", "stream_id = 3").unwrap();
+    assert_eq!(c.input.stream_id, Some(3));
+    let c = parse("synth_cpu = -1", "synth_cpu = 1").unwrap();
+    assert_eq!(c.realtime.synth_cpu, Some(1));
+    let c = parse("labels = \"\"", "labels = \"/etc/expressd/labels.txt\"").unwrap();
+    assert_eq!(
+        c.input.labels.as_deref(),
+        Some(Path::new("/etc/expressd/labels.txt"))
+    );
+    let c = parse("listen = \"127.0.0.1:39541\"", "listen = \"\"").unwrap();
+    assert_eq!(c.control.listen, None);
+    let c = parse("format = \"mkf1\"", "format = \"natnet\"").unwrap();
+    assert_eq!(c.input.format, InputFormat::Natnet);
+    let c = parse("bind = \"127.0.0.1:9763\"", "bind = \"0.0.0.0:9000\"").unwrap();
+    assert_eq!(c.input.bind, "0.0.0.0:9000".parse().unwrap());
+    // Wrong values are refused, naming the key.
+    for (from, to, key) in [
+        ("synth_cpu = -1", "synth_cpu = -2", "realtime.synth_cpu"),
+        ("stream_id = -1", "stream_id = 1.5", "input.stream_id"),
+        (
+            "bind = \"127.0.0.1:9763\"",
+            "bind = \"localhost\"",
+            "input.bind",
+        ),
+        ("format = \"mkf1\"", "format = \"c3d\"", "input.format"),
+        (
+            "listen = \"127.0.0.1:39541\"",
+            "listen = \"39541\"",
+            "control.listen",
+        ),
+    ] {
+        let e = parse(from, to).unwrap_err().to_string();
+        assert!(e.contains(key), "{to}: {e}");
+    }
+}
+
+#[test]
 fn serve_check_validates_and_exits() {
     let dir = tempfile::tempdir().unwrap();
     expressd::performer::write_corpus_with(dir.path(), 3, 2, false, false).unwrap();

@@ -1,5 +1,6 @@
 //! The live daemon, black box: the real daemon on 127.0.0.1:0, takes replayed over loopback,
-//! OSC read back from a real socket. Plus the synthesis core driven deterministically.
+//! OSC read back from a real socket. (The synthesis core's own tests are in
+//! src/live/pipeline.rs.)
 
 #![allow(clippy::needless_range_loop)]
 
@@ -8,11 +9,8 @@ mod common;
 use expressd::formats::Take;
 use expressd::live::config::Config;
 use expressd::live::mkf1;
-use expressd::live::pipeline::{
-    Command, Core, InFrame, OutFrame, State, Timing, Wait, SPIN_QUIET,
-};
+use expressd::live::pipeline::{Wait, SPIN_QUIET};
 use expressd::live::replay::{replay, ReplayOptions};
-use expressd::live::resample::{ResampleParams, Resampler};
 use expressd::model::Model;
 use expressd::rig::Rig;
 use std::net::UdpSocket;
@@ -51,204 +49,11 @@ fn assets() -> &'static Assets {
     })
 }
 
-fn timing() -> Timing {
-    // No delay: the tests drive the core on the capture grid itself.
-    Timing {
-        delay_s: 0.0,
-        ..Timing::default()
-    }
-}
-
-/// Makes `f` frame `k` of the take on the exact 120 Hz grid; returns its time.
-fn grid_frame(f: &mut InFrame, take: &Take, k: usize) -> f64 {
-    let t = k as f64 / 120.0;
-    f.recv_s = t;
-    f.capture_us = 0;
-    f.frame_number = k as u32;
-    f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
-    t
-}
-
-/// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
-fn run_core(
-    core: &mut Core,
-    take: &Take,
-    mut on_tick: impl FnMut(usize, &mut Core),
-) -> Vec<Vec<f64>> {
-    let mut out = OutFrame::empty();
-    let mut res = Vec::new();
-    let mut f = InFrame::empty();
-    for k in 0..take.frames() {
-        let t = grid_frame(&mut f, take, k);
-        core.push(&f);
-        on_tick(k, core);
-        core.tick(k as u64, t, &mut out);
-        res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
-    }
-    res
-}
-
-#[test]
-fn intensity_zero_gives_the_neutral_solve_and_commands_act_on_the_next_frame() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let a = assets();
-    let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
-    let live = run_core(&mut core, &a.neutral, |_, _| {});
-    // The offline solve of the same stream as the resampler delivers it (short gaps bridged).
-    let mut r = Resampler::new(a.neutral.markers(), ResampleParams { max_gap_s: 0.1 });
-    let mut bridged = a.neutral.clone();
-    for k in 0..a.neutral.frames() {
-        r.push(k as f64 / 120.0, a.neutral.frame(k));
-        r.sample(k as f64 / 120.0, bridged.frame_mut(k));
-    }
-    let (offline, _) =
-        expressd::rig::solve::solve_take(&a.rig, &bridged, Default::default()).unwrap();
-    for (f, (x, y)) in live.iter().zip(&offline).enumerate() {
-        for (p, q) in x.iter().zip(y) {
-            assert!((p - q).abs() < 1e-5, "frame {f}: live {p} vs offline {q}");
-        }
-    }
-    // An intensity change applies from the very next tick.
-    let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
-    let smile = a
-        .rig
-        .shapes
-        .iter()
-        .position(|s| s == "mouthSmileLeft")
-        .unwrap();
-    let w = run_core(&mut core, &a.neutral, |k, c| {
-        if k == 100 {
-            c.command(Command::Intensity(1.0));
-        }
-    });
-    assert!((w[99][smile] - offline[99][smile]).abs() < 1e-5);
-    assert!(
-        w[100][smile] > offline[100][smile] + 0.1,
-        "frame 100 smiles {} (neutral {})",
-        w[100][smile],
-        offline[100][smile]
-    );
-    for f in &w {
-        assert!(f.iter().all(|v| (0.0..=1.0).contains(v)));
-    }
-}
-
-#[test]
-fn a_stalled_stream_holds_then_eases_to_neutral_and_resumes() {
-    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let a = assets();
-    let mut core = Core::new(&a.rig, Some(&a.model), "angry", 1.0, 1, timing()).unwrap();
-    let mut out = OutFrame::empty();
-    let mut f = InFrame::empty();
-    let take = &a.neutral;
-    let brow = a
-        .rig
-        .shapes
-        .iter()
-        .position(|s| s == "browDownLeft")
-        .unwrap();
-    let mut k = 0u64;
-    let mut feed = |core: &mut Core, frame: usize, t: f64| {
-        f.recv_s = t;
-        f.frame_number = frame as u32;
-        f.xyz[..take.markers() * 3].copy_from_slice(take.frame(frame % take.frames()));
-        core.push(&f);
-    };
-    for i in 0..120 {
-        feed(&mut core, i, i as f64 / 120.0);
-        core.tick(k, i as f64 / 120.0, &mut out);
-        k += 1;
-    }
-    let live = out.weights[brow];
-    assert!(live > 0.2);
-    // No input for 1.5 s: held for 0.25 s, then eased out over 0.5 s.
-    let mut seen = Vec::new();
-    for i in 120..300 {
-        core.tick(k, i as f64 / 120.0, &mut out);
-        k += 1;
-        seen.push((out.state, out.weights[brow]));
-    }
-    assert_eq!(seen[10].0, State::Stalled);
-    assert!((seen[10].1 - live).abs() < 0.05, "held");
-    assert_eq!(seen.last().unwrap().0, State::Neutral);
-    assert!(seen.last().unwrap().1.abs() < 1e-6, "eased to neutral");
-    let steps: f32 = seen
-        .windows(2)
-        .map(|w| (w[1].1 - w[0].1).abs())
-        .fold(0.0, f32::max);
-    assert!(steps < 0.05, "easing jumps by {steps}");
-    // Frames return: live again, easing back in without a jump.
-    let mut back = Vec::new();
-    for i in 300..420 {
-        feed(&mut core, i, i as f64 / 120.0);
-        core.tick(k, i as f64 / 120.0, &mut out);
-        k += 1;
-        back.push((out.state, out.weights[brow]));
-    }
-    assert_eq!(back.last().unwrap().0, State::Live);
-    assert!(back.last().unwrap().1 > 0.2);
-    let steps: f32 = back
-        .windows(2)
-        .map(|w| (w[1].1 - w[0].1).abs())
-        .fold(0.0, f32::max);
-    assert!(steps < 0.1, "resuming jumps by {steps}");
-}
-
-#[test]
-fn the_facial_capture_resamples_from_60_to_120_hz() {
-    let Some(p) = common::shared("facial/AnimFace_JawMoCap.c3d") else {
-        return;
-    };
-    let take = expressd::formats::read_c3d_file(&p).unwrap().take;
-    assert_eq!(take.rate_hz, 60.0);
-    let mut r = Resampler::new(take.markers(), ResampleParams::default());
-    let mut out = vec![0f32; take.markers() * 3];
-    let mut next = 0;
-    let (mut shared, mut between) = (0, 0);
-    for k in 0..2 * take.frames() - 2 {
-        let t = k as f64 / 120.0;
-        // Frames arrive as their capture time passes.
-        while next < take.frames() && next as f64 / 60.0 <= t + 1e-9 {
-            r.push(next as f64 / 60.0, take.frame(next));
-            next += 1;
-        }
-        // One frame of delay behind the newest, as the daemon runs.
-        let ts = t - 1.0 / 60.0;
-        if ts < 0.0 {
-            continue;
-        }
-        r.sample(ts, &mut out);
-        let src = ts * 60.0;
-        if (src - src.round()).abs() < 1e-9 {
-            let f = src.round() as usize;
-            for i in 0..out.len() {
-                let s = take.frame(f)[i];
-                assert!(
-                    s.is_nan() && out[i].is_nan() || (s - out[i]).abs() < 1e-4,
-                    "frame {f} value {i}: {} vs {s}",
-                    out[i]
-                );
-            }
-            shared += 1;
-        } else {
-            let f = src.floor() as usize;
-            for i in 0..out.len() {
-                let (x, y) = (take.frame(f)[i], take.frame(f + 1)[i]);
-                if x.is_finite() && y.is_finite() {
-                    assert!((out[i] - 0.5 * (x + y)).abs() < 1e-3);
-                }
-            }
-            between += 1;
-        }
-    }
-    assert!(shared > 1500 && between > 1500);
-}
-
 fn cfg(out_port: u16) -> Config {
     let mut c = Config::default();
-    c.input.bind = "127.0.0.1:0".into();
-    c.control.listen = "127.0.0.1:0".into();
-    c.output.targets = vec![format!("127.0.0.1:{out_port}")];
+    c.input.bind = "127.0.0.1:0".parse().unwrap();
+    c.control.listen = Some("127.0.0.1:0".parse().unwrap());
+    c.output.targets = vec![format!("127.0.0.1:{out_port}").parse().unwrap()];
     c.expression.emotion = "happy".into();
     c
 }
@@ -434,12 +239,16 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
     let dead = UdpSocket::bind("127.0.0.1:0").unwrap();
     let dead_port = dead.local_addr().unwrap().port();
     drop(dead);
-    c.output.targets.push(format!("127.0.0.1:{dead_port}"));
+    c.output
+        .targets
+        .push(format!("127.0.0.1:{dead_port}").parse().unwrap());
     c.output.rate_hz = 120.0;
     let daemon = common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
     let bound = daemon.bound;
     let take = a.neutral.clone();
     let to = bound.input;
+    let play_stop = std::sync::Arc::new(AtomicBool::new(false));
+    let ps = play_stop.clone();
     let player = std::thread::spawn(move || {
         replay(
             &take,
@@ -448,10 +257,9 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
                 looping: true,
                 ..Default::default()
             },
-            &AtomicBool::new(false),
+            &ps,
         )
     });
-    let _ = player;
     let smile = a
         .rig
         .shapes
@@ -475,6 +283,9 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
     // A malformed control message is counted, not fatal.
     ctl.send_to(b"junk", bound.control.unwrap()).unwrap();
     let after = collect_vmc(&osc, Instant::now() + Duration::from_millis(300));
+    // The looping replay ends with the test.
+    play_stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    player.join().unwrap().unwrap();
     daemon.stop();
     let mean = |f: &[(Instant, f32, Vec<f32>)]| {
         f.iter().map(|x| x.2[smile]).sum::<f32>() / f.len().max(1) as f32
@@ -501,35 +312,23 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
     a.rig.save(&rig).unwrap();
     let take = dir.path().join("t.c3d");
     expressd::formats::write_c3d_file(&take, &a.neutral).unwrap();
-    let inp = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let outp = osc.local_addr().unwrap().port();
-    let write_cfg = |emotion: &str| {
-        let text = format!(
-            "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 0.0\n",
+    let cfg_text = |emotion: &str| {
+        format!(
+            "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 0.0\n",
             model.to_str().unwrap(),
             rig.to_str().unwrap()
-        );
-        std::fs::write(dir.path().join("e.toml"), text).unwrap();
+        )
     };
-    write_cfg("happy");
-    let log = dir.path().join("log");
-    let mut daemon = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
-        .args(["serve", "--config"])
-        .arg(dir.path().join("e.toml"))
-        .stderr(std::fs::File::create(&log).unwrap())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(700));
+    // Started on port 0: the start line says where it listens.
+    let mut daemon = common::Served::start_text(&cfg_text("happy"), &[]);
+    let inp = daemon.input;
     let play = || {
         std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
             .arg("replay")
             .arg(&take)
-            .args(["--to", &format!("127.0.0.1:{inp}")])
+            .args(["--to", &inp.to_string()])
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap()
@@ -549,11 +348,11 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
     let mut p = play();
     let happy = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
     // SIGHUP mid-stream with a new emotion.
-    write_cfg("angry");
-    std::process::Command::new("kill")
-        .args(["-HUP", &daemon.id().to_string()])
-        .status()
-        .unwrap();
+    std::fs::write(&daemon.config, cfg_text("angry")).unwrap();
+    daemon.signal("HUP");
+    assert!(daemon
+        .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+        .is_some());
     let angry = collect_vmc(&osc, Instant::now() + Duration::from_millis(1000));
     p.wait().unwrap();
     // Input stops: output goes on (held, then neutral); then input restarts.
@@ -565,14 +364,7 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
     let mut p = play();
     let resumed = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
     p.wait().unwrap();
-    std::process::Command::new("kill")
-        .args(["-TERM", &daemon.id().to_string()])
-        .status()
-        .unwrap();
-    let status = daemon.wait().unwrap();
-    let text = std::fs::read_to_string(&log).unwrap();
-    assert!(status.success(), "exit {status}; {text}");
-    assert!(text.contains("reloaded"), "{text}");
+    let text = daemon.stop();
     let mean = |f: &[(Instant, f32, Vec<f32>)], k: usize| {
         f.iter().map(|x| x.2[k]).sum::<f32>() / f.len().max(1) as f32
     };
@@ -677,7 +469,7 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
 
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut c = cfg(osc.local_addr().unwrap().port());
-    c.control.listen = String::new();
+    c.control.listen = None;
     c.output.rate_hz = 120.0;
     // One input period plus jitter, so 120 Hz instants between 60 Hz frames interpolate.
     c.resample.delay_ms = 25.0;
@@ -805,10 +597,14 @@ fn spin_wait_keeps_the_synthesis_thread_on_its_processor_and_the_output_on_time(
         let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut c = cfg(osc.local_addr().unwrap().port());
         c.output.rate_hz = 120.0;
-        c.realtime.wait = if wait == "spin" { Wait::Spin } else { Wait::Sleep };
+        c.realtime.wait = if wait == "spin" {
+            Wait::Spin
+        } else {
+            Wait::Sleep
+        };
         if wait == "spin" {
             // Spinning is for a processor set aside for it.
-            c.realtime.synth_cpu = 0;
+            c.realtime.synth_cpu = Some(0);
         }
         let daemon =
             common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
@@ -880,20 +676,20 @@ fn realtime_settings_pin_the_synthesis_thread_and_hold_the_latency_request_while
         .unwrap()
         .trim()
         .to_string();
-    let cpu: i64 = allowed
+    let cpu: u32 = allowed
         .split(|ch: char| !ch.is_ascii_digit())
         .next()
         .unwrap()
         .parse()
         .unwrap();
-    c.realtime.synth_cpu = cpu;
+    c.realtime.synth_cpu = Some(cpu);
     let writable = std::fs::OpenOptions::new()
         .write(true)
         .open(expressd::live::realtime::CPU_DMA_LATENCY)
         .is_ok();
     let before = expressd::live::realtime::current_cpu_latency();
     if writable {
-        c.realtime.cpu_dma_latency_us = 123;
+        c.realtime.cpu_dma_latency_us = Some(123);
     } else {
         println!(
             "skipping the latency request part: {} is not writable here (needs root)",

@@ -223,11 +223,11 @@ mod live {
         let rig = expressd::rig::Rig::load(&corpus.path().join("rig.json")).unwrap();
         let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut cfg = Config::default();
-        cfg.input.bind = "127.0.0.1:0".into();
-        cfg.input.format = "natnet".into();
-        cfg.input.up_axis = "y".into();
-        cfg.control.listen = String::new();
-        cfg.output.targets = vec![osc.local_addr().unwrap().to_string()];
+        cfg.input.bind = "127.0.0.1:0".parse().unwrap();
+        cfg.input.format = expressd::live::config::InputFormat::Natnet;
+        cfg.input.up_axis = expressd::live::config::UpAxis::Y;
+        cfg.control.listen = None;
+        cfg.output.targets = vec![osc.local_addr().unwrap()];
         cfg.output.rate_hz = 120.0;
         // No face rig fits a rigid body's six markers: expression and weights stay neutral,
         // and the stream still flows through resampling and out.
@@ -269,10 +269,10 @@ mod live {
             .take;
         let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut cfg = Config::default();
-        cfg.input.bind = "127.0.0.1:0".into();
-        cfg.input.format = "natnet".into();
-        cfg.control.listen = String::new();
-        cfg.output.targets = vec![osc.local_addr().unwrap().to_string()];
+        cfg.input.bind = "127.0.0.1:0".parse().unwrap();
+        cfg.input.format = expressd::live::config::InputFormat::Natnet;
+        cfg.control.listen = None;
+        cfg.output.targets = vec![osc.local_addr().unwrap()];
         let d = common::Daemon::start(cfg, Some((Some(model), rig.clone()))).unwrap();
         let input = d.bound.input;
         let t = take.clone();
@@ -380,19 +380,14 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
     let take = expressd::formats::read_c3d_file(&corpus.path().join("neutral/utt001.c3d"))
         .unwrap()
         .take;
-    let port = std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let group = Ipv4Addr::new(239, 255, 42, 99);
     let mut cfg = Config::default();
-    cfg.input.bind = format!("0.0.0.0:{port}");
-    cfg.input.format = "natnet".into();
-    cfg.input.multicast = group.to_string();
-    cfg.input.interface = "127.0.0.1".into();
-    cfg.control.listen = String::new();
-    cfg.output.targets = vec!["127.0.0.1:9".into()];
+    cfg.input.bind = "0.0.0.0:0".parse().unwrap();
+    cfg.input.format = expressd::live::config::InputFormat::Natnet;
+    cfg.input.multicast = Some(group);
+    cfg.input.interface = Ipv4Addr::LOCALHOST;
+    cfg.control.listen = None;
+    cfg.output.targets = vec!["127.0.0.1:9".parse().unwrap()];
     let d = match common::Daemon::start(cfg, Some((None, rig))) {
         Ok(d) => d,
         Err(e) => {
@@ -406,7 +401,7 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
     let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::DGRAM, None).unwrap();
     s.set_multicast_if_v4(&Ipv4Addr::LOCALHOST).unwrap();
     s.set_multicast_loop_v4(true).unwrap();
-    let dest = socket2::SockAddr::from(SocketAddrV4::new(group, port));
+    let dest = socket2::SockAddr::from(SocketAddrV4::new(group, d.bound.input.port()));
     let mut buf = Vec::new();
     for f in 0..120 {
         expressd::live::natnet::encode_frame_v3(

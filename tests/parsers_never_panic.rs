@@ -3,7 +3,7 @@
 
 mod common;
 
-use expressd::formats::{alignment, c3d, htk, textgrid, Take};
+use expressd::formats::{c3d, htk, textgrid, Take};
 use proptest::prelude::*;
 
 fn sample_c3d() -> Vec<u8> {
@@ -53,7 +53,7 @@ fn check_c3d(bytes: &[u8]) {
 }
 
 fn check_text(bytes: &[u8]) {
-    if let Err(e) = alignment::parse(bytes) {
+    if let Err(e) = expressd::formats::parse_alignment(bytes) {
         assert!(!e.what.is_empty());
     }
     if let Ok(s) = std::str::from_utf8(bytes) {
@@ -172,11 +172,11 @@ fn utf16_little_and_big_endian_textgrids_read_alike() {
         le.extend_from_slice(&u.to_le_bytes());
         be.extend_from_slice(&u.to_be_bytes());
     }
-    let (_, a) = alignment::parse(&le).unwrap();
-    let (_, b) = alignment::parse(&be).unwrap();
+    let (_, a) = expressd::formats::parse_alignment(&le).unwrap();
+    let (_, b) = expressd::formats::parse_alignment(&be).unwrap();
     assert_eq!(a, b);
     assert_eq!(a.tiers[0].entries[0].label, "ə");
-    assert!(alignment::parse(&le[..le.len() - 1])
+    assert!(expressd::formats::parse_alignment(&le[..le.len() - 1])
         .unwrap_err()
         .to_string()
         .contains("odd number of bytes"));

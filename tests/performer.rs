@@ -1,6 +1,6 @@
 //! Tests that would catch an unrealistic or dishonest performer.
 
-use expressd::formats::{alignment, Take};
+use expressd::formats::Take;
 use expressd::geometry::kabsch;
 use expressd::performer::face::{Face, MARKERS};
 use expressd::performer::{utterances, write_corpus, Performance, Performer, RATE_HZ};
@@ -312,7 +312,7 @@ fn ground_truth_on_disk_is_honest() {
     // Layout and files readable by expressd's own readers.
     for e in ["neutral", "happy", "angry", "sad"] {
         let tg = dir.path().join(e).join("utt001.TextGrid");
-        let (_, a) = alignment::parse(&std::fs::read(&tg).unwrap()).unwrap();
+        let (_, a) = expressd::formats::parse_alignment(&std::fs::read(&tg).unwrap()).unwrap();
         assert!(a.tier("words").is_some() && a.tier("phones").is_some());
         let expr = dir.path().join(e).join("utt001.expression.csv");
         assert_eq!(expr.exists(), e != "neutral");

@@ -66,14 +66,29 @@ fn py_check(path: &std::path::Path, take: &Take, frames: usize) {
     assert!(out.status.success());
 }
 
-fn start_recorder(port: u16, out: &std::path::Path) -> std::process::Child {
-    Command::new(env!("CARGO_BIN_EXE_expressd"))
-        .args(["record", "--listen", &format!("127.0.0.1:{port}"), "-o"])
+/// `expressd record` on a port of its own choosing, once it says it is recording (its first
+/// line: "expressd: recording 127.0.0.1:PORT to ..."); its port. The rest of what it says is
+/// read until it exits.
+fn start_recorder(out: &std::path::Path, extra: &[&str]) -> (std::process::Child, u16) {
+    use std::io::BufRead;
+    let mut rec = Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .args(["record", "--listen", "127.0.0.1:0", "-o"])
         .arg(out)
+        .args(extra)
         .stdout(Stdio::null())
-        .stderr(Stdio::null())
+        .stderr(Stdio::piped())
         .spawn()
-        .unwrap()
+        .unwrap();
+    let mut err = std::io::BufReader::new(rec.stderr.take().unwrap());
+    let mut first = String::new();
+    err.read_line(&mut first).unwrap();
+    let port = first
+        .strip_prefix("expressd: recording 127.0.0.1:")
+        .and_then(|r| r.split(' ').next())
+        .and_then(|p| p.parse().ok())
+        .unwrap_or_else(|| panic!("not the recorder's first line: {first:?}"));
+    std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
+    (rec, port)
 }
 
 fn replay(path: &std::path::Path, port: u16, speed: &str) -> std::process::Child {
@@ -94,14 +109,8 @@ fn a_clean_stop_keeps_a_long_take_whole_and_kill_9_keeps_all_but_the_last_second
     expressd::formats::write_c3d_file(&src, &take).unwrap();
 
     // Clean stop, past 65,535 frames.
-    let port = std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let out = dir.path().join("clean.c3d");
-    let mut rec = start_recorder(port, &out);
-    std::thread::sleep(Duration::from_millis(300));
+    let (mut rec, port) = start_recorder(&out, &[]);
     assert!(replay(&src, port, "40").wait().unwrap().success());
     std::thread::sleep(Duration::from_millis(300));
     Command::new("kill")
@@ -126,8 +135,7 @@ fn a_clean_stop_keeps_a_long_take_whole_and_kill_9_keeps_all_but_the_last_second
 
     // kill -9 mid-take.
     let out = dir.path().join("killed.c3d");
-    let mut rec = start_recorder(port, &out);
-    std::thread::sleep(Duration::from_millis(300));
+    let (mut rec, port) = start_recorder(&out, &[]);
     let mut player = replay(&src, port, "10");
     let t0 = Instant::now();
     std::thread::sleep(Duration::from_millis(2500));
@@ -160,27 +168,8 @@ fn natnet_input_records_too() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src.c3d");
     expressd::formats::write_c3d_file(&src, &take).unwrap();
-    let port = std::net::UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
     let out = dir.path().join("natnet.c3d");
-    let mut rec = Command::new(env!("CARGO_BIN_EXE_expressd"))
-        .args([
-            "record",
-            "--format",
-            "natnet",
-            "--listen",
-            &format!("127.0.0.1:{port}"),
-            "-o",
-        ])
-        .arg(&out)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    let (mut rec, port) = start_recorder(&out, &["--format", "natnet"]);
     let ok = Command::new(env!("CARGO_BIN_EXE_expressd"))
         .arg("replay")
         .arg(&src)

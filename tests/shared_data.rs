@@ -5,7 +5,7 @@
 
 mod common;
 
-use expressd::formats::{alignment, c3d, TierKind};
+use expressd::formats::{c3d, TierKind};
 use serde_json::Value;
 
 fn close(a: f64, b: f64, tol: f64) -> bool {
@@ -265,7 +265,8 @@ fn every_alignment_matches_expected() {
     let expected = common::json(&root.join("EXPECTED.json"));
     for (name, want) in expected.as_object().unwrap() {
         let bytes = std::fs::read(root.join(name)).unwrap();
-        let (_, a) = alignment::parse(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (_, a) =
+            expressd::formats::parse_alignment(&bytes).unwrap_or_else(|e| panic!("{name}: {e}"));
         let check = |entries: &[expressd::formats::Segment], want: &Value, point: bool| {
             let want = want.as_array().unwrap();
             assert_eq!(entries.len(), want.len(), "{name}: entry count");

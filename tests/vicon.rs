@@ -213,11 +213,11 @@ mod served {
         let addr = l.local_addr().unwrap();
         let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
         let mut cfg = Config::default();
-        cfg.input.bind = "127.0.0.1:0".into();
-        cfg.input.format = "vicon".into();
-        cfg.input.server = addr.to_string();
-        cfg.control.listen = String::new();
-        cfg.output.targets = vec![osc.local_addr().unwrap().to_string()];
+        cfg.input.bind = "127.0.0.1:0".parse().unwrap();
+        cfg.input.format = expressd::live::config::InputFormat::Vicon;
+        cfg.input.server = Some(addr.to_string());
+        cfg.control.listen = None;
+        cfg.output.targets = vec![osc.local_addr().unwrap()];
         let d = super::common::Daemon::start(cfg, Some((None, rig))).unwrap();
         // The server goes away after 100 frames and comes back: the daemon reconnects.
         let tk = t.clone();
@@ -291,24 +291,19 @@ mod passive {
         let take = expressd::formats::read_c3d_file(&dir.path().join("sad/utt001.c3d"))
             .unwrap()
             .take;
-        let port = std::net::UdpSocket::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
         let group = Ipv4Addr::new(239, 0, 0, 1);
         let mut cfg = Config::default();
-        cfg.input.format = "vicon".into();
-        cfg.input.server = String::new();
+        cfg.input.format = expressd::live::config::InputFormat::Vicon;
+        cfg.input.server = None;
         if multicast {
-            cfg.input.bind = format!("0.0.0.0:{port}");
-            cfg.input.multicast = group.to_string();
-            cfg.input.interface = "127.0.0.1".into();
+            cfg.input.bind = "0.0.0.0:0".parse().unwrap();
+            cfg.input.multicast = Some(group);
+            cfg.input.interface = Ipv4Addr::LOCALHOST;
         } else {
-            cfg.input.bind = format!("127.0.0.1:{port}");
+            cfg.input.bind = "127.0.0.1:0".parse().unwrap();
         }
-        cfg.control.listen = String::new();
-        cfg.output.targets = vec!["127.0.0.1:9".into()];
+        cfg.control.listen = None;
+        cfg.output.targets = vec!["127.0.0.1:9".parse().unwrap()];
         let d = match super::common::Daemon::start(cfg, Some((None, rig))) {
             Ok(d) => d,
             Err(e) => {
@@ -325,7 +320,7 @@ mod passive {
             } else {
                 Ipv4Addr::LOCALHOST
             },
-            port,
+            d.bound.input.port(),
         ));
         let wants = OFFERED.iter().copied().collect();
         for f in 0..take.frames() {

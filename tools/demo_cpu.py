@@ -7,6 +7,7 @@ stream (no frames out in its closing line) or used 5% or more of one core.
 usage: tools/demo_cpu.py [PATH-TO-EXPRESSD]   (default: target/release/expressd, built first)
 """
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -34,7 +35,7 @@ def main(argv):
     c0, t0 = cpu_s(p.pid), time.monotonic()
     time.sleep(20)
     c1, t1 = cpu_s(p.pid), time.monotonic()
-    p.terminate()
+    p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=30)
     share = 100 * (c1 - c0) / (t1 - t0)
     print(f"demo: {share:.2f}% of one core over {t1 - t0:.1f} s")

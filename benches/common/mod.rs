@@ -205,7 +205,11 @@ pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> ((f64, f64, f64)
         } else {
             expressd::live::realtime::sleep_until(deadline);
         }
-        woke.push(Instant::now().saturating_duration_since(deadline).as_nanos() as u64);
+        woke.push(
+            Instant::now()
+                .saturating_duration_since(deadline)
+                .as_nanos() as u64,
+        );
         let c0 = thread_cpu_ns();
         sink += fixed_work(std::hint::black_box(rounds), &mut buf);
         v.push(thread_cpu_ns() - c0);

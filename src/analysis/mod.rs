@@ -291,7 +291,7 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
             )
         })?;
         let bytes = std::fs::read(&ap).map_err(|e| Error::read(&ap, e))?;
-        let (fmt, al) = alignment::parse(&bytes).map_err(|e| e.in_file(&ap))?;
+        let (fmt, al) = crate::formats::parse_alignment(&bytes).map_err(|e| e.in_file(&ap))?;
         let tier = if matches!(
             fmt,
             alignment::AlignmentFormat::HtkLab
@@ -375,7 +375,7 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         reference_labels.ok_or_else(|| Error::Usage("empty corpus".into()))?;
 
     // --- Stable markers and their reference.
-    let rig = load_rig_reference(&dir.join("rig.json"));
+    let rig = load_rig_reference(&dir.join("rig.json"), &mut summary.warnings);
     let stable: Vec<String> = match (&opts.stable, &rig) {
         (Some(s), _) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
         (None, Some((sl, _))) if sl.iter().all(|l| labels.contains(l)) => sl.clone(),
@@ -748,36 +748,35 @@ fn first_visible(take: &Take, idx: &[usize]) -> Option<Vec<[f32; 3]>> {
     })
 }
 
-/// The rig beside a corpus, if any: its stable markers and their neutral positions by label.
-fn load_rig_reference(path: &Path) -> Option<(Vec<String>, Vec<[f32; 3]>)> {
-    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).ok()?).ok()?;
-    let markers: Vec<String> = v["markers"]
-        .as_array()?
-        .iter()
-        .filter_map(|x| x.as_str().map(String::from))
-        .collect();
-    let neutral: Vec<f64> = v["neutral"]
-        .as_array()?
-        .iter()
-        .filter_map(|x| x.as_f64())
-        .collect();
-    if neutral.len() != markers.len() * 3 {
+/// The rig beside a corpus, if any: its stable markers and their neutral positions by label. A
+/// rig.json that cannot be read is named in `warnings`, and the stable markers and their
+/// reference then come from the takes.
+fn load_rig_reference(
+    path: &Path,
+    warnings: &mut Vec<String>,
+) -> Option<(Vec<String>, Vec<[f32; 3]>)> {
+    if !path.exists() {
         return None;
     }
-    let stable: Vec<String> = v["stable_markers"]
-        .as_array()?
+    let rig = match crate::rig::Rig::load(path) {
+        Ok(r) => r,
+        Err(e) => {
+            warnings.push(format!(
+                "{e}; the stable markers and their reference come from the takes instead"
+            ));
+            return None;
+        }
+    };
+    let by_label: Vec<[f32; 3]> = rig
+        .stable_markers
         .iter()
-        .filter_map(|x| x.as_str().map(String::from))
-        .collect();
-    let pos: Vec<[f32; 3]> = neutral
-        .chunks_exact(3)
-        .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
-        .collect();
-    let by_label: Vec<[f32; 3]> = stable
-        .iter()
-        .map(|l| markers.iter().position(|m| m == l).map(|i| pos[i]))
+        .map(|l| {
+            let i = rig.markers.iter().position(|m| m == l)?;
+            let p = &rig.neutral[3 * i..3 * i + 3];
+            Some([p[0] as f32, p[1] as f32, p[2] as f32])
+        })
         .collect::<Option<_>>()?;
-    Some((stable, by_label))
+    Some((rig.stable_markers, by_label))
 }
 
 /// Frames either side of a squeezed-out pause over which PIEMS are bridged.

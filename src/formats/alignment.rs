@@ -133,40 +133,9 @@ pub fn decode_text(bytes: &[u8]) -> Result<String, ParseError> {
     })
 }
 
-/// Reads any supported alignment file: a TextGrid or an HTK label file. An MLF yields its first
-/// entry; use [`crate::formats::htk::parse_mlf`] for all of them.
-pub fn parse(bytes: &[u8]) -> Result<(AlignmentFormat, Alignment), ParseError> {
-    let text = decode_text(bytes)?;
-    let head = text.trim_start();
-    if head.starts_with("File type") {
-        crate::formats::textgrid::parse_str(&text)
-    } else if head.starts_with("#!MLF!#") {
-        let mut all = crate::formats::htk::parse_mlf_str(&text)?;
-        if all.is_empty() {
-            return Err(ParseError::new(
-                "",
-                "master label file holds no label entries",
-            ));
-        }
-        Ok((AlignmentFormat::HtkMlf, all.swap_remove(0).1))
-    } else if let Some(body) = xlabel_body(&text) {
-        Ok((AlignmentFormat::Xlabel, parse_xlabel(&text, body)?))
-    } else if head.lines().next().is_some_and(|l| l.contains(',')) {
-        Err(ParseError::new(
-            "line 1",
-            "comma-separated values (a CSV file, such as an intensity curve), not an alignment",
-        ))
-    } else {
-        Ok((
-            AlignmentFormat::HtkLab,
-            crate::formats::htk::parse_lab_str(&text)?,
-        ))
-    }
-}
-
 /// Where an xlabel file's segments start (the line after its `#` header end), if it is one:
 /// a `#` line within the first 32 lines, after header lines such as `separator ;`.
-fn xlabel_body(text: &str) -> Option<usize> {
+pub(crate) fn xlabel_body(text: &str) -> Option<usize> {
     let mut header = false;
     for (i, line) in text.lines().enumerate().take(32) {
         let l = line.trim();
@@ -186,7 +155,7 @@ fn xlabel_body(text: &str) -> Option<usize> {
 
 /// Parses xlabel segments: `end_time colour label`; each starts where the previous ended (the
 /// first at 0).
-fn parse_xlabel(text: &str, body: usize) -> Result<Alignment, ParseError> {
+pub(crate) fn parse_xlabel(text: &str, body: usize) -> Result<Alignment, ParseError> {
     let mut entries = Vec::new();
     let mut prev = 0.0f64;
     for (i, line) in text.lines().enumerate().skip(body) {

@@ -30,12 +30,20 @@ pub fn assets(progress: bool) -> Result<(Model, Rig)> {
         return Ok((m, r));
     }
     if progress {
-        eprintln!(
-            "expressd: building the built-in model from the synthetic performer in {} (once)",
+        tracing::info!(
+            "building the built-in model from the synthetic performer in {} (once)",
             dir.display()
         );
     }
-    let corpus = dir.join("corpus");
+    // Built in a folder of this process's own and renamed into place when complete, so two
+    // daemons starting at once never read a half-written cache: the second rename finds the
+    // first one's cache there and keeps it.
+    let name = dir
+        .file_name()
+        .map_or_else(Default::default, |n| n.to_string_lossy().to_string());
+    let tmp = dir.with_file_name(format!("{name}.{}.building", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let corpus = tmp.join("corpus");
     std::fs::create_dir_all(&corpus).map_err(|e| Error::write(&corpus, e))?;
     crate::performer::write_corpus_with(&corpus, UTTERANCES, SEED, progress, false)?;
     let a = crate::analysis::analyze(
@@ -45,7 +53,21 @@ pub fn assets(progress: bool) -> Result<(Model, Rig)> {
             ..Default::default()
         },
     )?;
-    a.model.save(&model_path)?;
+    a.model.save(&tmp.join("model.json"))?;
+    if std::fs::rename(&tmp, &dir).is_err() {
+        match (Model::load(&model_path), Rig::load(&rig_path)) {
+            // Another process finished first: its cache is the same.
+            (Ok(m), Ok(r)) => {
+                let _ = std::fs::remove_dir_all(&tmp);
+                return Ok((m, r));
+            }
+            // A damaged cache from before: replaced.
+            _ => {
+                let _ = std::fs::remove_dir_all(&dir);
+                std::fs::rename(&tmp, &dir).map_err(|e| Error::write(&dir, e))?;
+            }
+        }
+    }
     Ok((a.model, Rig::load(&rig_path)?))
 }
 

@@ -2,9 +2,128 @@
 //! Unknown keys are errors, so a typo never silently falls back to a default.
 
 use crate::error::{Error, Result};
+use crate::rig::naming::Preset;
 use serde::{Deserialize, Serialize};
-use std::net::SocketAddr;
+use std::net::{Ipv4Addr, SocketAddr};
 use std::path::{Path, PathBuf};
+
+/// The wire format of the marker input (`input.format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InputFormat {
+    /// MKF1 frames and MKD1 descriptions (SPEC section 7).
+    Mkf1,
+    /// OptiTrack NatNet frames of data.
+    Natnet,
+    /// Vicon DataStream, from a server (`input.server`) or its UDP re-send.
+    Vicon,
+}
+
+impl std::fmt::Display for InputFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            InputFormat::Mkf1 => "mkf1",
+            InputFormat::Natnet => "natnet",
+            InputFormat::Vicon => "vicon",
+        })
+    }
+}
+
+/// The OSC output's messages (`output.profile`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Profile {
+    /// VMC: `/VMC/Ext/Blend/Val` per shape, Apply last (SPEC section 7).
+    Vmc,
+    /// One message per frame with every weight.
+    Compact,
+}
+
+impl std::fmt::Display for Profile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Profile::Vmc => "vmc",
+            Profile::Compact => "compact",
+        })
+    }
+}
+
+/// The incoming coordinates' up axis (`input.up_axis`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum UpAxis {
+    /// Y up (Motive's default): turned to Z up.
+    Y,
+    /// Z up: as is.
+    Z,
+}
+
+/// A value written as text, where `""` means none (the files say `labels = ""`).
+mod text_or_none {
+    use serde::{de::Error, Deserialize, Deserializer, Serializer};
+    pub fn deserialize<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+    where
+        D: Deserializer<'de>,
+        T: std::str::FromStr,
+        T::Err: std::fmt::Display,
+    {
+        let s = String::deserialize(d)?;
+        if s.is_empty() {
+            return Ok(None);
+        }
+        s.parse()
+            .map(Some)
+            .map_err(|e| D::Error::custom(format!("{s:?}: {e}")))
+    }
+    pub fn serialize<S: Serializer, T: std::fmt::Display>(
+        v: &Option<T>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        match v {
+            Some(v) => s.collect_str(v),
+            None => s.serialize_str(""),
+        }
+    }
+}
+
+/// A path, where `""` means none.
+mod path_or_none {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use std::path::PathBuf;
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<PathBuf>, D::Error> {
+        let s = String::deserialize(d)?;
+        Ok((!s.is_empty()).then(|| PathBuf::from(s)))
+    }
+    pub fn serialize<S: Serializer>(v: &Option<PathBuf>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(
+            &v.as_deref()
+                .map_or(String::new(), |p| p.to_string_lossy().to_string()),
+        )
+    }
+}
+
+/// A number from 0, where `-1` means none (the files say `synth_cpu = -1`).
+mod minus_one_none {
+    use serde::{de::Error, Deserialize, Deserializer, Serializer};
+    pub fn deserialize<'de, D, T>(d: D) -> Result<Option<T>, D::Error>
+    where
+        D: Deserializer<'de>,
+        T: TryFrom<i64>,
+    {
+        match i64::deserialize(d)? {
+            -1 => Ok(None),
+            v => T::try_from(v)
+                .map(Some)
+                .map_err(|_| D::Error::custom(format!("{v}: use -1 (none) or a number from 0"))),
+        }
+    }
+    pub fn serialize<S: Serializer, T: Copy + Into<i64>>(
+        v: &Option<T>,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        s.serialize_i64(v.map_or(-1, Into::into))
+    }
+}
 
 /// The whole configuration.
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
@@ -37,49 +156,55 @@ pub struct Config {
 #[serde(deny_unknown_fields, default)]
 pub struct Input {
     /// UDP address to receive marker frames on.
-    pub bind: String,
-    /// Wire format: "mkf1".
-    pub format: String,
+    pub bind: SocketAddr,
+    /// Wire format.
+    pub format: InputFormat,
     /// Source addresses allowed to send (IP, or IP:port); empty = any.
     pub allow: Vec<String>,
-    /// File of marker labels (one per line) in frame order; empty = take them from MKD1.
-    pub labels: String,
-    /// Stream id to follow; -1 = the first one heard.
-    pub stream_id: i64,
+    /// File of marker labels (one per line) in frame order; none = take them from MKD1.
+    #[serde(with = "path_or_none")]
+    pub labels: Option<PathBuf>,
+    /// Stream id to follow; none (-1) = the first one heard.
+    #[serde(with = "minus_one_none")]
+    pub stream_id: Option<u32>,
     /// NatNet version of the frames until the server's info message says otherwise ("3.0").
     pub natnet_version: String,
     /// NatNet marker table: lines `model_id,marker_id,label`; empty = model 1, marker k is the
     /// rig's k-th marker (as `expressd replay --format natnet` sends).
-    pub natnet_map: String,
-    /// Up axis of the incoming coordinates: "z" (as is) or "y" (Motive's default; turned to Z-up).
-    pub up_axis: String,
-    /// Multicast group to join (e.g. "239.255.42.99"); empty = unicast.
-    pub multicast: String,
+    #[serde(with = "path_or_none")]
+    pub natnet_map: Option<PathBuf>,
+    /// Up axis of the incoming coordinates.
+    pub up_axis: UpAxis,
+    /// Multicast group to join (e.g. "239.255.42.99"); none = unicast.
+    #[serde(with = "text_or_none")]
+    pub multicast: Option<Ipv4Addr>,
     /// Interface address to join the group on.
-    pub interface: String,
-    /// Vicon DataStream server (format "vicon"), e.g. "192.168.1.10:801"; empty = listen
+    pub interface: Ipv4Addr,
+    /// Vicon DataStream server (format "vicon"), e.g. "192.168.1.10:801"; none = listen
     /// passively on `bind` (and `multicast`) for the server's UDP re-send.
-    pub server: String,
-    /// Vicon marker table: lines `subject,marker,label`; empty = a marker whose name is a rig
+    #[serde(with = "text_or_none")]
+    pub server: Option<String>,
+    /// Vicon marker table: lines `subject,marker,label`; none = a marker whose name is a rig
     /// label is that marker.
-    pub vicon_map: String,
+    #[serde(with = "path_or_none")]
+    pub vicon_map: Option<PathBuf>,
 }
 
 impl Default for Input {
     fn default() -> Self {
         Input {
-            bind: "127.0.0.1:9763".into(),
-            format: "mkf1".into(),
+            bind: SocketAddr::from(([127, 0, 0, 1], 9763)),
+            format: InputFormat::Mkf1,
             allow: Vec::new(),
-            labels: String::new(),
-            stream_id: -1,
+            labels: None,
+            stream_id: None,
             natnet_version: "3.0".into(),
-            natnet_map: String::new(),
-            up_axis: "z".into(),
-            multicast: String::new(),
-            interface: "0.0.0.0".into(),
-            server: "127.0.0.1:801".into(),
-            vicon_map: String::new(),
+            natnet_map: None,
+            up_axis: UpAxis::Z,
+            multicast: None,
+            interface: Ipv4Addr::UNSPECIFIED,
+            server: Some("127.0.0.1:801".into()),
+            vicon_map: None,
         }
     }
 }
@@ -116,16 +241,18 @@ impl Default for Resample {
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct ModelCfg {
-    /// Model file; empty = the built-in model (from the synthetic performer).
-    pub path: String,
+    /// Model file; none = the built-in model (from the synthetic performer).
+    #[serde(with = "path_or_none")]
+    pub path: Option<PathBuf>,
 }
 
 /// `[rig]`
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct RigCfg {
-    /// Rig file; empty = the built-in rig (the synthetic performer's).
-    pub path: String,
+    /// Rig file; none = the built-in rig (the synthetic performer's).
+    #[serde(with = "path_or_none")]
+    pub path: Option<PathBuf>,
 }
 
 /// `[expression]`
@@ -154,8 +281,9 @@ impl Default for Expression {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Fader {
-    /// Serial device (e.g. /dev/ttyACM0); empty = no fader.
-    pub device: String,
+    /// Serial device (e.g. /dev/ttyACM0); none = no fader.
+    #[serde(with = "path_or_none")]
+    pub device: Option<PathBuf>,
     /// Baud rate.
     pub baud: u32,
     /// Raw value read as intensity 0.
@@ -169,7 +297,7 @@ pub struct Fader {
 impl Default for Fader {
     fn default() -> Self {
         Fader {
-            device: String::new(),
+            device: None,
             baud: 115_200,
             raw_min: 0.0,
             raw_max: 1023.0,
@@ -182,14 +310,15 @@ impl Default for Fader {
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Control {
-    /// UDP address for OSC control; empty = none.
-    pub listen: String,
+    /// UDP address for OSC control; none = no OSC control.
+    #[serde(with = "text_or_none")]
+    pub listen: Option<SocketAddr>,
 }
 
 impl Default for Control {
     fn default() -> Self {
         Control {
-            listen: "127.0.0.1:39541".into(),
+            listen: Some(SocketAddr::from(([127, 0, 0, 1], 39541))),
         }
     }
 }
@@ -199,15 +328,16 @@ impl Default for Control {
 #[serde(deny_unknown_fields, default)]
 pub struct Output {
     /// OSC destinations.
-    pub targets: Vec<String>,
-    /// "vmc" or "compact".
-    pub profile: String,
+    pub targets: Vec<SocketAddr>,
+    /// The messages sent.
+    pub profile: Profile,
     /// Output rate, Hz: 120, 60 or 30.
     pub rate_hz: f64,
-    /// Shape names: "arkit", "unreal" or "raw".
-    pub naming: String,
-    /// Rename table (lines `shape,name`); empty = none.
-    pub rename: String,
+    /// Shape names.
+    pub naming: Preset,
+    /// Rename table (lines `shape,name`); none = no renames.
+    #[serde(with = "path_or_none")]
+    pub rename: Option<PathBuf>,
     /// Bundle each frame's messages (split so no datagram exceeds `max_datagram`).
     pub bundle: bool,
     /// Largest datagram sent, bytes.
@@ -219,11 +349,11 @@ pub struct Output {
 impl Default for Output {
     fn default() -> Self {
         Output {
-            targets: vec!["127.0.0.1:39539".into()],
-            profile: "vmc".into(),
+            targets: vec![SocketAddr::from(([127, 0, 0, 1], 39539))],
+            profile: Profile::Vmc,
             rate_hz: 60.0,
-            naming: "arkit".into(),
-            rename: String::new(),
+            naming: Preset::Arkit,
+            rename: None,
             bundle: true,
             max_datagram: 1472,
             head_pose: true,
@@ -254,9 +384,11 @@ pub struct Realtime {
     /// Hold the kernel's PM QoS request `/dev/cpu_dma_latency` at this many microseconds while
     /// the daemon runs, keeping processors out of idle states slower to leave (-1 = leave the
     /// system's setting alone).
-    pub cpu_dma_latency_us: i64,
-    /// Pin the synthesis thread to this processor (-1 = wherever the scheduler puts it).
-    pub synth_cpu: i64,
+    #[serde(with = "minus_one_none")]
+    pub cpu_dma_latency_us: Option<u32>,
+    /// Pin the synthesis thread to this processor (none, -1 = wherever the scheduler puts it).
+    #[serde(with = "minus_one_none")]
+    pub synth_cpu: Option<u32>,
     /// How the synthesis thread waits between ticks: "sleep" (the default), or "spin" (while
     /// frames arrive it polls the clock, so its processor never idles; costs that processor's
     /// whole time during a performance; only with `synth_cpu` set, for an isolated processor).
@@ -266,8 +398,8 @@ pub struct Realtime {
 impl Default for Realtime {
     fn default() -> Self {
         Realtime {
-            cpu_dma_latency_us: -1,
-            synth_cpu: -1,
+            cpu_dma_latency_us: None,
+            synth_cpu: None,
             wait: super::pipeline::Wait::Sleep,
         }
     }
@@ -301,29 +433,10 @@ impl Config {
     /// Checks values; `(key, what is wrong)`.
     pub fn validate(&self) -> std::result::Result<(), (String, String)> {
         let err = |k: &str, w: String| Err((k.to_string(), w));
-        if self.input.bind.parse::<SocketAddr>().is_err() {
-            return err(
-                "input.bind",
-                format!("{:?} is not an address:port", self.input.bind),
-            );
-        }
-        if !["mkf1", "natnet", "vicon"].contains(&self.input.format.as_str()) {
-            return err(
-                "input.format",
-                format!(
-                    "{:?}: use \"mkf1\", \"natnet\" or \"vicon\"",
-                    self.input.format
-                ),
-            );
-        }
-        if self.input.format == "vicon"
-            && !self.input.server.is_empty()
-            && std::net::ToSocketAddrs::to_socket_addrs(&self.input.server).is_err()
-        {
-            return err(
-                "input.server",
-                format!("{:?} is not host:port", self.input.server),
-            );
+        if let (InputFormat::Vicon, Some(server)) = (self.input.format, &self.input.server) {
+            if std::net::ToSocketAddrs::to_socket_addrs(server).is_err() {
+                return err("input.server", format!("{server:?} is not host:port"));
+            }
         }
         if parse_version(&self.input.natnet_version).is_none() {
             return err(
@@ -334,26 +447,11 @@ impl Config {
                 ),
             );
         }
-        if self.input.up_axis != "y" && self.input.up_axis != "z" {
-            return err(
-                "input.up_axis",
-                format!("{:?}: use \"y\" or \"z\"", self.input.up_axis),
-            );
-        }
-        if !self.input.multicast.is_empty() {
-            match self.input.multicast.parse::<std::net::Ipv4Addr>() {
-                Ok(g) if g.is_multicast() => {}
-                _ => {
-                    return err(
-                        "input.multicast",
-                        format!("{:?} is not an IPv4 multicast group", self.input.multicast),
-                    )
-                }
-            }
-            if self.input.interface.parse::<std::net::Ipv4Addr>().is_err() {
+        if let Some(g) = self.input.multicast {
+            if !g.is_multicast() {
                 return err(
-                    "input.interface",
-                    format!("{:?} is not an IPv4 address", self.input.interface),
+                    "input.multicast",
+                    format!("{g} is not an IPv4 multicast group"),
                 );
             }
         }
@@ -392,17 +490,6 @@ impl Config {
         if o.targets.is_empty() {
             return err("output.targets", "no targets".into());
         }
-        for t in &o.targets {
-            if t.parse::<SocketAddr>().is_err() {
-                return err("output.targets", format!("{t:?} is not an address:port"));
-            }
-        }
-        if o.profile != "vmc" && o.profile != "compact" {
-            return err(
-                "output.profile",
-                format!("{:?}: use \"vmc\" or \"compact\"", o.profile),
-            );
-        }
         let step = r.rate_hz / o.rate_hz;
         if o.rate_hz.is_nan()
             || o.rate_hz <= 0.0
@@ -414,53 +501,35 @@ impl Config {
                 format!("{} must divide the synthesis rate {}", o.rate_hz, r.rate_hz),
             );
         }
-        if o.naming.parse::<crate::rig::naming::Preset>().is_err() {
-            return err(
-                "output.naming",
-                format!("{:?}: use arkit, unreal or raw", o.naming),
-            );
-        }
         if o.max_datagram < 64 {
             return err(
                 "output.max_datagram",
                 format!("{} is too small for one message", o.max_datagram),
             );
         }
-        if !self.control.listen.is_empty() && self.control.listen.parse::<SocketAddr>().is_err() {
-            return err(
-                "control.listen",
-                format!("{:?} is not an address:port", self.control.listen),
-            );
-        }
-        if !self.fader.device.is_empty()
+        if self.fader.device.is_some()
             && self.fader.raw_max.partial_cmp(&self.fader.raw_min)
                 != Some(std::cmp::Ordering::Greater)
         {
             return err("fader.raw_max", "must be above fader.raw_min".into());
         }
         let rt = &self.realtime;
-        if !(-1..=i32::MAX as i64).contains(&rt.cpu_dma_latency_us) {
+        if rt.cpu_dma_latency_us.is_some_and(|us| us > i32::MAX as u32) {
             return err(
                 "realtime.cpu_dma_latency_us",
-                format!(
-                    "{}: use -1 (leave alone) or microseconds from 0",
-                    rt.cpu_dma_latency_us
-                ),
+                "use -1 (leave alone) or microseconds from 0 up to 2^31".into(),
             );
         }
-        if rt.wait == super::pipeline::Wait::Spin && rt.synth_cpu < 0 {
+        if rt.wait == super::pipeline::Wait::Spin && rt.synth_cpu.is_none() {
             return err(
                 "realtime.wait",
                 "\"spin\" keeps a processor busy all the time frames flow: it is for an isolated processor, so set realtime.synth_cpu to one (else use \"sleep\")".into(),
             );
         }
-        if !(-1..1024).contains(&rt.synth_cpu) {
+        if rt.synth_cpu.is_some_and(|c| c >= 1024) {
             return err(
                 "realtime.synth_cpu",
-                format!(
-                    "{}: use -1 (any) or a processor number from 0",
-                    rt.synth_cpu
-                ),
+                "use -1 (any) or a processor number from 0 to 1023".into(),
             );
         }
         Ok(())
@@ -474,9 +543,11 @@ impl Config {
             ("rig.path", &self.rig.path),
             ("input.labels", &self.input.labels),
             ("output.rename", &self.output.rename),
+            ("input.natnet_map", &self.input.natnet_map),
+            ("input.vicon_map", &self.input.vicon_map),
         ] {
-            if !p.is_empty() {
-                v.push((k, PathBuf::from(p)));
+            if let Some(p) = p {
+                v.push((k, p.clone()));
             }
         }
         v
@@ -502,7 +573,9 @@ fn key_at(text: &str, at: usize) -> Option<String> {
         .rev()
         .find_map(|l| {
             let l = l.trim();
-            l.strip_prefix('[')?.strip_suffix(']').map(|s| s.trim_matches(['[', ']']))
+            l.strip_prefix('[')?
+                .strip_suffix(']')
+                .map(|s| s.trim_matches(['[', ']']))
         })
         .unwrap_or("");
     Some(if section.is_empty() {

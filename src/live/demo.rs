@@ -3,15 +3,22 @@
 //! and sends VMC OSC to `--osc` (127.0.0.1:39539 by default), printing its status line.
 
 use super::config::Config;
-use super::daemon::{serve, ServeOptions};
+use super::daemon::{serve, ServeOptions, Summary};
 use super::replay::{replay, ReplayOptions};
 use crate::error::{Error, Result};
+use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// Runs the demo for `seconds` (or until Ctrl-C when `None`).
-pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
+/// Runs the demo for `seconds`, or until `shutdown` completes (`main` gives it Ctrl-C), and
+/// returns what the daemon did.
+pub fn run(
+    seconds: Option<f64>,
+    expression: &str,
+    osc: &str,
+    shutdown: impl std::future::Future<Output = ()>,
+) -> Result<Summary> {
     let (model, rig) = super::builtin::assets(true)?;
     if !model.emotions.contains_key(expression) {
         return Err(Error::Usage(format!(
@@ -21,9 +28,11 @@ pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
     }
     let take = super::builtin::neutral_take()?;
     let mut cfg = Config::default();
-    cfg.input.bind = "127.0.0.1:0".into();
-    cfg.control.listen = "127.0.0.1:0".into();
-    cfg.output.targets = vec![osc.to_string()];
+    cfg.input.bind = SocketAddr::from(([127, 0, 0, 1], 0));
+    cfg.control.listen = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
+    cfg.output.targets = vec![osc
+        .parse()
+        .map_err(|_| Error::Usage(format!("--osc {osc:?} is not an address:port")))?];
     cfg.expression.emotion = expression.to_string();
     cfg.log.status_interval_s = 2.0;
     cfg.validate()
@@ -35,11 +44,11 @@ pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
     rt.block_on(async move {
         let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let opts = ServeOptions { signals: false, ready: Some(ready_tx), assets: Some((Some(model), rig)), status: true, ..Default::default() };
+        let opts = ServeOptions { ready: Some(ready_tx), assets: Some((Some(model), rig)), status: true, ..Default::default() };
         let daemon = tokio::spawn(serve(cfg, async { let _ = stop_rx.await; }, opts));
         let bound = ready_rx.await.map_err(|_| Error::Other("the daemon did not start".into()))?;
-        eprintln!(
-            "expressd demo: replaying {:.0} s of neutral speech ({} markers at {} Hz) into {}, adding {expression}, sending VMC OSC to {osc}; Ctrl-C stops",
+        tracing::info!(
+            "demo: replaying {:.0} s of neutral speech ({} markers at {} Hz) into {}, adding {expression}, sending VMC OSC to {osc}; Ctrl-C stops",
             take.duration_s(),
             take.markers(),
             take.rate_hz,
@@ -56,12 +65,11 @@ pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
         let control = bound.control.ok_or_else(|| Error::Other("no control socket".into()))?;
         let t0 = Instant::now();
         let deadline = seconds.map(|s| t0 + Duration::from_secs_f64(s));
-        let ctrl_c = tokio::signal::ctrl_c();
-        tokio::pin!(ctrl_c);
+        tokio::pin!(shutdown);
         let mut tick = tokio::time::interval(Duration::from_millis(50));
         loop {
             tokio::select! {
-                _ = &mut ctrl_c => break,
+                _ = &mut shutdown => break,
                 _ = tick.tick() => {
                     if deadline.is_some_and(|d| Instant::now() >= d) { break; }
                     let t = t0.elapsed().as_secs_f64();
@@ -74,11 +82,6 @@ pub fn run(seconds: Option<f64>, expression: &str, osc: &str) -> Result<()> {
         stop.store(true, Ordering::Relaxed);
         let _ = player.join();
         let _ = stop_tx.send(());
-        let s = daemon.await.map_err(|e| Error::Other(e.to_string()))??;
-        eprintln!(
-            "expressd demo: {} marker frames in, {} OSC frames out, {} dropped, {} malformed",
-            s.frames_in, s.frames_out, s.ring_drops, s.bad
-        );
-        Ok(())
+        daemon.await.map_err(|e| Error::Other(e.to_string()))?
     })
 }

@@ -180,8 +180,8 @@ pub fn run(
             Ok(p) => p,
             Err(e) => {
                 if !said_missing {
-                    eprintln!(
-                        "expressd: fader {}: {e}; holding the last value, retrying (said once)",
+                    tracing::info!(
+                        "fader {}: {e}; holding the last value, retrying (said once)",
                         cfg.device
                     );
                     said_missing = true;
@@ -191,8 +191,8 @@ pub fn run(
                 continue;
             }
         };
-        eprintln!(
-            "expressd: fader {} {} (its lines count from {SETTLE_S} s on)",
+        tracing::warn!(
+            "fader {} {} (its lines count from {SETTLE_S} s on)",
             cfg.device,
             if said_missing {
                 "is back, open"
@@ -221,8 +221,8 @@ pub fn run(
                     let name = name.as_deref().unwrap_or("");
                     if !unknown.iter().any(|u| u == name) && unknown.len() < 16 {
                         unknown.push(name.to_string());
-                        eprintln!(
-                            "expressd: fader {}: {name:?} is not an emotion of the model ({}); its lines are ignored (counted; said once)",
+                        tracing::warn!(
+                            "fader {}: {name:?} is not an emotion of the model ({}); its lines are ignored (counted; said once)",
                             cfg.device,
                             emotions.join(", ")
                         );
@@ -270,8 +270,8 @@ pub fn run(
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
                 Err(e) => {
-                    eprintln!(
-                        "expressd: fader {} unplugged ({e}); holding the last value, reopening",
+                    tracing::warn!(
+                        "fader {} unplugged ({e}); holding the last value, reopening",
                         cfg.device
                     );
                     said_missing = true;

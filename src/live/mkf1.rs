@@ -13,45 +13,7 @@ pub const HEADER_LEN: usize = 32;
 /// Flag: an f32 residual follows each xyz.
 pub const FLAG_RESIDUAL: u8 = 1;
 
-/// Why a datagram was rejected.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Reject {
-    /// Neither MKF1 nor MKD1.
-    Magic,
-    /// Shorter than its header, or its header's own length field.
-    Short,
-    /// A version this reader does not know.
-    Version,
-    /// Length is not header + count x (12 or 16).
-    Length,
-    /// More markers than the receiver holds.
-    TooMany,
-    /// Units other than mm (0) or m (1).
-    Units,
-    /// A coordinate is infinite (NaN is occlusion; infinity is an error).
-    NotFinite,
-    /// A description whose labels are not NUL-terminated UTF-8, or the wrong count.
-    Labels,
-    /// A frame whose marker count is not its marker set's label count.
-    Count,
-}
-
-impl Reject {
-    /// A short name for counters and logs.
-    pub fn name(self) -> &'static str {
-        match self {
-            Reject::Magic => "magic",
-            Reject::Short => "short",
-            Reject::Version => "version",
-            Reject::Length => "length",
-            Reject::TooMany => "too_many",
-            Reject::Units => "units",
-            Reject::NotFinite => "not_finite",
-            Reject::Labels => "labels",
-            Reject::Count => "marker_count",
-        }
-    }
-}
+pub use super::reject::Reject;
 
 /// Header of a decoded frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -1,31 +1,37 @@
 //! The live daemon (SPEC sections 7 and 8): marker frames in over UDP, resampled to 120 Hz,
 //! expression added on a real-time synthesis thread, blend-shape weights out over OSC.
 //!
-//! - [`mkf1`]: the MKF1/MKD1 wire format; [`natnet`]: OptiTrack NatNet frames; [`vicon`]:
+//! - [`mkf1`]: the MKF1/MKD1 wire format; [`reject`]: why an input datagram was refused; [`natnet`]: OptiTrack NatNet frames; [`vicon`]:
 //!   Vicon DataStream packets;
-//! - [`resample`]: any input rate onto the synthesis grid;
+//! - `resample`: any input rate onto the synthesis grid;
 //! - [`pipeline`]: the synthesis thread and its contract;
 //! - [`osc`]: VMC and compact OSC output, OSC control; [`fader`]: the serial fader;
 //! - [`config`]: the configuration file, `config/expressd.toml`;
-//! - [`daemon`]: `expressd serve`; [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
+//! - [`daemon`]: `expressd serve`, put together from its input (`ingest`), control and
+//!   reloads (`control`), OSC sender (`sender`) and status line (`status`); [`replay`]: `expressd replay`; [`demo`]: `expressd demo`;
 //!   [`record`]: `expressd record`; [`realtime`]: idle-state and processor requests;
 //! - [`builtin`]: the built-in model and rig.
 
 pub mod builtin;
 pub mod config;
+mod control;
 pub mod daemon;
 pub mod demo;
 pub mod fader;
+mod ingest;
 pub mod mkf1;
 pub mod natnet;
 pub mod osc;
 pub mod pipeline;
 pub mod realtime;
 pub mod record;
+pub mod reject;
 pub mod replay;
-pub mod resample;
-pub mod sequence;
+mod resample;
+mod sender;
+mod sequence;
 pub mod stats;
+mod status;
 pub mod vicon;
 pub mod vicon_server;
 
@@ -69,8 +75,8 @@ fn grow_receive_buffer(sock: &impl std::os::fd::AsRawFd, bytes: usize) -> usize 
 pub(crate) fn grow_input_buffer(sock: &impl std::os::fd::AsRawFd) {
     let granted = grow_receive_buffer(sock, INPUT_SOCKET_BUFFER);
     if granted < INPUT_SOCKET_BUFFER / 4 {
-        eprintln!(
-            "expressd: the input socket buffers {} KB (net.core.rmem_max); for streams of more than about 1,000 frames/s raise it, e.g. sysctl -w net.core.rmem_max={}",
+        tracing::warn!(
+            "the input socket buffers {} KB (net.core.rmem_max); for streams of more than about 1,000 frames/s raise it, e.g. sysctl -w net.core.rmem_max={}",
             granted / 1024,
             INPUT_SOCKET_BUFFER
         );

@@ -131,8 +131,7 @@ pub enum Command {
     Calibrate,
 }
 
-/// Timing of stalls (the default is config/expressd.toml's: 120 Hz, 10 ms delay, 250 ms hold,
-/// 500 ms ease, gaps bridged up to 100 ms).
+/// Timing of stalls (from `[resample]`; the default is config/expressd.toml's).
 #[derive(Debug, Clone, Copy)]
 pub struct Timing {
     /// Synthesis rate, Hz.
@@ -147,15 +146,21 @@ pub struct Timing {
     pub max_gap_s: f64,
 }
 
+impl From<&super::config::Resample> for Timing {
+    fn from(r: &super::config::Resample) -> Self {
+        Timing {
+            rate_hz: r.rate_hz,
+            delay_s: r.delay_ms * 1e-3,
+            hold_s: r.hold_ms * 1e-3,
+            ease_s: r.ease_ms * 1e-3,
+            max_gap_s: r.max_gap_ms * 1e-3,
+        }
+    }
+}
+
 impl Default for Timing {
     fn default() -> Self {
-        Timing {
-            rate_hz: 120.0,
-            delay_s: 0.010,
-            hold_s: 0.25,
-            ease_s: 0.5,
-            max_gap_s: 0.1,
-        }
+        (&super::config::Resample::default()).into()
     }
 }
 
@@ -643,5 +648,238 @@ mod tests {
         assert!(p.spinning(at + SPIN_QUIET / 2));
         assert!(!p.spinning(at + SPIN_QUIET + Duration::from_millis(1)));
         assert!(!Pacer::new(Wait::Sleep).spinning(at));
+    }
+
+    use super::super::resample::{ResampleParams, Resampler};
+    use crate::formats::Take;
+    use crate::model::Model;
+    use crate::rig::Rig;
+    use std::sync::OnceLock;
+
+    struct Assets {
+        _dir: tempfile::TempDir,
+        model: Model,
+        rig: Rig,
+        neutral: Take,
+    }
+
+    fn assets() -> &'static Assets {
+        static A: OnceLock<Assets> = OnceLock::new();
+        A.get_or_init(|| {
+            let dir = tempfile::tempdir().unwrap();
+            crate::performer::write_corpus_with(dir.path(), 12, 13, false, false).unwrap();
+            let model = crate::analysis::analyze(dir.path(), &Default::default())
+                .unwrap()
+                .model;
+            let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
+            let neutral = crate::formats::read_c3d_file(&dir.path().join("neutral/utt003.c3d"))
+                .unwrap()
+                .take;
+            Assets {
+                _dir: dir,
+                model,
+                rig,
+                neutral,
+            }
+        })
+    }
+
+    fn timing() -> Timing {
+        // No delay: the tests drive the core on the capture grid itself.
+        Timing {
+            delay_s: 0.0,
+            ..Timing::default()
+        }
+    }
+
+    /// Makes `f` frame `k` of the take on the exact 120 Hz grid; returns its time.
+    fn grid_frame(f: &mut InFrame, take: &Take, k: usize) -> f64 {
+        let t = k as f64 / 120.0;
+        f.recv_s = t;
+        f.capture_us = 0;
+        f.frame_number = k as u32;
+        f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
+        t
+    }
+
+    /// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
+    fn run_core(
+        core: &mut Core,
+        take: &Take,
+        mut on_tick: impl FnMut(usize, &mut Core),
+    ) -> Vec<Vec<f64>> {
+        let mut out = OutFrame::empty();
+        let mut res = Vec::new();
+        let mut f = InFrame::empty();
+        for k in 0..take.frames() {
+            let t = grid_frame(&mut f, take, k);
+            core.push(&f);
+            on_tick(k, core);
+            core.tick(k as u64, t, &mut out);
+            res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
+        }
+        res
+    }
+
+    #[test]
+    fn intensity_zero_gives_the_neutral_solve_and_commands_act_on_the_next_frame() {
+        let a = assets();
+        let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
+        let live = run_core(&mut core, &a.neutral, |_, _| {});
+        // The offline solve of the same stream as the resampler delivers it (short gaps bridged).
+        let mut r = Resampler::new(a.neutral.markers(), ResampleParams { max_gap_s: 0.1 });
+        let mut bridged = a.neutral.clone();
+        for k in 0..a.neutral.frames() {
+            r.push(k as f64 / 120.0, a.neutral.frame(k));
+            r.sample(k as f64 / 120.0, bridged.frame_mut(k));
+        }
+        let (offline, _) =
+            crate::rig::solve::solve_take(&a.rig, &bridged, Default::default()).unwrap();
+        for (f, (x, y)) in live.iter().zip(&offline).enumerate() {
+            for (p, q) in x.iter().zip(y) {
+                assert!((p - q).abs() < 1e-5, "frame {f}: live {p} vs offline {q}");
+            }
+        }
+        // An intensity change applies from the very next tick.
+        let mut core = Core::new(&a.rig, Some(&a.model), "happy", 0.0, 1, timing()).unwrap();
+        let smile = a
+            .rig
+            .shapes
+            .iter()
+            .position(|s| s == "mouthSmileLeft")
+            .unwrap();
+        let w = run_core(&mut core, &a.neutral, |k, c| {
+            if k == 100 {
+                c.command(Command::Intensity(1.0));
+            }
+        });
+        assert!((w[99][smile] - offline[99][smile]).abs() < 1e-5);
+        assert!(
+            w[100][smile] > offline[100][smile] + 0.1,
+            "frame 100 smiles {} (neutral {})",
+            w[100][smile],
+            offline[100][smile]
+        );
+        for f in &w {
+            assert!(f.iter().all(|v| (0.0..=1.0).contains(v)));
+        }
+    }
+
+    #[test]
+    fn a_stalled_stream_holds_then_eases_to_neutral_and_resumes() {
+        let a = assets();
+        let mut core = Core::new(&a.rig, Some(&a.model), "angry", 1.0, 1, timing()).unwrap();
+        let mut out = OutFrame::empty();
+        let mut f = InFrame::empty();
+        let take = &a.neutral;
+        let brow = a
+            .rig
+            .shapes
+            .iter()
+            .position(|s| s == "browDownLeft")
+            .unwrap();
+        let mut k = 0u64;
+        let mut feed = |core: &mut Core, frame: usize, t: f64| {
+            f.recv_s = t;
+            f.frame_number = frame as u32;
+            f.xyz[..take.markers() * 3].copy_from_slice(take.frame(frame % take.frames()));
+            core.push(&f);
+        };
+        for i in 0..120 {
+            feed(&mut core, i, i as f64 / 120.0);
+            core.tick(k, i as f64 / 120.0, &mut out);
+            k += 1;
+        }
+        let live = out.weights[brow];
+        assert!(live > 0.2);
+        // No input for 1.5 s: held for 0.25 s, then eased out over 0.5 s.
+        let mut seen = Vec::new();
+        for i in 120..300 {
+            core.tick(k, i as f64 / 120.0, &mut out);
+            k += 1;
+            seen.push((out.state, out.weights[brow]));
+        }
+        assert_eq!(seen[10].0, State::Stalled);
+        assert!((seen[10].1 - live).abs() < 0.05, "held");
+        assert_eq!(seen.last().unwrap().0, State::Neutral);
+        assert!(seen.last().unwrap().1.abs() < 1e-6, "eased to neutral");
+        let steps: f32 = seen
+            .windows(2)
+            .map(|w| (w[1].1 - w[0].1).abs())
+            .fold(0.0, f32::max);
+        assert!(steps < 0.05, "easing jumps by {steps}");
+        // Frames return: live again, easing back in without a jump.
+        let mut back = Vec::new();
+        for i in 300..420 {
+            feed(&mut core, i, i as f64 / 120.0);
+            core.tick(k, i as f64 / 120.0, &mut out);
+            k += 1;
+            back.push((out.state, out.weights[brow]));
+        }
+        assert_eq!(back.last().unwrap().0, State::Live);
+        assert!(back.last().unwrap().1 > 0.2);
+        let steps: f32 = back
+            .windows(2)
+            .map(|w| (w[1].1 - w[0].1).abs())
+            .fold(0.0, f32::max);
+        assert!(steps < 0.1, "resuming jumps by {steps}");
+    }
+
+    #[test]
+    fn the_facial_capture_resamples_from_60_to_120_hz() {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/data/facial/AnimFace_JawMoCap.c3d");
+        if !p.exists() {
+            assert!(
+                std::env::var_os("EXPRESSD_REQUIRE_SHARED_DATA").is_none(),
+                "{} is missing",
+                p.display()
+            );
+            eprintln!("skipped: {} is missing", p.display());
+            return;
+        }
+        let take = crate::formats::read_c3d_file(&p).unwrap().take;
+        assert_eq!(take.rate_hz, 60.0);
+        let mut r = Resampler::new(take.markers(), ResampleParams::default());
+        let mut out = vec![0f32; take.markers() * 3];
+        let mut next = 0;
+        let (mut shared, mut between) = (0, 0);
+        for k in 0..2 * take.frames() - 2 {
+            let t = k as f64 / 120.0;
+            // Frames arrive as their capture time passes.
+            while next < take.frames() && next as f64 / 60.0 <= t + 1e-9 {
+                r.push(next as f64 / 60.0, take.frame(next));
+                next += 1;
+            }
+            // One frame of delay behind the newest, as the daemon runs.
+            let ts = t - 1.0 / 60.0;
+            if ts < 0.0 {
+                continue;
+            }
+            r.sample(ts, &mut out);
+            let src = ts * 60.0;
+            if (src - src.round()).abs() < 1e-9 {
+                let f = src.round() as usize;
+                for i in 0..out.len() {
+                    let s = take.frame(f)[i];
+                    assert!(
+                        s.is_nan() && out[i].is_nan() || (s - out[i]).abs() < 1e-4,
+                        "frame {f} value {i}: {} vs {s}",
+                        out[i]
+                    );
+                }
+                shared += 1;
+            } else {
+                let f = src.floor() as usize;
+                for i in 0..out.len() {
+                    let (x, y) = (take.frame(f)[i], take.frame(f + 1)[i]);
+                    if x.is_finite() && y.is_finite() {
+                        assert!((out[i] - 0.5 * (x + y)).abs() < 1e-3);
+                    }
+                }
+                between += 1;
+            }
+        }
+        assert!(shared > 1500 && between > 1500);
     }
 }

@@ -60,11 +60,6 @@ impl Resampler {
         }
     }
 
-    /// Forgets everything received.
-    pub fn clear(&mut self) {
-        self.len = 0;
-    }
-
     /// Time of the newest frame held.
     pub fn newest(&self) -> Option<f64> {
         (self.len > 0).then(|| self.times[self.slot(self.len - 1)])

@@ -4,6 +4,7 @@
 /// An output frame sent later than this after its grid instant counts as sent late.
 pub const SENT_LATE: std::time::Duration = std::time::Duration::from_millis(2);
 
+use super::reject::Reject;
 use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 
 /// Bins per octave (about 4.4% wide).
@@ -68,8 +69,8 @@ pub fn percentile(counts: &[u64; BINS], q: f64) -> Option<f64> {
 pub struct Stats {
     /// Good marker frames received.
     pub frames_in: AtomicU64,
-    /// Datagrams rejected as malformed, by cause (see `Reject`).
-    pub bad: [AtomicU64; 9],
+    /// Datagrams rejected as malformed, by cause (indexed by [`Reject`] as `usize`).
+    pub bad: [AtomicU64; Reject::ALL.len()],
     /// Frames older than the last one (late or duplicate).
     pub late: AtomicU64,
     /// New sequences: a sender that started again (new origin, numbers back, a pause).
@@ -169,5 +170,22 @@ impl Stats {
     /// All malformed datagrams.
     pub fn bad_total(&self) -> u64 {
         self.bad.iter().map(|a| a.load(Ordering::Relaxed)).sum()
+    }
+
+    /// The causes of the malformed datagrams, as the status line and the summary print them
+    /// after the total: "" when there were none, else " (truncated 2, length 1)".
+    pub fn bad_causes(&self) -> String {
+        let causes: Vec<String> = Reject::ALL
+            .iter()
+            .zip(&self.bad)
+            .map(|(r, n)| (r, n.load(Ordering::Relaxed)))
+            .filter(|(_, n)| *n > 0)
+            .map(|(r, n)| format!("{} {n}", r.name()))
+            .collect();
+        if causes.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", causes.join(", "))
+        }
     }
 }

@@ -4,7 +4,7 @@
 use libfuzzer_sys::fuzz_target;
 
 fuzz_target!(|data: &[u8]| {
-    let _ = expressd::formats::alignment::parse(data);
+    let _ = expressd::formats::parse_alignment(data);
     if let Ok(text) = std::str::from_utf8(data) {
         let _ = expressd::formats::textgrid::parse_str(text);
     }

@@ -1,0 +1,87 @@
+//! `expressd record`.
+
+use super::Report;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// UDP address to listen on.
+    #[arg(long)]
+    pub listen: String,
+    /// C3D file to write.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// The stream's frame rate, Hz.
+    #[arg(long, default_value_t = 120.0)]
+    pub rate: f64,
+    /// Input: mkf1, or natnet (labeled markers, named M<model>_<marker>).
+    #[arg(long, default_value = "mkf1")]
+    pub format: String,
+    /// NatNet version of the stream.
+    #[arg(long, default_value = "3.0")]
+    pub natnet_version: String,
+}
+
+pub fn run(a: Args) -> expressd::Result<Report> {
+    let Args {
+        listen,
+        output,
+        rate,
+        format,
+        natnet_version,
+    } = a;
+    let mut report = Report::default();
+    let fmt = match format.as_str() {
+        "mkf1" => expressd::live::record::RecordFormat::Mkf1,
+        "natnet" => expressd::live::record::RecordFormat::NatNet(
+            expressd::live::config::parse_version(&natnet_version).ok_or_else(|| {
+                expressd::Error::Usage(format!("--natnet-version {natnet_version:?}"))
+            })?,
+        ),
+        other => {
+            return Err(expressd::Error::Usage(format!(
+                "--format {other:?}: use mkf1 or natnet"
+            )))
+        }
+    };
+    if !(rate > 0.0 && rate.is_finite()) {
+        return Err(expressd::Error::Usage(format!(
+            "--rate {rate} must be positive"
+        )));
+    }
+    let sock = std::net::UdpSocket::bind(&listen)
+        .map_err(|e| expressd::Error::Usage(format!("--listen {listen}: {e}")))?;
+    let at = sock
+        .local_addr()
+        .map_err(|e| expressd::Error::Other(e.to_string()))?;
+    // SIGTERM and Ctrl-C end the recording cleanly. The handlers are in place before the
+    // line below says the recorder is listening.
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| expressd::Error::Other(e.to_string()))?;
+    let stopped = {
+        let _in = rt.enter();
+        super::terminated()
+    };
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    std::thread::spawn(move || {
+        rt.block_on(stopped);
+        s2.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
+    eprintln!(
+        "expressd: recording {at} to {} (Ctrl-C stops)",
+        output.display()
+    );
+    let s = expressd::live::record::record_as(&sock, &output, rate, fmt, &stop)?;
+    report.out.push(format!(
+        "wrote {} frames to {} ({} received, {} gap frames left occluded, {} datagrams rejected)",
+        s.frames,
+        output.display(),
+        s.received,
+        s.gap_frames,
+        s.bad
+    ));
+    Ok(report)
+}
