@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """The CPU `expressd demo` uses while it streams, as a user runs it: the release binary's demo
 for 30 s, the whole process's user + system time read from /proc/PID/stat 3 s after start and
-20 s later. Prints one line, "demo: X% of one core over 20.0 s", and exits 1 if the demo did not
-stream (no frames out in its closing line) or used 5% or more of one core.
+20 s later, then Ctrl-C. Prints "demo: X% of one core over 20.0 s" and the demo's closing line,
+and exits 1 if the demo did not stream (no OSC frames out) or used 5% or more of one core.
 
 usage: tools/demo_cpu.py [PATH-TO-EXPRESSD]   (default: target/release/expressd, built first)
 """
@@ -39,9 +39,9 @@ def main(argv):
     _, err = p.communicate(timeout=30)
     share = 100 * (c1 - c0) / (t1 - t0)
     print(f"demo: {share:.2f}% of one core over {t1 - t0:.1f} s")
-    stopped = [l for l in err.splitlines() if "stopped:" in l]
-    print(stopped[-1] if stopped else "(the demo printed no closing line)")
-    streamed = bool(stopped) and " 0 out" not in stopped[-1]
+    closing = [l for l in err.splitlines() if "OSC frames out" in l]
+    print(closing[-1] if closing else "(the demo printed no closing line)")
+    streamed = bool(closing) and " 0 OSC frames out" not in closing[-1]
     return 0 if streamed and share < 5 else 1
 
 
