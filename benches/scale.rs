@@ -7,7 +7,8 @@
 //!
 //! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
 //! EXPRESSD_SCALE_MAX, default 512; EXPRESSD_SCALE_START, the first trial's count, default 1:
-//! with EXPRESSD_SCALE_MAX the same, one trial at that count).
+//! with EXPRESSD_SCALE_MAX the same, one trial at that count; EXPRESSD_SCALE_LATENCY_US, each
+//! daemon's `[realtime] cpu_dma_latency_us`, default -1: leave the idle states alone).
 
 mod common;
 
@@ -56,9 +57,10 @@ fn trial(
     for i in 0..n {
         let port = free_port();
         let cfg = format!(
-            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[realtime]\nwait = \"sleep\"\n",
+            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[realtime]\nwait = \"sleep\"\ncpu_dma_latency_us = {}\n",
             model.to_str().unwrap(),
-            rig.to_str().unwrap()
+            rig.to_str().unwrap(),
+            common::env_or("EXPRESSD_SCALE_LATENCY_US", -1i64)
         );
         let path = dir.join(format!("actor{i}.toml"));
         std::fs::write(&path, cfg).unwrap();
@@ -180,7 +182,15 @@ fn main() {
     let (dir, model, rig) = (&a.dir, &a.model, &a.rig);
     let take = common::neutral_take(&a.corpus);
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
-    println!("scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores");
+    let latency_us: i64 = common::env_or("EXPRESSD_SCALE_LATENCY_US", -1);
+    println!(
+        "scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores{}",
+        if latency_us >= 0 {
+            format!(", [realtime] cpu_dma_latency_us = {latency_us}")
+        } else {
+            String::new()
+        }
+    );
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
     loop {

@@ -263,16 +263,19 @@ mod served {
         // Something that is not a Vicon server answers.
         let l = TcpListener::bind("127.0.0.1:0").unwrap();
         let addr = l.local_addr().unwrap();
-        std::thread::spawn(move || {
+        let answer = std::thread::spawn(move || {
             let (mut s, _) = l.accept().unwrap();
             let _ = s.write_all(b"HTTP/1.1 400 Bad Request\r\n\r\n");
-            std::thread::sleep(Duration::from_millis(500));
+            // Held open until the client has read the answer and closed its end.
+            let _ = s.read(&mut [0u8; 16]);
         });
         let mut s = TcpStream::connect(addr).unwrap();
         let mut b = vec![0u8; 64];
         let n = s.read(&mut b).unwrap();
         let e = packet_len(&b[..n]).unwrap_err().to_string();
         assert!(e.contains("not a Vicon DataStream server"), "{e}");
+        drop(s);
+        answer.join().unwrap();
     }
 }
 

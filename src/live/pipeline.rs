@@ -657,26 +657,20 @@ mod tests {
     use std::sync::OnceLock;
 
     struct Assets {
-        _dir: tempfile::TempDir,
         model: Model,
         rig: Rig,
         neutral: Take,
     }
 
+    /// The built-in model and rig (built once into the cache), and 10 s of the built-in
+    /// neutral speech.
     fn assets() -> &'static Assets {
         static A: OnceLock<Assets> = OnceLock::new();
         A.get_or_init(|| {
-            let dir = tempfile::tempdir().unwrap();
-            crate::performer::write_corpus_with(dir.path(), 12, 13, false, false).unwrap();
-            let model = crate::analysis::analyze(dir.path(), &Default::default())
-                .unwrap()
-                .model;
-            let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
-            let neutral = crate::formats::read_c3d_file(&dir.path().join("neutral/utt003.c3d"))
-                .unwrap()
-                .take;
+            let (model, rig) = crate::live::builtin::assets(false).unwrap();
+            let mut neutral = crate::live::builtin::neutral_take().unwrap();
+            neutral.data.truncate(1200 * neutral.markers() * 3);
             Assets {
-                _dir: dir,
                 model,
                 rig,
                 neutral,

@@ -140,7 +140,10 @@ mod tests {
     #[test]
     fn once_says_each_key_once_and_at_most_64_keys() {
         let mut o = Once::new();
-        let said: Vec<bool> = [1, 1, 2, 1, 2, 3].iter().map(|&k| o.say(k, String::new)).collect();
+        let said: Vec<bool> = [1, 1, 2, 1, 2, 3]
+            .iter()
+            .map(|&k| o.say(k, String::new))
+            .collect();
         assert_eq!(said, [true, false, true, false, false, true]);
         for k in 4..100 {
             o.say(k, String::new);
