@@ -22,26 +22,20 @@ use std::time::{Duration, Instant};
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 struct Assets {
-    _dir: tempfile::TempDir,
     model: Model,
     rig: Rig,
     neutral: Take,
 }
 
+/// The built-in model and rig (built once into the cache), and a neutral take of the built-in
+/// corpus.
 fn assets() -> &'static Assets {
     static A: OnceLock<Assets> = OnceLock::new();
     A.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap();
-        expressd::performer::write_corpus_with(dir.path(), 12, 13, false, false).unwrap();
-        let model = expressd::analysis::analyze(dir.path(), &Default::default())
-            .unwrap()
-            .model;
-        let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
-        let neutral = expressd::formats::read_c3d_file(&dir.path().join("neutral/utt003.c3d"))
-            .unwrap()
-            .take;
+        let (model, rig) = expressd::live::builtin::assets(false).unwrap();
+        let take = expressd::live::builtin::cache_dir().join("corpus/neutral/utt003.c3d");
+        let neutral = expressd::formats::read_c3d_file(&take).unwrap().take;
         Assets {
-            _dir: dir,
             model,
             rig,
             neutral,
