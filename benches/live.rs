@@ -76,7 +76,7 @@ fn main() {
     };
     let (floor_before, held_before) = floor();
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[state]\nkeep = false\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );

@@ -1,6 +1,8 @@
-//! Scale: how many 120 Hz actors this machine carries. Each actor is its own daemon process
-//! (its own ports, the same model and rig) fed its own MKF1 stream at 120 Hz; all send VMC at
-//! 60 Hz to one receiver, with `[realtime] wait = "sleep"` (many actors on fewer processors:
+//! Scale: how many 120 Hz actors this machine carries. By default one daemon serves them all
+//! (an `[[actor]]` per actor, each on its own MKF1 stream id into one port, `[realtime]
+//! threads` = the processors, or EXPRESSD_SCALE_THREADS); with EXPRESSD_SCALE_MODE=processes
+//! each actor is its own daemon process (its own ports, the same model and rig). Every actor
+//! is fed its own MKF1 stream at 120 Hz; all send VMC at 60 Hz to one receiver, with `[realtime] wait = "sleep"` (many actors on fewer processors:
 //! a thread polling the clock per actor would take a processor each). The actor count doubles until a trial fails, then the last gap is
 //! halved. A trial passes when every daemon took every frame, dropped none, was late on none,
 //! sent at least 99% of its output frames and kept latency beyond the delay p99 under 1 ms.
@@ -26,6 +28,8 @@ struct Outcome {
     worst_synth_us: f64,
     failures: Vec<String>,
     rss_mb: f64,
+    /// CPU of every daemon while the streams ran, % of one processor.
+    cpu_pct: f64,
 }
 
 fn field(summary: &str, key: &str) -> f64 {
@@ -41,9 +45,19 @@ fn after(summary: &str, key: &str, nth: usize) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
+/// How the actors of a trial are served.
+#[derive(Clone, Copy, PartialEq)]
+enum Mode {
+    /// One daemon with an `[[actor]]` per actor, all on one port (streams 0, 1, ...).
+    One { threads: usize },
+    /// A daemon process per actor.
+    Processes,
+}
+
 #[allow(clippy::too_many_arguments)]
 fn trial(
     n: usize,
+    mode: Mode,
     seconds: f64,
     bin: &str,
     dir: &std::path::Path,
@@ -53,27 +67,46 @@ fn trial(
 ) -> Outcome {
     let recv = UdpSocket::bind("127.0.0.1:0").unwrap();
     let out = recv.local_addr().unwrap();
-    let mut daemons: Vec<(Child, u16, std::path::PathBuf)> = Vec::new();
-    for i in 0..n {
+    let latency_us = common::env_or("EXPRESSD_SCALE_LATENCY_US", -1i64);
+    // Each daemon: the process, its port, its log, and its actors' stream ids.
+    let mut daemons: Vec<(Child, u16, std::path::PathBuf, Vec<usize>)> = Vec::new();
+    let groups: Vec<Vec<usize>> = match mode {
+        Mode::One { .. } => vec![(0..n).collect()],
+        Mode::Processes => (0..n).map(|i| vec![i]).collect(),
+    };
+    for (i, streams) in groups.into_iter().enumerate() {
         let port = free_port();
-        let cfg = format!(
-            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[realtime]\nwait = \"sleep\"\ncpu_dma_latency_us = {}\n",
+        let mut cfg = format!(
+            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[state]\nkeep = false\n[realtime]\nwait = \"sleep\"\ncpu_dma_latency_us = {latency_us}\n",
             model.to_str().unwrap(),
             rig.to_str().unwrap(),
-            common::env_or("EXPRESSD_SCALE_LATENCY_US", -1i64)
         );
-        let path = dir.join(format!("actor{i}.toml"));
+        if let Mode::One { threads } = mode {
+            cfg += &format!("threads = {threads}\n");
+            for a in &streams {
+                cfg += &format!("[[actor]]\nname = \"a{a}\"\nstream_id = {a}\n");
+            }
+        }
+        let path = dir.join(format!("daemon{i}.toml"));
         std::fs::write(&path, cfg).unwrap();
-        let log = dir.join(format!("actor{i}.log"));
+        let log = dir.join(format!("daemon{i}.log"));
         let child = Command::new(bin)
             .args(["serve", "--config"])
             .arg(&path)
             .stderr(Stdio::from(std::fs::File::create(&log).unwrap()))
             .spawn()
             .unwrap();
-        daemons.push((child, port, log));
+        daemons.push((child, port, log, streams));
     }
-    std::thread::sleep(Duration::from_millis(1000 + 20 * n as u64));
+    // Ready when every daemon has said where it listens.
+    let ready = Instant::now() + Duration::from_secs(60);
+    while Instant::now() < ready
+        && !daemons
+            .iter()
+            .all(|d| std::fs::read_to_string(&d.2).is_ok_and(|t| t.contains("expressd: listening")))
+    {
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let done = Arc::new(AtomicBool::new(false));
     let got = Arc::new(AtomicU64::new(0));
     let counter = {
@@ -91,7 +124,6 @@ fn trial(
     };
     // Every actor's stream at 120 Hz on absolute deadlines, descriptions every second.
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let desc = mkf1::encode_description(1, &take.labels);
     let set = mkf1::marker_set_id(&take.labels);
     let frames = (seconds * 120.0) as u64;
     let wall0 = SystemTime::now()
@@ -99,6 +131,10 @@ fn trial(
         .unwrap()
         .as_micros() as u64;
     let start = Instant::now();
+    let cpu0: f64 = daemons
+        .iter()
+        .map(|d| common::process_cpu_s(d.0.id()))
+        .sum();
     let mut buf = Vec::new();
     let mut rss_peak = 0u64;
     for k in 0..frames {
@@ -107,24 +143,33 @@ fn trial(
             std::thread::sleep(w);
         }
         let f = (k % take.frames() as u64) as usize;
-        for (a, (_, port, _)) in daemons.iter().enumerate() {
-            if k % 120 == 0 {
-                let _ = sock.send_to(&desc, ("127.0.0.1", *port));
+        for (_, port, _, streams) in daemons.iter() {
+            for &a in streams {
+                if k % 120 == 0 {
+                    let desc = mkf1::encode_description(a as u32, &take.labels);
+                    let _ = sock.send_to(&desc, ("127.0.0.1", *port));
+                }
+                let h = FrameHeader {
+                    stream_id: a as u32,
+                    frame_number: k as u32,
+                    capture_time_us: wall0 + k * 1_000_000 / 120,
+                    marker_set_id: set,
+                    marker_count: take.markers(),
+                };
+                mkf1::encode_frame(&h, take.frame((f + 97 * a) % take.frames()), &mut buf);
+                let _ = sock.send_to(&buf, ("127.0.0.1", *port));
             }
-            let h = FrameHeader {
-                stream_id: a as u32,
-                frame_number: k as u32,
-                capture_time_us: wall0 + k * 1_000_000 / 120,
-                marker_set_id: set,
-                marker_count: take.markers(),
-            };
-            mkf1::encode_frame(&h, take.frame((f + 97 * a) % take.frames()), &mut buf);
-            let _ = sock.send_to(&buf, ("127.0.0.1", *port));
         }
         if k % 600 == 300 {
             rss_peak = rss_peak.max(daemons.iter().map(|d| status_kb(d.0.id(), "VmRSS:")).sum());
         }
     }
+    let cpu_s: f64 = daemons
+        .iter()
+        .map(|d| common::process_cpu_s(d.0.id()))
+        .sum::<f64>()
+        - cpu0;
+    let wall_s = start.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(300));
     let mut o = Outcome {
         ok: true,
@@ -132,37 +177,57 @@ fn trial(
         worst_synth_us: 0.0,
         failures: Vec::new(),
         rss_mb: rss_peak as f64 / 1024.0,
+        cpu_pct: 100.0 * cpu_s / wall_s,
     };
-    for (child, _, _) in &daemons {
+    for (child, _, _, _) in &daemons {
         let _ = Command::new("kill")
             .args(["-TERM", &child.id().to_string()])
             .status();
     }
-    for (i, (mut child, _, log)) in daemons.into_iter().enumerate() {
+    for (mut child, _, log, streams) in daemons.into_iter() {
         let status = child.wait().unwrap();
         let text = std::fs::read_to_string(&log).unwrap_or_default();
         let s = summary_line(&text);
-        let (fin, fout, drop, late) = (
-            field(&s, "frames in"),
-            after(&s, "frames in,", 0),
-            field(&s, "dropped"),
-            field(&s, "late"),
-        );
-        let lat = after(&s, "latency beyond delay p50", 2);
-        let syn = after(&s, "synth per tick CPU p50", 2);
-        o.worst_latency_ms = o.worst_latency_ms.max(lat);
-        o.worst_synth_us = o.worst_synth_us.max(syn);
-        let want_out = seconds * 60.0;
-        let fine = status.success()
-            && fin == frames as f64
-            && drop == 0.0
-            && late == 0.0
-            && fout >= 0.99 * want_out
-            && lat < 1.0;
-        if !fine {
-            o.ok = false;
-            if o.failures.len() < 3 {
-                o.failures.push(format!("actor {i}: {status}; {s}"));
+        o.worst_synth_us = o.worst_synth_us.max(after(&s, "synth per tick CPU p50", 2));
+        // Each actor's figures: its own stop line with several actors, else the daemon's.
+        let lines: Vec<(usize, String)> = if streams.len() > 1 {
+            streams
+                .iter()
+                .map(|a| {
+                    let key = format!("expressd: actor a{a}: ");
+                    (
+                        *a,
+                        text.lines()
+                            .find(|l| l.starts_with(&key))
+                            .unwrap_or("(no stop line)")
+                            .to_string(),
+                    )
+                })
+                .collect()
+        } else {
+            vec![(streams[0], s.clone())]
+        };
+        for (a, l) in lines {
+            let (fin, fout, drop, late) = (
+                field(&l, "frames in"),
+                after(&l, "frames in,", 0),
+                field(&l, "dropped"),
+                field(&l, "late"),
+            );
+            let lat = after(&l, " p99", 0);
+            o.worst_latency_ms = o.worst_latency_ms.max(lat);
+            let want_out = seconds * 60.0;
+            let fine = status.success()
+                && fin == frames as f64
+                && drop == 0.0
+                && late == 0.0
+                && fout >= 0.99 * want_out
+                && lat < 1.0;
+            if !fine {
+                o.ok = false;
+                if o.failures.len() < 3 {
+                    o.failures.push(format!("actor {a}: {status}; {l}"));
+                }
             }
         }
     }
@@ -183,8 +248,19 @@ fn main() {
     let take = common::neutral_take(&a.corpus);
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let latency_us: i64 = common::env_or("EXPRESSD_SCALE_LATENCY_US", -1);
+    let mode = match std::env::var("EXPRESSD_SCALE_MODE").as_deref() {
+        Ok("processes") => Mode::Processes,
+        _ => Mode::One {
+            threads: common::env_or("EXPRESSD_SCALE_THREADS", cores.max(1)),
+        },
+    };
     println!(
-        "scale: 120 Hz actors, one daemon process each, {seconds} s per trial, {cores} cores{}",
+        "scale: 120 Hz actors, {}, {seconds} s per trial, {cores} cores{}",
+        match mode {
+            Mode::One { threads } =>
+                format!("one daemon ([[actor]] each, {threads} synthesis threads)"),
+            Mode::Processes => "one daemon process each".to_string(),
+        },
         if latency_us >= 0 {
             format!(", [realtime] cpu_dma_latency_us = {latency_us}")
         } else {
@@ -194,13 +270,16 @@ fn main() {
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
     loop {
-        let o = trial(n, seconds, bin, dir.path(), model, rig, &take);
+        let o = trial(n, mode, seconds, bin, dir.path(), model, rig, &take);
         println!(
-            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB",
+            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor)",
             if o.ok { "sustained" } else { "NOT sustained" },
             o.worst_latency_ms,
             o.worst_synth_us,
-            o.rss_mb
+            o.rss_mb,
+            o.rss_mb / n as f64,
+            o.cpu_pct,
+            o.cpu_pct / n as f64
         );
         for f in &o.failures {
             println!("        {f}");

@@ -91,7 +91,7 @@ fn main() {
     let has_fader = pty.is_some();
     let write_cfg = |emotion: &str| {
         let cfg = format!(
-            "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[fader]\ndevice = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 10.0\n",
+            "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[expression]\nemotion = \"{emotion}\"\n[fader]\ndevice = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 10.0\n[state]\nkeep = false\n",
             model.to_str().unwrap(),
             corpus.join("rig.json").to_str().unwrap(),
             if has_fader { fader_dev.to_str().unwrap() } else { "" },

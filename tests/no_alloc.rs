@@ -167,19 +167,50 @@ fn synthesis_thread_tick_allocates_nothing() {
 #[test]
 fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
     // The whole thread, not only the tick: its rings, its control channel, its counters, its
-    // sleeps (both ways of waiting). The thread counts its own allocations from the moment it
+    // sleeps (both ways of waiting), several actors, and an actor added and another removed
+    // while it runs (a reload). The thread counts its own allocations from the moment it
     // enters the loop until the loop returns.
-    use expressd::live::pipeline::{self, Command, Core, InFrame, OutFrame, Timing, Wait};
+    use expressd::live::pipeline::{
+        self, Actor, Cast, Change, Command, Core, InFrame, Links, OutFrame, Timing, Wait,
+    };
+    use expressd::live::stats::ActorStats;
     use ringbuf::traits::{Consumer, Producer, Split};
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
     use std::time::{Duration, Instant};
     let (_dir, model, rig, take) = live_fixture();
+    let actor = |slot: usize| {
+        let core = Core::new(
+            &rig,
+            Some(&model),
+            "sad",
+            0.8,
+            3 + slot as u64,
+            Timing::default(),
+        )
+        .unwrap();
+        let stats = Arc::new(ActorStats::new(
+            rig.markers.len(),
+            core.emotion(),
+            core.intensities(),
+            core.calibration(),
+        ));
+        Box::new(Actor { slot, core, stats })
+    };
     for wait in [Wait::Sleep, Wait::Spin] {
-        let core = Core::new(&rig, Some(&model), "sad", 0.8, 3, Timing::default()).unwrap();
-        let (mut in_prod, in_cons) = ringbuf::HeapRb::<InFrame>::new(64).split();
-        let (out_prod, mut out_cons) = ringbuf::HeapRb::<OutFrame>::new(256).split();
+        let cast = Cast::new(vec![actor(0), actor(1)]);
+        let (mut in_prod, in_cons) = ringbuf::HeapRb::<InFrame>::new(256).split();
+        let (out_prod, mut out_cons) = ringbuf::HeapRb::<OutFrame>::new(1024).split();
         let (ctl_tx, ctl_rx) = crossbeam_channel::bounded(16);
+        let (chg_tx, chg_rx) = crossbeam_channel::bounded(16);
+        let (retired_tx, retired_rx) = crossbeam_channel::bounded(16);
+        let links = Links {
+            input: in_cons,
+            control: ctl_rx,
+            changes: chg_rx,
+            retired: retired_tx,
+            output: out_prod,
+        };
         let stats = Arc::new(expressd::live::stats::Stats::default());
         let stop = Arc::new(AtomicBool::new(false));
         let start = Instant::now();
@@ -187,42 +218,69 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
             let (stats, stop) = (stats.clone(), stop.clone());
             std::thread::spawn(move || {
                 let before = allocations();
-                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop);
+                pipeline::run(wait, 120.0, cast, links, stats, start, stop);
                 allocations() - before
             })
         };
-        // Half a second of a 120 Hz stream, an intensity change and an emotion switch.
+        // Half a second of a 120 Hz stream per actor, an intensity change, an emotion switch,
+        // an actor added and one removed.
         let mut frame = Box::new(InFrame::empty());
+        let added = actor(2);
+        let mut added = Some(added);
         for k in 0..60usize {
-            frame.recv_s = start.elapsed().as_secs_f64();
-            frame.frame_number = k as u32;
-            let f = k % take.frames();
-            frame.xyz[..take.markers() * 3].copy_from_slice(take.frame(f));
-            let _ = in_prod.try_push(*frame);
+            for slot in 0..3u32 {
+                frame.actor = slot;
+                frame.recv_s = start.elapsed().as_secs_f64();
+                frame.frame_number = k as u32;
+                let f = (k + 100 * slot as usize) % take.frames();
+                frame.xyz[..take.markers() * 3].copy_from_slice(take.frame(f));
+                let _ = in_prod.try_push(*frame);
+            }
             if k == 20 {
-                ctl_tx.send(Command::Intensity(0.3)).unwrap();
+                ctl_tx.send((1, Command::Intensity(0.3))).unwrap();
+            }
+            if k == 25 {
+                chg_tx.send(Change::Add(added.take().unwrap())).unwrap();
             }
             if k == 40 {
-                ctl_tx.send(Command::Expression(1)).unwrap();
+                ctl_tx.send((0, Command::Expression(1))).unwrap();
+                chg_tx.send(Change::Remove(0)).unwrap();
             }
             std::thread::sleep(Duration::from_micros(8333));
         }
         stop.store(true, Ordering::Relaxed);
         let allocated = thread.join().unwrap();
-        let mut outs = 0;
+        let mut outs = [0usize; 3];
         let mut live = 0;
         while let Some(o) = out_cons.try_pop() {
-            outs += 1;
+            outs[o.actor as usize] += 1;
             assert!(o.weights.iter().all(|w| w.is_finite()));
             if o.state == pipeline::State::Live {
                 live += 1;
             }
         }
-        assert!(outs >= 40, "{wait:?}: only {outs} frames came out");
-        assert!(live >= 20, "{wait:?}: only {live} frames were live");
+        assert!(outs[1] >= 40, "{wait:?}: only {outs:?} frames came out");
+        assert!(
+            (15..=45).contains(&outs[0]),
+            "{wait:?}: the removed actor: {outs:?}"
+        );
+        assert!(
+            (5..=40).contains(&outs[2]),
+            "{wait:?}: the added actor: {outs:?}"
+        );
+        assert!(live >= 40, "{wait:?}: only {live} frames were live");
+        let back = retired_rx
+            .try_recv()
+            .expect("the removed actor is given back");
+        assert_eq!(back.slot, 0);
+        assert_eq!(back.core.emotion(), 1, "its last command was applied");
+        assert!(
+            stats.unclaimed.load(Ordering::Relaxed) > 0,
+            "frames for slot 2 before it came, and for slot 0 after it left, are counted"
+        );
         assert_eq!(
             allocated, 0,
-            "{wait:?}: the synthesis thread allocated {allocated} times in {outs} ticks"
+            "{wait:?}: the synthesis thread allocated {allocated} times in {outs:?} ticks"
         );
     }
 }

@@ -46,7 +46,7 @@ def main():
     with open(cfg, "w") as f:
         f.write(f'[input]\nbind = "127.0.0.1:{IN_PORT}"\n[expression]\nemotion = "happy"\nintensity = 0.0\n'
                 f'[fader]\ndevice = "{dev}"\n[control]\nlisten = ""\n[output]\ntargets = ["127.0.0.1:{OUT_PORT}"]\n'
-                f'[log]\nstatus_interval_s = 0.0\n')
+                f'[log]\nstatus_interval_s = 0.0\n[state]\ndir = "{os.path.join(work, "fader-state")}"\n')
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     out.bind(("127.0.0.1", OUT_PORT))
     out.settimeout(0.2)

@@ -32,11 +32,17 @@ synth_cpu = 0
 cpu_dma_latency_us = 0
 [log]
 status_interval_s = 0.5
+[state]
+dir = "$work/state"
 TOML
 strace -f -qq -o "$work/trace" "$bin" serve --config "$work/c.toml" 2>"$work/log" &
 daemon=$!
 for _ in $(seq 100); do grep -q "listening" "$work/log" 2>/dev/null && break; sleep 0.1; done
 "$bin" replay "$work/corpus/neutral/utt001.c3d" --to 127.0.0.1:39661 --speed 4 >/dev/null
+# An intensity change, so the daemon writes the actor's state file (within a second).
+python3 -c 'import socket,struct; socket.socket(socket.AF_INET,socket.SOCK_DGRAM).sendto(b"/expressd/intensity\0,f\0\0"+struct.pack(">f",0.5),("127.0.0.1",39662))'
+for _ in $(seq 30); do [ -f "$work/state/default.json" ] && break; sleep 0.1; done
+[ -f "$work/state/default.json" ] || { echo "syscall_check: no state file written" >&2; cat "$work/log" >&2; exit 1; }
 kill -HUP "$(pgrep -P $daemon -x expressd || echo $daemon)" 2>/dev/null || true
 sleep 0.5
 kill -TERM "$(pgrep -P $daemon -x expressd || echo $daemon)" 2>/dev/null || true

@@ -66,5 +66,13 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed{}, {} late, {}, {} restarts, {} send errors, {} ticks skipped, {} sent over 2 ms late; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us); latency beyond delay {latency}",
         s.frames_in, s.frames_out, s.ring_drops, s.bad, s.bad_causes, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.sent_late, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
     ));
+    if s.actors.len() > 1 {
+        for a in &s.actors {
+            report.err.push(format!(
+                "expressd: actor {}: {} frames in, {} out, {} dropped, {} late; latency beyond delay p50 {:.2} p99 {:.2} ms; expression {}",
+                a.name, a.frames_in, a.frames_out, a.drops, a.late, a.latency_ms.0, a.latency_ms.1, a.expression
+            ));
+        }
+    }
     Ok(report)
 }

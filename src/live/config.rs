@@ -149,6 +149,104 @@ pub struct Config {
     pub log: Log,
     /// How the synthesis thread asks the machine for steady timing.
     pub realtime: Realtime,
+    /// Where each actor's state (calibration, emotion, intensity, mix) is kept.
+    pub state: StateCfg,
+    /// The actors on the stage (`[[actor]]`, SPEC section 9); none = one actor `default` on
+    /// the first stream, with the `[rig]`, `[model]` and `[expression]` settings.
+    #[serde(rename = "actor")]
+    pub actors: Vec<ActorCfg>,
+}
+
+/// `[[actor]]`: one actor on the stage.
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorCfg {
+    /// ASCII letters, digits, '_' and '-': names the actor in OSC control, status and state.
+    pub name: String,
+    /// MKF1 stream id; none (-1) = the first stream heard (only one actor may say so).
+    #[serde(with = "minus_one_none")]
+    pub stream_id: Option<u32>,
+    /// Vicon subject whose markers are this actor's; none = any subject's.
+    #[serde(with = "text_or_none")]
+    pub vicon_subject: Option<String>,
+    /// Rig file; none = the `[rig]` one (built in when that is empty too).
+    #[serde(with = "path_or_none")]
+    pub rig: Option<PathBuf>,
+    /// Model file; none = the `[model]` one (built in when that is empty too).
+    #[serde(with = "path_or_none")]
+    pub model: Option<PathBuf>,
+    /// Emotion at start; "" = `expression.emotion`.
+    pub expression: String,
+    /// Intensity at start, 0..1; -1 = `expression.intensity`.
+    pub intensity: f64,
+    /// The serial fader name (`name=value` lines) that moves this actor's intensity; "" = none;
+    /// "intensity" = the plain lines (`512`, `intensity=0.4`).
+    pub fader: String,
+    /// Calibration file (the neutral offset), read at start and written when it changes;
+    /// none = kept in the actor's state file.
+    #[serde(with = "path_or_none")]
+    pub calibration: Option<PathBuf>,
+    /// This actor's own outputs (`[[actor.output]]`, the keys of `[output]`); none = the shared
+    /// `[output]` targets, which receive every actor.
+    pub output: Vec<Output>,
+}
+
+impl Default for ActorCfg {
+    fn default() -> Self {
+        ActorCfg {
+            name: String::new(),
+            stream_id: None,
+            vicon_subject: None,
+            rig: None,
+            model: None,
+            expression: String::new(),
+            intensity: -1.0,
+            fader: String::new(),
+            calibration: None,
+            output: Vec::new(),
+        }
+    }
+}
+
+/// `[state]`
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct StateCfg {
+    /// Keep each actor's state across restarts.
+    pub keep: bool,
+    /// Directory of the state files; none = `$STATE_DIRECTORY` (systemd), else
+    /// `~/.local/state/expressd`.
+    #[serde(with = "path_or_none")]
+    pub dir: Option<PathBuf>,
+}
+
+impl Default for StateCfg {
+    fn default() -> Self {
+        StateCfg {
+            keep: true,
+            dir: None,
+        }
+    }
+}
+
+impl StateCfg {
+    /// The directory state files go in (none when state is not kept, or no home is known).
+    pub fn directory(&self) -> Option<PathBuf> {
+        if !self.keep {
+            return None;
+        }
+        if let Some(d) = &self.dir {
+            return Some(d.clone());
+        }
+        if let Some(d) = std::env::var_os("STATE_DIRECTORY").filter(|d| !d.is_empty()) {
+            // systemd may list several, separated by ':'.
+            let d = d.to_string_lossy().to_string();
+            return Some(PathBuf::from(d.split(':').next().unwrap_or(&d)));
+        }
+        std::env::var_os("HOME")
+            .filter(|h| !h.is_empty())
+            .map(|h| PathBuf::from(h).join(".local/state/expressd"))
+    }
 }
 
 /// `[input]`
@@ -393,6 +491,9 @@ pub struct Realtime {
     /// frames arrive it polls the clock, so its processor never idles; costs that processor's
     /// whole time during a performance; only with `synth_cpu` set, for an isolated processor).
     pub wait: super::pipeline::Wait,
+    /// Synthesis threads; the actors are dealt out over them in turn (1 holds one actor
+    /// with a wide margin; see BENCHMARKS.md for how many actors a thread holds).
+    pub threads: usize,
 }
 
 impl Default for Realtime {
@@ -401,6 +502,7 @@ impl Default for Realtime {
             cpu_dma_latency_us: None,
             synth_cpu: None,
             wait: super::pipeline::Wait::Sleep,
+            threads: 1,
         }
     }
 }
@@ -532,12 +634,158 @@ impl Config {
                 "use -1 (any) or a processor number from 0 to 1023".into(),
             );
         }
+        if rt.threads == 0 || rt.threads > 64 {
+            return err(
+                "realtime.threads",
+                format!("{} is not a number of threads from 1 to 64", rt.threads),
+            );
+        }
+        self.validate_actors()
+    }
+
+    /// Checks the `[[actor]]` tables: names, streams claimed once, values in range.
+    fn validate_actors(&self) -> std::result::Result<(), (String, String)> {
+        let err = |k: String, w: String| Err((k, w));
+        if self.actors.len() > super::pipeline::MAX_ACTORS {
+            return err(
+                "actor".into(),
+                format!(
+                    "{} actors; one daemon holds at most {}",
+                    self.actors.len(),
+                    super::pipeline::MAX_ACTORS
+                ),
+            );
+        }
+        let mut names = std::collections::HashSet::new();
+        let mut streams = std::collections::HashMap::new();
+        let mut subjects = std::collections::HashMap::new();
+        let mut first = None;
+        for (i, a) in self.actors.iter().enumerate() {
+            let k = |key: &str| format!("actor[{i}].{key}");
+            if !valid_name(&a.name) {
+                return err(
+                    k("name"),
+                    format!(
+                        "{:?}: an actor's name is 1 to 64 ASCII letters, digits, '_' or '-'",
+                        a.name
+                    ),
+                );
+            }
+            if !names.insert(a.name.as_str()) {
+                return err(k("name"), format!("two actors are named {:?}", a.name));
+            }
+            if a.intensity != -1.0 && !(0.0..=1.0).contains(&a.intensity) {
+                return err(
+                    k("intensity"),
+                    format!(
+                        "{} is outside 0..1 (or -1 for expression.intensity)",
+                        a.intensity
+                    ),
+                );
+            }
+            match self.input.format {
+                InputFormat::Mkf1 => match a.stream_id {
+                    Some(id) => {
+                        if let Some(other) = streams.insert(id, a.name.as_str()) {
+                            return err(
+                                k("stream_id"),
+                                format!("actors {other:?} and {:?} both claim stream {id}", a.name),
+                            );
+                        }
+                    }
+                    None => {
+                        if let Some(other) = first.replace(a.name.as_str()) {
+                            return err(
+                                k("stream_id"),
+                                format!("actors {other:?} and {:?} both take the first stream heard (stream_id = -1): give each its stream_id", a.name),
+                            );
+                        }
+                    }
+                },
+                InputFormat::Vicon => {
+                    let s = a.vicon_subject.clone().unwrap_or_default();
+                    if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
+                        return err(
+                            k("vicon_subject"),
+                            if s.is_empty() {
+                                format!("actors {other:?} and {:?} both take every subject's markers: give each its vicon_subject", a.name)
+                            } else {
+                                format!(
+                                    "actors {other:?} and {:?} both claim subject {s:?}",
+                                    a.name
+                                )
+                            },
+                        );
+                    }
+                }
+                InputFormat::Natnet if self.actors.len() > 1 => {
+                    return err(
+                        "actor".into(),
+                        "NatNet input serves one actor (several NatNet assets in one daemon are not supported yet): run one daemon per asset".into(),
+                    );
+                }
+                InputFormat::Natnet => {}
+            }
+            for (j, o) in a.output.iter().enumerate() {
+                if o.targets.is_empty() {
+                    return err(
+                        format!("actor[{i}].output[{j}].targets"),
+                        "no targets".into(),
+                    );
+                }
+            }
+        }
         Ok(())
     }
 
+    /// The actors the configuration means: its `[[actor]]` tables with every empty key filled
+    /// from the shared sections, or, without any, the one actor `default`.
+    pub fn actors(&self) -> Vec<ActorCfg> {
+        let fill = |a: &ActorCfg| {
+            let mut a = a.clone();
+            if a.rig.is_none() {
+                a.rig = self.rig.path.clone();
+            }
+            if a.model.is_none() {
+                a.model = self.model.path.clone();
+            }
+            if a.expression.is_empty() {
+                a.expression = self.expression.emotion.clone();
+            }
+            if a.intensity == -1.0 {
+                a.intensity = self.expression.intensity;
+            }
+            a
+        };
+        if self.actors.is_empty() {
+            return vec![fill(&ActorCfg {
+                name: "default".into(),
+                stream_id: self.input.stream_id,
+                fader: "intensity".into(),
+                ..ActorCfg::default()
+            })];
+        }
+        self.actors.iter().map(fill).collect()
+    }
+
     /// Paths the configuration names, for `serve --check`.
-    pub fn files(&self) -> Vec<(&'static str, PathBuf)> {
+    pub fn files(&self) -> Vec<(String, PathBuf)> {
         let mut v = Vec::new();
+        for (i, a) in self.actors.iter().enumerate() {
+            for (k, p) in [("rig", &a.rig), ("model", &a.model)] {
+                if let Some(p) = p {
+                    v.push((format!("actor[{i}].{k} ({})", a.name), p.clone()));
+                }
+            }
+            for (j, o) in a.output.iter().enumerate() {
+                if let Some(p) = &o.rename {
+                    v.push((
+                        format!("actor[{i}].output[{j}].rename ({})", a.name),
+                        p.clone(),
+                    ));
+                }
+            }
+        }
         for (k, p) in [
             ("model.path", &self.model.path),
             ("rig.path", &self.rig.path),
@@ -547,11 +795,18 @@ impl Config {
             ("input.vicon_map", &self.input.vicon_map),
         ] {
             if let Some(p) = p {
-                v.push((k, p.clone()));
+                v.push((k.to_string(), p.clone()));
             }
         }
         v
     }
+}
+
+/// Whether `s` can name an actor: 1 to 64 ASCII letters, digits, '_' or '-'.
+pub fn valid_name(s: &str) -> bool {
+    (1..=64).contains(&s.len())
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 
 /// Parses "3.0" or "4.1" into a NatNet version.
@@ -585,12 +840,20 @@ fn key_at(text: &str, at: usize) -> Option<String> {
     })
 }
 
-/// The keys that SIGHUP applies to a running daemon; every other key is read at start.
-pub const LIVE_KEYS: [&str; 3] = [
-    "expression.emotion",
-    "expression.intensity",
-    "output.targets",
-];
+/// Whether SIGHUP applies a key (`section.key`, as [`Config::changed_keys`] names it) to a
+/// running daemon: the expression, the shared targets, the default actor's rig and model, and
+/// the `[[actor]]` tables; every other key is read at start.
+pub fn live_key(k: &str) -> bool {
+    matches!(
+        k,
+        "expression.emotion"
+            | "expression.intensity"
+            | "output.targets"
+            | "rig.path"
+            | "model.path"
+            | "actor"
+    )
+}
 
 impl Config {
     /// The dotted keys whose values differ between two configurations (`section.key`).

@@ -6,10 +6,11 @@
 //! reloads as a channel (`main` makes them from SIGTERM and SIGHUP), so tests start the real
 //! daemon on `127.0.0.1:0`, reload and stop it at will.
 
+use super::actors::{self, ActorView, Assets, Preset, Roster, StateWriter};
 use super::config::Config;
+use super::control::{Controls, Stage};
 use super::ingest::{self, Ingest, Maps};
-use super::osc::Encoder;
-use super::pipeline::{self, Command, Core, InFrame, OutFrame, Timing};
+use super::pipeline::{self, Actor, Change, Command, InFrame, OutFrame, MAX_ACTORS};
 use super::stats::{percentile, Stats};
 use crate::error::{Error, Result};
 use crate::model::Model;
@@ -20,13 +21,14 @@ use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// Frames the input ring holds (about 4 s at 240 Hz; 3 MB): room for a stream replayed at
-/// 100x while the synthesis thread is preempted for a few ticks.
+/// Frames an input ring holds at least (about 4 s at 240 Hz; 3 MB): room for a stream
+/// replayed at 100x while the synthesis thread is preempted for a few ticks; with many actors,
+/// 16 frames per actor of the thread.
 const INPUT_RING: usize = 1024;
-/// Frames the output ring holds.
+/// Frames an output ring holds at least (16 per actor of the thread with many actors).
 const OUTPUT_RING: usize = 256;
 
 /// Where the daemon listens, once it does.
@@ -87,6 +89,8 @@ pub struct Summary {
     pub skipped_ticks: u64,
     /// Output frames sent more than 2 ms after their tick's grid instant.
     pub sent_late: u64,
+    /// Each actor's figures, in slot order.
+    pub actors: Vec<ActorSummary>,
 }
 
 /// Loads the configured model and rig, or the built-in ones.
@@ -102,9 +106,25 @@ pub fn load_assets(cfg: &Config) -> Result<(Option<Model>, Rig)> {
     Ok((model, rig))
 }
 
+/// Actors made for the synthesis threads, and their views.
+type Made = (Vec<Box<Actor>>, Vec<Arc<ActorView>>);
+
+/// Makes every actor of the configuration (slots 0, 1, ...); the first problem, naming the
+/// actor or the file.
+fn make_actors(cfg: &Config, assets: &mut Assets, preset: Option<&Preset>) -> Result<Made> {
+    let mut actors = Vec::new();
+    let mut views = Vec::new();
+    for (slot, a) in cfg.actors().iter().enumerate() {
+        let (actor, view) = actors::make(cfg, a, slot, assets, preset)?;
+        actors.push(actor);
+        views.push(view);
+    }
+    Ok((actors, views))
+}
+
 /// What `serve --check` does: validates the configuration and opens and checks every file it
-/// names (model, rig, labels, rename table, NatNet and Vicon marker maps), as `serve` would
-/// at start. The first problem, naming the file and the line.
+/// names (each actor's model and rig, labels, rename tables, NatNet and Vicon marker maps), as
+/// `serve` would at start. The first problem, naming the file and the line.
 pub fn check(cfg: &Config) -> Result<()> {
     cfg.validate()
         .map_err(|(k, w)| Error::Usage(format!("{k}: {w}")))?;
@@ -117,20 +137,11 @@ pub fn check(cfg: &Config) -> Result<()> {
             ));
         }
     }
-    let (model, rig) = load_assets(cfg)?;
-    Core::new(
-        &rig,
-        model.as_ref(),
-        &cfg.expression.emotion,
-        cfg.expression.intensity as f32,
-        cfg.expression.seed,
-        Timing::from(&cfg.resample),
-    )?;
-    if let Some(p) = &cfg.output.rename {
-        let text = std::fs::read_to_string(p).map_err(|e| Error::read(p, e))?;
-        crate::rig::naming::parse_renames(&text, &rig.shapes).map_err(|e| e.in_file(p))?;
-    }
-    Maps::load(cfg, &rig.markers)?;
+    let mut quiet = cfg.clone();
+    quiet.state.keep = false;
+    let (_, views) = make_actors(&quiet, &mut Assets::default(), None)?;
+    let rigs: Vec<&[String]> = views.iter().map(|v| v.markers.as_slice()).collect();
+    Maps::load(cfg, &rigs)?;
     Ok(())
 }
 
@@ -153,7 +164,26 @@ pub fn sd_notify(state: &str) {
     }
 }
 
-/// Runs the daemon until `shutdown` completes (or SIGTERM, with `opts.signals`).
+/// What one actor did, when the daemon stops.
+#[derive(Debug, Clone, Default)]
+pub struct ActorSummary {
+    /// The actor's name.
+    pub name: String,
+    /// Good frames in for it.
+    pub frames_in: u64,
+    /// Frames sent for it.
+    pub frames_out: u64,
+    /// Its late or duplicate frames.
+    pub late: u64,
+    /// Its frames dropped at the input ring.
+    pub drops: u64,
+    /// Its latency beyond the delay, p50 and p99, milliseconds.
+    pub latency_ms: (f64, f64),
+    /// Its expression at the end ("happy 0.50").
+    pub expression: String,
+}
+
+/// Runs the daemon until `shutdown` completes.
 pub async fn serve(
     cfg: Config,
     shutdown: impl Future<Output = ()>,
@@ -161,45 +191,54 @@ pub async fn serve(
 ) -> Result<Summary> {
     cfg.validate()
         .map_err(|(k, w)| Error::Usage(format!("{k}: {w}")))?;
-    let (model, rig) = match opts.assets.take() {
-        Some(a) => a,
-        None => load_assets(&cfg)?,
-    };
-    let timing = Timing::from(&cfg.resample);
-    let core = Core::new(
-        &rig,
-        model.as_ref(),
-        &cfg.expression.emotion,
-        cfg.expression.intensity as f32,
-        cfg.expression.seed,
-        timing,
-    )?;
-    let emotions: Vec<String> = core.emotions().to_vec();
-    if !core.expression_on() {
-        tracing::warn!("no model fits the rig's markers: expression is off, weights are the solve of the input alone");
-    }
-    let preset = cfg.output.naming;
-    let renames = match &cfg.output.rename {
-        None => Default::default(),
-        Some(p) => {
-            let text = std::fs::read_to_string(p).map_err(|e| Error::read(p, e))?;
-            crate::rig::naming::parse_renames(&text, &rig.shapes).map_err(|e| e.in_file(p))?
-        }
-    };
-    let names = crate::rig::naming::output_names(&rig.shapes, preset, &renames);
+    let preset = opts.assets.take().map(|(model, rig)| Preset { model, rig });
+    let mut assets = Assets::default();
+    let (actors, views) = make_actors(&cfg, &mut assets, preset.as_ref())?;
     // Every file the configuration names is read now, whichever input uses it: a bad one is
     // refused at start, as `serve --check` refuses it.
-    let maps = Maps::load(&cfg, &rig.markers)?;
+    let rigs: Vec<&[String]> = views.iter().map(|v| v.markers.as_slice()).collect();
+    let maps = Maps::load(&cfg, &rigs)?;
+    let n_actors = views.len();
+    let threads = cfg.realtime.threads.max(1);
+    let (roster_tx, roster_rx) = tokio::sync::watch::channel::<Roster>(Arc::new(views));
 
     let stats = Arc::new(Stats::default());
-    stats
-        .markers_rig
-        .store(rig.markers.len() as u64, Ordering::Relaxed);
     let stop = Arc::new(AtomicBool::new(false));
     let start = Instant::now();
-    let (in_prod, in_cons) = HeapRb::<InFrame>::new(INPUT_RING).split();
-    let (out_prod, out_cons) = HeapRb::<OutFrame>::new(OUTPUT_RING).split();
-    let (ctl_tx, ctl_rx) = crossbeam_channel::bounded::<Command>(64);
+    // Room for every actor's frames of several ticks (and for actors a reload adds).
+    let room = (n_actors.div_ceil(threads) * 2).max(8);
+    let mut in_prods = Vec::new();
+    let mut out_conss = Vec::new();
+    let mut commands = Vec::new();
+    let mut changes = Vec::new();
+    let (retired_tx, retired_rx) = crossbeam_channel::bounded::<Box<Actor>>(MAX_ACTORS);
+    let mut workers = Vec::new();
+    let mut per_thread: Vec<Vec<Box<Actor>>> = (0..threads).map(|_| Vec::new()).collect();
+    for a in actors {
+        per_thread[a.slot % threads].push(a);
+    }
+    for (t, mine) in per_thread.into_iter().enumerate() {
+        let (in_prod, in_cons) = HeapRb::<InFrame>::new(INPUT_RING.max(room * 16)).split();
+        let (out_prod, out_cons) = HeapRb::<OutFrame>::new(OUTPUT_RING.max(room * 16)).split();
+        let (ctl_tx, ctl_rx) = crossbeam_channel::bounded::<(usize, Command)>(64 + 4 * MAX_ACTORS);
+        let (chg_tx, chg_rx) = crossbeam_channel::bounded::<Change>(MAX_ACTORS);
+        in_prods.push(in_prod);
+        out_conss.push(out_cons);
+        commands.push(ctl_tx);
+        changes.push(chg_tx);
+        workers.push((
+            t,
+            pipeline::Cast::new(mine),
+            pipeline::Links {
+                input: in_cons,
+                control: ctl_rx,
+                changes: chg_rx,
+                retired: retired_tx.clone(),
+                output: out_prod,
+            },
+        ));
+    }
+    let controls = Controls { commands, changes };
 
     let input = tokio::net::UdpSocket::bind(cfg.input.bind)
         .await
@@ -242,49 +281,49 @@ pub async fn serve(
         }
         _ => None,
     };
-    // The synthesis thread.
-    let synth = {
+    // The synthesis threads.
+    let wait = cfg.realtime.wait;
+    if wait == pipeline::Wait::Spin {
+        tracing::warn!("while frames arrive, the synthesis thread polls the clock between ticks and keeps processor {} busy (realtime.wait = \"spin\", for an isolated processor; \"sleep\" is the default)", cfg.realtime.synth_cpu.unwrap_or(0));
+    }
+    let rate_hz = cfg.resample.rate_hz;
+    let mut synths = Vec::new();
+    for (t, mine, links) in workers {
         let (stats, stop) = (stats.clone(), stop.clone());
-        let cpu = cfg.realtime.synth_cpu;
-        let wait = cfg.realtime.wait;
-        if wait == pipeline::Wait::Spin {
-            tracing::warn!("while frames arrive, the synthesis thread polls the clock between ticks and keeps processor {} busy (realtime.wait = \"spin\", for an isolated processor; \"sleep\" is the default)", cpu.unwrap_or(0));
-        }
-        std::thread::Builder::new()
-            .name("expressd-synth".into())
-            .spawn(move || {
-                super::realtime::tight_timer_slack();
-                if let Some(cpu) = cpu {
-                    match super::realtime::pin_current_thread(cpu as usize) {
-                        Ok(()) => tracing::info!("synthesis thread pinned to processor {cpu}"),
-                        Err(e) => tracing::warn!("realtime.synth_cpu: {e}; it runs unpinned"),
+        // With several threads, the pinned processor is the first of as many in a row.
+        let cpu = cfg.realtime.synth_cpu.map(|c| c + t as u32);
+        let name = if threads == 1 {
+            "expressd-synth".to_string()
+        } else {
+            format!("expressd-synth{t}")
+        };
+        synths.push(
+            std::thread::Builder::new()
+                .name(name)
+                .spawn(move || {
+                    super::realtime::tight_timer_slack();
+                    if let Some(cpu) = cpu {
+                        match super::realtime::pin_current_thread(cpu as usize) {
+                            Ok(()) => {
+                                tracing::info!("synthesis thread {t} pinned to processor {cpu}")
+                            }
+                            Err(e) => tracing::warn!("realtime.synth_cpu: {e}; it runs unpinned"),
+                        }
                     }
-                }
-                pipeline::run(wait, core, in_cons, ctl_rx, out_prod, stats, start, stop)
-            })
-            .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?
-    };
-    // The OSC sender thread.
-    let targets: Arc<Mutex<Vec<SocketAddr>>> = Arc::new(Mutex::new(cfg.output.targets.clone()));
-    let sender = {
-        let (stats, stop, targets) = (stats.clone(), stop.clone(), targets.clone());
-        let enc = Encoder::new(
-            &names,
-            cfg.output.profile == super::config::Profile::Vmc,
-            cfg.output.bundle,
-            cfg.output.head_pose,
-            cfg.output.max_datagram,
+                    pipeline::run(wait, rate_hz, mine, links, stats, start, stop)
+                })
+                .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?,
         );
-        let step = (cfg.resample.rate_hz / cfg.output.rate_hz).round().max(1.0) as u64;
+    }
+    // The OSC sender thread.
+    let sender = {
+        let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
         let delay = cfg.resample.delay_ms * 1e-3;
-        let tick = Duration::from_secs_f64(1.0 / cfg.resample.rate_hz);
         std::thread::Builder::new()
             .name("expressd-osc".into())
             .spawn(move || {
                 super::realtime::tight_timer_slack();
-                super::sender::send_loop(
-                    out_cons, enc, step, tick, delay, targets, stats, start, stop,
-                )
+                super::sender::send_loop(out_conss, rate_hz, delay, roster, stats, start, stop)
             })
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
@@ -299,11 +338,11 @@ pub async fn serve(
             raw_max: cfg.fader.raw_max,
             deadband: cfg.fader.deadband as f32,
         };
-        let (tx, em, st) = (ctl_tx.clone(), emotions.clone(), fader_stop.clone());
+        let (ctl, roster, st) = (controls.clone(), roster_rx.clone(), fader_stop.clone());
         let fstats = stats.clone();
         std::thread::Builder::new()
             .name("expressd-fader".into())
-            .spawn(move || super::fader::run(fc, em, tx, fstats, st))
+            .spawn(move || super::fader::run(fc, roster, ctl, fstats, st))
             .ok()
     } else {
         None
@@ -313,15 +352,14 @@ pub async fn serve(
         &cfg,
         input,
         maps,
-        &rig.markers,
-        Ingest::new(&cfg, in_prod, stats.clone(), start),
+        Ingest::new(&cfg, in_prods, roster_rx.clone(), stats.clone(), start),
         stop_rx.clone(),
     );
     let ctl_task = control.map(|c| {
         tokio::spawn(super::control::control_loop(
             c,
-            emotions.clone(),
-            ctl_tx.clone(),
+            roster_rx.clone(),
+            controls.clone(),
             stats.clone(),
             stop_rx.clone(),
         ))
@@ -329,14 +367,21 @@ pub async fn serve(
     let status_task = if opts.status && cfg.log.status_interval_s > 0.0 {
         Some(tokio::spawn(super::status::status_loop(
             stats.clone(),
-            emotions.clone(),
+            roster_rx.clone(),
             cfg.log.status_interval_s,
             stop_rx.clone(),
         )))
     } else {
         None
     };
-    tracing::info!("{}", super::status::start_line(&cfg, &bound, &emotions));
+    let state_dir = cfg.state.directory();
+    tracing::info!(
+        "{}",
+        super::status::start_line(&cfg, &bound, &roster_rx.borrow())
+    );
+    if let Some(d) = &state_dir {
+        tracing::info!("keeping each actor's state in {}", d.display());
+    }
     if let Some(r) = opts.ready.take() {
         let _ = r.send(bound);
     }
@@ -346,17 +391,34 @@ pub async fn serve(
         .and_then(|v| v.parse::<u64>().ok())
         .map(|us| Duration::from_micros(us / 2));
 
-    // The configuration as it runs: what a reload compares against and changes.
-    let mut running = cfg.clone();
+    // The configuration and actors as they run: what a reload compares against and changes.
+    let mut stage = Stage {
+        running: cfg.clone(),
+        roster: roster_tx,
+        controls,
+        assets,
+        preset,
+        writer: StateWriter::new(state_dir),
+    };
+    for v in roster_rx.borrow().iter() {
+        stage.writer.adopt(v);
+    }
     let mut last_ticks = u64::MAX;
     tokio::pin!(shutdown);
     let mut reloads = opts.reloads.take();
     let mut tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
+    // State is written at most once a second, when it changed.
+    let mut keep = tokio::time::interval(Duration::from_secs(1));
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
             Some(()) = async { match reloads.as_mut() { Some(r) => r.recv().await, None => std::future::pending().await } } => {
-                super::control::reload(&opts.config_path, &mut running, &emotions, &ctl_tx, &targets);
+                stage.reload(&opts.config_path);
+            }
+            _ = keep.tick() => {
+                stage.writer.write_changed(&roster_rx.borrow());
+                // Actors a reload removed, freed here rather than on their thread.
+                while retired_rx.try_recv().is_ok() {}
             }
             _ = tick.tick() => {
                 // Alive means ticking: a synthesis thread that is stuck stops the pings, and
@@ -385,8 +447,12 @@ pub async fn serve(
     // Let the last frames drain through synthesis and out.
     tokio::time::sleep(Duration::from_millis(30)).await;
     stop.store(true, Ordering::Relaxed);
-    let _ = synth.join();
+    for s in synths {
+        let _ = s.join();
+    }
     let _ = sender.join();
+    let roster = roster_rx.borrow().clone();
+    stage.writer.write_changed(&roster);
     let (syn, lat, cpu) = (
         stats.synth.snapshot(),
         stats.latency.snapshot(),
@@ -395,6 +461,21 @@ pub async fn serve(
     let p = |c: &[u64; super::stats::BINS], q: f64, scale: f64| {
         percentile(c, q).map_or(f64::NAN, |v| v / scale)
     };
+    let actors = roster
+        .iter()
+        .map(|v| {
+            let l = v.stats.latency.snapshot();
+            ActorSummary {
+                name: v.name().to_string(),
+                frames_in: v.stats.frames_in.load(Ordering::Relaxed),
+                frames_out: v.stats.frames_out.load(Ordering::Relaxed),
+                late: v.stats.late.load(Ordering::Relaxed),
+                drops: v.stats.drop_input_ring.load(Ordering::Relaxed),
+                latency_ms: (p(&l, 0.5, 1e6), p(&l, 0.99, 1e6)),
+                expression: super::status::expression_text(v),
+            }
+        })
+        .collect();
     Ok(Summary {
         synth_us: (p(&syn, 0.5, 1e3), p(&syn, 0.99, 1e3)),
         synth_cpu_us: (p(&cpu, 0.5, 1e3), p(&cpu, 0.99, 1e3)),
@@ -411,5 +492,6 @@ pub async fn serve(
         restarts: stats.restarts.load(Ordering::Relaxed),
         ring_drops: stats.drop_input_ring.load(Ordering::Relaxed)
             + stats.drop_output_ring.load(Ordering::Relaxed),
+        actors,
     })
 }

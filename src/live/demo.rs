@@ -28,6 +28,8 @@ pub fn run(
     }
     let take = super::builtin::neutral_take()?;
     let mut cfg = Config::default();
+    // The demo starts from its defaults every time.
+    cfg.state.keep = false;
     cfg.input.bind = SocketAddr::from(([127, 0, 0, 1], 0));
     cfg.control.listen = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
     cfg.output.targets = vec![osc

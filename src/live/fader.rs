@@ -12,7 +12,6 @@
 //! backoff. This runs on its own blocking thread; it reaches the synthesis thread only through
 //! the bounded control channel.
 
-use super::pipeline::Command;
 use std::io::Read;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -158,12 +157,12 @@ pub struct FaderConfig {
     pub deadband: f32,
 }
 
-/// Reads the fader until `stop`; readings become control commands (emotion names resolved
-/// through `emotions`).
-pub fn run(
+/// Reads the fader until `stop`; readings become control commands for the actors they name
+/// (see [`super::control::fader_reading`]).
+pub(crate) fn run(
     cfg: FaderConfig,
-    emotions: Vec<String>,
-    tx: crossbeam_channel::Sender<Command>,
+    roster: tokio::sync::watch::Receiver<super::actors::Roster>,
+    controls: super::control::Controls,
     stats: Arc<super::stats::Stats>,
     stop: Arc<AtomicBool>,
 ) {
@@ -205,28 +204,16 @@ pub fn run(
         let mut line = Vec::with_capacity(128);
         let mut buf = [0u8; 256];
         let mut send = |name: &Option<String>, v: f32| {
-            let cmd = match name {
-                None => Some(Command::Intensity(v)),
-                Some(name) => emotions
-                    .iter()
-                    .position(|e| e == name)
-                    .map(|i| Command::Mix(i, v)),
-            };
-            match cmd {
-                Some(c) => {
-                    let _ = tx.try_send(c);
-                }
-                None => {
-                    stats.fader_ignored.fetch_add(1, Ordering::Relaxed);
-                    let name = name.as_deref().unwrap_or("");
-                    if !unknown.iter().any(|u| u == name) && unknown.len() < 16 {
-                        unknown.push(name.to_string());
-                        tracing::warn!(
-                            "fader {}: {name:?} is not an emotion of the model ({}); its lines are ignored (counted; said once)",
-                            cfg.device,
-                            emotions.join(", ")
-                        );
-                    }
+            let r = roster.borrow().clone();
+            if let Err(e) = super::control::fader_reading(&r, &controls, name.as_deref(), v) {
+                stats.fader_ignored.fetch_add(1, Ordering::Relaxed);
+                let name = name.as_deref().unwrap_or("");
+                if !unknown.iter().any(|u| u == name) && unknown.len() < 16 {
+                    unknown.push(name.to_string());
+                    tracing::warn!(
+                        "fader {}: {e}; its lines are ignored (counted; said once)",
+                        cfg.device
+                    );
                 }
             }
         };

@@ -6,9 +6,10 @@
 //! counting by cause, naming each condition once, and handing the frame to the synthesis
 //! thread without waiting.
 
+use super::actors::{ActorView, Roster};
 use super::config::Config;
 use super::mkf1;
-use super::pipeline::{InFrame, MAX_MARKERS};
+use super::pipeline::{InFrame, MAX_ACTORS, MAX_MARKERS};
 use super::reject::{Once, Reject};
 use super::sequence::{self, Restart, Sequence, Verdict};
 use super::stats::Stats;
@@ -37,55 +38,103 @@ pub(crate) enum Note {
     Silent,
     NotVicon,
     MissingTypes,
+    Unclaimed,
 }
 
-/// What a decoder made of one datagram or packet.
-pub(crate) enum Decoded {
-    /// A marker frame with this frame number, written into the frame: markers in rig order
-    /// (NaN for those it lacks) and the capture time.
-    Frame(u32),
-    /// Nothing to hand on: a description, server information, a frame of another stream, or
-    /// one before its labels (the decoder counts those).
-    Skip,
-    /// Malformed, for this cause; the text says what is wrong.
-    Malformed(Reject, String),
+/// Where a decoder puts the frames of one datagram: one per actor it carries markers for.
+pub(crate) struct Frames {
+    /// A frame buffer per slot (made when an actor first has a frame).
+    frames: Vec<Option<Box<InFrame>>>,
+    /// The slots filled by this datagram, with their frame numbers.
+    ready: Vec<(usize, u32)>,
+}
+
+impl Frames {
+    fn new() -> Self {
+        Frames {
+            frames: (0..MAX_ACTORS).map(|_| None).collect(),
+            ready: Vec::new(),
+        }
+    }
+
+    /// The frame buffer of `slot`, to fill in (markers in the actor's rig order, capture time).
+    pub(crate) fn frame(&mut self, slot: usize) -> &mut InFrame {
+        self.frames[slot].get_or_insert_with(|| Box::new(InFrame::empty()))
+    }
+
+    /// `slot`'s frame, numbered `n`, is complete.
+    pub(crate) fn done(&mut self, slot: usize, n: u32) {
+        self.ready.push((slot, n));
+    }
 }
 
 /// One network input format.
 pub(crate) trait Decode {
-    /// Decodes `d`, from `src`, into `frame`.
+    /// The actors changed (at start and on reloads): which stream is whose, and their rigs.
+    fn roster(&mut self, roster: &[Arc<ActorView>]);
+
+    /// Decodes `d`, from `src`, into a frame for each actor it carries; a malformed datagram
+    /// is `Err` with its cause and what was wrong.
     fn decode(
         &mut self,
         d: &[u8],
         src: SocketAddr,
-        frame: &mut InFrame,
+        out: &mut Frames,
         stats: &Stats,
         once: &mut Once<Note>,
-    ) -> Decoded;
+    ) -> std::result::Result<(), (Reject, String)>;
 }
 
 /// Everything the inputs share: where frames go, the order they must come in, what has been
 /// said, and the counters.
 pub(crate) struct Ingest<R> {
-    ring: R,
+    /// One ring per synthesis thread.
+    rings: Vec<R>,
     stats: Arc<Stats>,
     start: Instant,
     allow: Vec<String>,
-    seq: Sequence,
+    hold_s: f64,
+    /// The frame order of each actor's stream (by slot).
+    seq: Vec<Option<Sequence>>,
     once: Once<Note>,
-    frame: Box<InFrame>,
+    frames: Frames,
+    roster_rx: tokio::sync::watch::Receiver<Roster>,
+    roster: Roster,
 }
 
 impl<R: Producer<Item = InFrame>> Ingest<R> {
-    pub(crate) fn new(cfg: &Config, ring: R, stats: Arc<Stats>, start: Instant) -> Self {
+    pub(crate) fn new(
+        cfg: &Config,
+        rings: Vec<R>,
+        roster_rx: tokio::sync::watch::Receiver<Roster>,
+        stats: Arc<Stats>,
+        start: Instant,
+    ) -> Self {
+        let roster = roster_rx.borrow().clone();
         Ingest {
-            ring,
+            rings,
             stats,
             start,
             allow: cfg.input.allow.clone(),
-            seq: Sequence::new(cfg.resample.hold_ms * 1e-3),
+            hold_s: cfg.resample.hold_ms * 1e-3,
+            seq: (0..MAX_ACTORS).map(|_| None).collect(),
             once: Once::new(),
-            frame: Box::new(InFrame::empty()),
+            frames: Frames::new(),
+            roster_rx,
+            roster,
+        }
+    }
+
+    /// Takes a new roster, when a reload made one, and tells the decoder.
+    fn refresh(&mut self, dec: &mut impl Decode, first: bool) {
+        if first || self.roster_rx.has_changed().unwrap_or(false) {
+            self.roster = self.roster_rx.borrow_and_update().clone();
+            for (slot, s) in self.seq.iter_mut().enumerate() {
+                if !self.roster.iter().any(|v| v.slot == slot) {
+                    *s = None;
+                }
+            }
+            dec.roster(&self.roster);
         }
     }
 
@@ -103,63 +152,89 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
 
     /// One datagram or packet from `src`, whose frame numbers run in the sequence of `origin`.
     fn packet(&mut self, dec: &mut impl Decode, d: &[u8], src: SocketAddr, origin: u64) {
-        let n = match dec.decode(d, src, &mut self.frame, &self.stats, &mut self.once) {
-            Decoded::Frame(n) => n,
-            Decoded::Skip => return,
-            Decoded::Malformed(r, what) => {
-                self.stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
-                self.once.say(Note::Malformed(r), || {
-                    format!(
-                        "malformed datagram from {src}: {what} ({}; counted)",
-                        r.name()
-                    )
-                });
-                return;
-            }
+        self.refresh(dec, false);
+        self.frames.ready.clear();
+        if let Err((r, what)) = dec.decode(d, src, &mut self.frames, &self.stats, &mut self.once) {
+            self.stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
+            self.once.say(Note::Malformed(r), || {
+                format!(
+                    "malformed datagram from {src}: {what} ({}; counted)",
+                    r.name()
+                )
+            });
+            return;
+        }
+        for k in 0..self.frames.ready.len() {
+            let (slot, n) = self.frames.ready[k];
+            self.accept(slot, n, origin);
+        }
+    }
+
+    /// Checks a decoded frame's order in its actor's stream and delivers it.
+    fn accept(&mut self, slot: usize, n: u32, origin: u64) {
+        let Some(view) = self.roster.iter().find(|v| v.slot == slot).cloned() else {
+            return;
         };
-        match self
-            .seq
-            .accept(origin, n, self.start.elapsed().as_secs_f64())
-        {
-            Verdict::Take => self.frame.restart = false,
+        let now = self.start.elapsed().as_secs_f64();
+        let seq = self.seq[slot].get_or_insert_with(|| Sequence::new(self.hold_s));
+        let restart = match seq.accept(origin, n, now) {
+            Verdict::Take => false,
             Verdict::Restart(r) => {
                 self.stats.restarts.fetch_add(1, Ordering::Relaxed);
+                view.stats.restarts.fetch_add(1, Ordering::Relaxed);
+                let many = self.roster.len() > 1;
                 self.once.say(Note::Restart(r), || {
                     format!(
-                        "new input sequence from frame {n}: {} (counted as restarts)",
+                        "new input sequence from frame {n}{}: {} (counted as restarts)",
+                        if many {
+                            format!(" for actor {}", view.name())
+                        } else {
+                            String::new()
+                        },
                         r.name()
                     )
                 });
-                self.frame.restart = true;
+                true
             }
             Verdict::Late => {
                 self.stats.late.fetch_add(1, Ordering::Relaxed);
+                view.stats.late.fetch_add(1, Ordering::Relaxed);
                 return;
             }
             Verdict::FarAhead => {
                 self.stats.far_ahead.fetch_add(1, Ordering::Relaxed);
                 return;
             }
-        }
-        self.frame.recv_s = self.start.elapsed().as_secs_f64();
-        self.frame.frame_number = n;
-        self.deliver();
+        };
+        let f = self.frames.frame(slot);
+        f.restart = restart;
+        f.recv_s = now;
+        f.frame_number = n;
+        f.actor = slot as u32;
+        self.deliver(&view);
     }
 
-    /// Hands the frame to the synthesis thread: counted in; a full ring drops it and counts
-    /// it, and never waits.
-    fn deliver(&mut self) {
+    /// Hands an actor's frame to its synthesis thread: counted in; a full ring drops it and
+    /// counts it, and never waits.
+    fn deliver(&mut self, view: &ActorView) {
         let stats = &self.stats;
         stats.frames_in.fetch_add(1, Ordering::Relaxed);
+        view.stats.frames_in.fetch_add(1, Ordering::Relaxed);
+        let frame = self.frames.frame(view.slot);
         // How many of the rig's markers this frame carries, for the status line.
-        let m = stats.markers_rig.load(Ordering::Relaxed) as usize;
-        let seen = self.frame.xyz[..3 * m.min(MAX_MARKERS)]
+        let m = view.markers.len().min(MAX_MARKERS);
+        let seen = frame.xyz[..3 * m]
             .chunks_exact(3)
             .filter(|p| p[0].is_finite())
             .count();
-        stats.markers_seen.store(seen as u64, Ordering::Relaxed);
-        if self.ring.try_push(*self.frame).is_err() {
+        view.stats
+            .markers_seen
+            .store(seen as u64, Ordering::Relaxed);
+        let n = self.rings.len();
+        let ring = &mut self.rings[view.thread % n];
+        if ring.try_push(*frame).is_err() {
             stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
+            view.stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
         }
     }
 }
@@ -208,21 +283,79 @@ pub(crate) async fn next_datagram(
     }
 }
 
-/// The marker maps the configuration names, read and checked against the rig's markers (at
-/// start and by `serve --check`).
+/// The marker maps the configuration names, read and checked at start (and by `serve
+/// --check`): every label a map names must be a marker of some actor's rig. Each actor takes
+/// the lines whose labels its rig has.
 pub(crate) struct Maps {
     labels: Option<Vec<String>>,
-    natnet: HashMap<(u16, u16), usize>,
-    vicon: ViconMap,
+    /// `model_id,marker_id,label` lines; none = model 1's markers are the rig's in order.
+    natnet: Option<Vec<(u16, u16, String)>>,
+    /// `subject,marker,label` lines; none = a marker named like a rig marker is that marker.
+    vicon: Option<Vec<(String, String, String)>>,
 }
 
 impl Maps {
-    pub(crate) fn load(cfg: &Config, rig: &[String]) -> Result<Maps> {
+    pub(crate) fn load(cfg: &Config, rigs: &[&[String]]) -> Result<Maps> {
+        let natnet = match &cfg.input.natnet_map {
+            None => None,
+            Some(path) => {
+                let form = "model_id,marker_id,label";
+                let mut v = Vec::new();
+                for (line, a, b, label) in map_lines(path, rigs, form)? {
+                    let (Ok(m), Ok(k)) = (a.parse::<u16>(), b.parse::<u16>()) else {
+                        return Err(Error::input(
+                            path,
+                            format!("line {line}"),
+                            format!("expected {form}; found ids {a:?},{b:?}"),
+                        ));
+                    };
+                    v.push((m, k, label));
+                }
+                Some(v)
+            }
+        };
+        let vicon = match &cfg.input.vicon_map {
+            None => None,
+            Some(path) => Some(
+                map_lines(path, rigs, "subject,marker,label")?
+                    .into_iter()
+                    .map(|(_, s, m, l)| (s, m, l))
+                    .collect(),
+            ),
+        };
         Ok(Maps {
             labels: labels_file(cfg)?,
-            natnet: natnet_map(cfg, rig)?,
-            vicon: vicon_map(cfg, rig)?,
+            natnet,
+            vicon,
         })
+    }
+
+    /// The NatNet table of an actor's rig: (model id, marker id) -> rig marker index.
+    fn natnet_table(&self, rig: &[String]) -> HashMap<(u16, u16), usize> {
+        match &self.natnet {
+            None => (0..rig.len()).map(|k| ((1u16, k as u16 + 1), k)).collect(),
+            Some(lines) => lines
+                .iter()
+                .filter_map(|(m, k, l)| Some(((*m, *k), rig.iter().position(|r| r == l)?)))
+                .collect(),
+        }
+    }
+
+    /// The Vicon table of an actor's rig: (subject, marker) -> rig index; `None` subject = any.
+    fn vicon_table(&self, rig: &[String]) -> ViconMap {
+        match &self.vicon {
+            None => rig
+                .iter()
+                .enumerate()
+                .map(|(i, l)| (None, l.clone(), i))
+                .collect(),
+            Some(lines) => lines
+                .iter()
+                .filter_map(|(s, m, l)| {
+                    Some((Some(s.clone()), m.clone(), rig.iter().position(|r| r == l)?))
+                })
+                .collect(),
+        }
     }
 }
 
@@ -232,42 +365,45 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
     cfg: &Config,
     sock: tokio::net::UdpSocket,
     maps: Maps,
-    rig: &[String],
-    ingest: Ingest<R>,
+    mut ingest: Ingest<R>,
     stop: tokio::sync::watch::Receiver<bool>,
 ) -> tokio::task::JoinHandle<()> {
-    let rig = rig.to_vec();
     use super::config::{InputFormat, UpAxis};
+    let maps = Arc::new(maps);
     match (cfg.input.format, &cfg.input.server) {
-        (InputFormat::Vicon, Some(server)) => tokio::spawn(vicon_tcp(
-            server.clone(),
-            ViconInput::new(maps.vicon, rig),
-            ingest,
-            stop,
-        )),
+        (InputFormat::Vicon, Some(server)) => {
+            let mut dec = ViconInput::new(maps);
+            ingest.refresh(&mut dec, true);
+            tokio::spawn(vicon_tcp(server.clone(), dec, ingest, stop))
+        }
         (InputFormat::Vicon, None) => {
-            tokio::spawn(udp(sock, ViconInput::new(maps.vicon, rig), ingest, stop))
+            let mut dec = ViconInput::new(maps);
+            ingest.refresh(&mut dec, true);
+            tokio::spawn(udp(sock, dec, ingest, stop))
         }
         (InputFormat::Natnet, _) => {
-            let dec = NatNetInput {
+            let mut dec = NatNetInput {
                 version: super::config::parse_version(&cfg.input.natnet_version)
                     .unwrap_or(super::natnet::Version(3, 0)),
                 y_up: cfg.input.up_axis == UpAxis::Y,
-                map: maps.natnet,
-                markers: rig.len(),
+                maps,
+                actor: None,
             };
+            ingest.refresh(&mut dec, true);
             tokio::spawn(udp(sock, dec, ingest, stop))
         }
         (InputFormat::Mkf1, _) => {
-            let map = maps
-                .labels
-                .map(|l| (mkf1::marker_set_id(&l), rig_index(&l, &rig)));
-            let dec = Mkf1Input {
-                stream: cfg.input.stream_id,
-                map,
-                rig,
+            let mut dec = Mkf1Input {
+                labels: maps.labels.clone(),
+                descs: HashMap::new(),
+                claims: HashMap::new(),
+                first: None,
+                first_stream: None,
+                actors: (0..MAX_ACTORS).map(|_| None).collect(),
+                many: false,
                 xyz: vec![0.0; MAX_MARKERS * 3],
             };
+            ingest.refresh(&mut dec, true);
             tokio::spawn(udp(sock, dec, ingest, stop))
         }
     }
@@ -297,117 +433,243 @@ fn rig_index(labels: &[String], rig: &[String]) -> Vec<Option<usize>> {
         .collect()
 }
 
-/// MKF1 frames and MKD1 descriptions (SPEC section 7).
-struct Mkf1Input {
-    /// Only this stream (`input.stream_id`), else the first one seen.
-    stream: Option<u32>,
-    /// The marker set's id and each of its labels' rig index.
-    map: Option<(u32, Vec<Option<usize>>)>,
+/// An actor on MKF1 input: its rig, and its stream's marker set with each label's rig index.
+struct Mkf1Actor {
+    name: String,
     rig: Vec<String>,
+    map: Option<(u32, Vec<Option<usize>>)>,
+}
+
+/// MKF1 frames and MKD1 descriptions (SPEC section 7), each stream an actor's.
+struct Mkf1Input {
+    /// The `input.labels` file's labels (the same marker set for every stream).
+    labels: Option<Vec<String>>,
+    /// Each stream's latest description: marker set id and labels.
+    descs: HashMap<u32, (u32, Vec<String>)>,
+    /// Stream id -> the slot of the actor that claims it.
+    claims: HashMap<u32, usize>,
+    /// The actor that takes the first stream heard (`stream_id = -1`), if one does.
+    first: Option<usize>,
+    /// That stream, once heard.
+    first_stream: Option<u32>,
+    actors: Vec<Option<Mkf1Actor>>,
+    /// More than one actor (messages then name the actor).
+    many: bool,
     xyz: Vec<f32>,
 }
 
+impl Mkf1Input {
+    fn slot_of(&mut self, stream: u32) -> Option<usize> {
+        if let Some(&s) = self.claims.get(&stream) {
+            return Some(s);
+        }
+        let first = self.first?;
+        match self.first_stream {
+            None => {
+                self.first_stream = Some(stream);
+                if let Some(m) = self.map_for(stream, first) {
+                    if let Some(a) = self.actors[first].as_mut() {
+                        a.map = Some(m);
+                    }
+                }
+                Some(first)
+            }
+            Some(s) if s == stream => Some(first),
+            Some(_) => None,
+        }
+    }
+
+    /// The marker set of `stream` in the rig order of `slot`'s actor, if known.
+    fn map_for(&self, stream: u32, slot: usize) -> Option<(u32, Vec<Option<usize>>)> {
+        let rig = &self.actors[slot].as_ref()?.rig;
+        if let Some(l) = &self.labels {
+            return Some((mkf1::marker_set_id(l), rig_index(l, rig)));
+        }
+        let (id, labels) = self.descs.get(&stream)?;
+        Some((*id, rig_index(labels, rig)))
+    }
+}
+
 impl Decode for Mkf1Input {
+    fn roster(&mut self, roster: &[Arc<ActorView>]) {
+        self.claims.clear();
+        let first = self.first;
+        self.first = None;
+        self.many = roster.len() > 1;
+        self.actors.iter_mut().for_each(|a| *a = None);
+        for v in roster {
+            match v.cfg.stream_id {
+                Some(id) => {
+                    self.claims.insert(id, v.slot);
+                }
+                None => self.first = Some(v.slot),
+            }
+            self.actors[v.slot] = Some(Mkf1Actor {
+                name: v.name().to_string(),
+                rig: v.markers.clone(),
+                map: None,
+            });
+        }
+        if self.first != first
+            || self
+                .first_stream
+                .is_some_and(|s| self.claims.contains_key(&s))
+        {
+            self.first_stream = None;
+        }
+        let streams: Vec<(u32, usize)> = self
+            .claims
+            .iter()
+            .map(|(&s, &slot)| (s, slot))
+            .chain(self.first.zip(self.first_stream).map(|(slot, s)| (s, slot)))
+            .collect();
+        for (stream, slot) in streams {
+            let m = self.map_for(stream, slot);
+            if let Some(a) = self.actors[slot].as_mut() {
+                a.map = m;
+            }
+        }
+        if self.labels.is_some() {
+            for slot in 0..self.actors.len() {
+                if self.actors[slot].is_some() {
+                    let m = self.map_for(0, slot);
+                    if let Some(a) = self.actors[slot].as_mut() {
+                        a.map = m;
+                    }
+                }
+            }
+        }
+    }
+
     fn decode(
         &mut self,
         d: &[u8],
         _src: SocketAddr,
-        frame: &mut InFrame,
+        out: &mut Frames,
         stats: &Stats,
         once: &mut Once<Note>,
-    ) -> Decoded {
+    ) -> std::result::Result<(), (Reject, String)> {
         if d.starts_with(mkf1::MAGIC_DESC) {
-            let desc = match mkf1::decode_description(d) {
-                Ok(desc) => desc,
-                Err(r) => return Decoded::Malformed(r, "an MKD1 description".into()),
+            let desc =
+                mkf1::decode_description(d).map_err(|r| (r, "an MKD1 description".to_string()))?;
+            let changed = self
+                .descs
+                .get(&desc.stream_id)
+                .is_none_or(|(id, _)| *id != desc.marker_set_id);
+            if changed {
+                self.descs
+                    .insert(desc.stream_id, (desc.marker_set_id, desc.labels.clone()));
+            }
+            let Some(slot) = self.slot_of(desc.stream_id) else {
+                return Ok(());
             };
-            if self.stream.is_some_and(|s| s != desc.stream_id) {
-                return Decoded::Skip;
+            if changed {
+                let m = self.map_for(desc.stream_id, slot);
+                if let Some(a) = self.actors[slot].as_mut() {
+                    a.map = m;
+                }
             }
-            let m = rig_index(&desc.labels, &self.rig);
-            let known = m.iter().filter(|x| x.is_some()).count();
-            if known < self.rig.len() {
-                once.say(Note::PartialRig, || {
-                    format!(
-                        "the stream names {} markers, {known} of them the rig's {}",
-                        desc.labels.len(),
-                        self.rig.len()
-                    )
-                });
+            if let Some(a) = self.actors[slot].as_ref() {
+                let known = rig_index(&desc.labels, &a.rig)
+                    .iter()
+                    .filter(|x| x.is_some())
+                    .count();
+                if known < a.rig.len() {
+                    let who = if self.many {
+                        format!(" (actor {})", a.name)
+                    } else {
+                        String::new()
+                    };
+                    once.say(Note::PartialRig, || {
+                        format!(
+                            "stream {}{who} names {} markers, {known} of them the rig's {}",
+                            desc.stream_id,
+                            desc.labels.len(),
+                            a.rig.len()
+                        )
+                    });
+                }
             }
-            if self
-                .map
-                .as_ref()
-                .is_none_or(|(id, _)| *id != desc.marker_set_id)
-            {
-                self.map = Some((desc.marker_set_id, m));
-            }
-            return Decoded::Skip;
+            return Ok(());
         }
-        let h = match mkf1::decode_frame(d, &mut self.xyz) {
-            Ok(h) => h,
-            Err(r) => return Decoded::Malformed(r, "an MKF1 frame".into()),
+        let h = mkf1::decode_frame(d, &mut self.xyz).map_err(|r| (r, "an MKF1 frame".into()))?;
+        let Some(slot) = self.slot_of(h.stream_id) else {
+            stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+            once.say(Note::Unclaimed, || {
+                format!(
+                    "frames of stream {}, which no actor claims, are ignored (counted as unclaimed; said for the first such stream)",
+                    h.stream_id
+                )
+            });
+            return Ok(());
         };
-        match self.stream {
-            None => self.stream = Some(h.stream_id),
-            Some(s) if s != h.stream_id => {
-                stats.other_stream.fetch_add(1, Ordering::Relaxed);
-                return Decoded::Skip;
-            }
-            _ => {}
-        }
-        let Some((_, idx)) = self.map.as_ref().filter(|(id, _)| *id == h.marker_set_id) else {
+        let Some(a) = self.actors[slot].as_ref() else {
+            return Ok(());
+        };
+        let Some((_, idx)) = a.map.as_ref().filter(|(id, _)| *id == h.marker_set_id) else {
             stats.unlabelled.fetch_add(1, Ordering::Relaxed);
             once.say(Note::BeforeLabels, || {
                 "marker frames arrive before their labels (waiting for MKD1 or input.labels; counted as before-labels)".into()
             });
-            return Decoded::Skip;
+            return Ok(());
         };
         if h.marker_count != idx.len() {
-            return Decoded::Malformed(
+            return Err((
                 Reject::Count,
                 format!(
                     "{} markers under a marker set of {} labels",
                     h.marker_count,
                     idx.len()
                 ),
-            );
+            ));
         }
-        frame.xyz[..self.rig.len() * 3].fill(f32::NAN);
+        let m = a.rig.len();
+        let frame = out.frame(slot);
+        frame.xyz[..m * 3].fill(f32::NAN);
         for (k, r) in idx.iter().enumerate() {
             if let Some(r) = r {
                 frame.xyz[3 * r..3 * r + 3].copy_from_slice(&self.xyz[3 * k..3 * k + 3]);
             }
         }
         frame.capture_us = h.capture_time_us;
-        Decoded::Frame(h.frame_number)
+        out.done(slot, h.frame_number);
+        Ok(())
     }
 }
 
-/// OptiTrack NatNet frames of data (and the server information that gives their version).
+/// (model id, marker id) -> rig marker index.
+type NatNetMap = HashMap<(u16, u16), usize>;
+
+/// OptiTrack NatNet frames of data (and the server information that gives their version),
+/// for one actor.
 struct NatNetInput {
     version: super::natnet::Version,
     y_up: bool,
-    /// (model id, marker id) -> rig marker index.
-    map: HashMap<(u16, u16), usize>,
-    markers: usize,
+    maps: Arc<Maps>,
+    /// The actor's slot, its rig's marker count, and (model id, marker id) -> rig marker index.
+    actor: Option<(usize, usize, NatNetMap)>,
 }
 
 impl Decode for NatNetInput {
+    fn roster(&mut self, roster: &[Arc<ActorView>]) {
+        self.actor = roster
+            .first()
+            .map(|v| (v.slot, v.markers.len(), self.maps.natnet_table(&v.markers)));
+    }
+
     fn decode(
         &mut self,
         d: &[u8],
         _src: SocketAddr,
-        frame: &mut InFrame,
+        out: &mut Frames,
         stats: &Stats,
         once: &mut Once<Note>,
-    ) -> Decoded {
+    ) -> std::result::Result<(), (Reject, String)> {
         use super::natnet;
-        let id = if d.len() >= 2 {
-            u16::from_le_bytes([d[0], d[1]])
-        } else {
-            return Decoded::Malformed(Reject::Short, "shorter than a NatNet message id".into());
-        };
+        if d.len() < 2 {
+            return Err((Reject::Short, "shorter than a NatNet message id".into()));
+        }
+        let id = u16::from_le_bytes([d[0], d[1]]);
         if id == natnet::NAT_SERVERINFO {
             if let Ok(info) = natnet::decode_server_info(d) {
                 self.version = info.version();
@@ -418,19 +680,21 @@ impl Decode for NatNetInput {
                     self.version.1
                 );
             }
-            return Decoded::Skip;
+            return Ok(());
         }
         if id != natnet::NAT_FRAMEOFDATA {
-            stats.other_stream.fetch_add(1, Ordering::Relaxed);
-            return Decoded::Skip;
+            stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+            return Ok(());
         }
-        let f = match natnet::decode_frame(d, self.version) {
-            Ok(f) => f,
-            Err(e) => return Decoded::Malformed((&e).into(), format!("a NatNet frame: {e}")),
+        let f = natnet::decode_frame(d, self.version)
+            .map_err(|e| ((&e).into(), format!("a NatNet frame: {e}")))?;
+        let Some((slot, markers, map)) = &self.actor else {
+            return Ok(());
         };
-        frame.xyz[..self.markers * 3].fill(f32::NAN);
+        let frame = out.frame(*slot);
+        frame.xyz[..markers * 3].fill(f32::NAN);
         for m in &f.labeled_markers {
-            match self.map.get(&(m.model_id, m.marker_id)) {
+            match map.get(&(m.model_id, m.marker_id)) {
                 Some(&r) if !m.occluded() => {
                     let p = m.pos.map(|v| v * 1000.0);
                     let q = if self.y_up { [p[0], -p[2], p[1]] } else { p };
@@ -450,43 +714,64 @@ impl Decode for NatNetInput {
         }
         // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
         frame.capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
-        Decoded::Frame(f.frame as u32)
+        out.done(*slot, f.frame as u32);
+        Ok(())
     }
 }
 
 /// The Vicon marker table: (subject, marker) -> rig index; `None` subject = any.
 type ViconMap = Vec<(Option<String>, String, usize)>;
 
-/// Vicon DataStream packets, from the TCP stream or one per datagram.
-struct ViconInput {
-    dec: vicon::Decoder,
+/// An actor on Vicon input: its subject (none = any), its table and its rig.
+struct ViconActor {
+    slot: usize,
+    subject: Option<String>,
     map: ViconMap,
     rig: Vec<String>,
 }
 
+/// Vicon DataStream packets, from the TCP stream or one per datagram; each subject an actor's.
+struct ViconInput {
+    dec: vicon::Decoder,
+    maps: Arc<Maps>,
+    actors: Vec<ViconActor>,
+}
+
 impl ViconInput {
-    fn new(map: ViconMap, rig: Vec<String>) -> Self {
+    fn new(maps: Arc<Maps>) -> Self {
         ViconInput {
             dec: vicon::Decoder::new(),
-            map,
-            rig,
+            maps,
+            actors: Vec::new(),
         }
     }
 }
 
 impl Decode for ViconInput {
+    fn roster(&mut self, roster: &[Arc<ActorView>]) {
+        self.actors = roster
+            .iter()
+            .map(|v| ViconActor {
+                slot: v.slot,
+                subject: v.cfg.vicon_subject.clone(),
+                map: self.maps.vicon_table(&v.markers),
+                rig: v.markers.clone(),
+            })
+            .collect();
+    }
+
     fn decode(
         &mut self,
         d: &[u8],
         _src: SocketAddr,
-        frame: &mut InFrame,
+        out: &mut Frames,
         stats: &Stats,
         once: &mut Once<Note>,
-    ) -> Decoded {
+    ) -> std::result::Result<(), (Reject, String)> {
         let f = match self.dec.feed(d) {
             Ok(Some(f)) => f,
-            Ok(None) => return Decoded::Skip,
-            Err(e) => return Decoded::Malformed((&e).into(), format!("a Vicon packet: {e}")),
+            Ok(None) => return Ok(()),
+            Err(e) => return Err(((&e).into(), format!("a Vicon packet: {e}"))),
         };
         if !self.dec.has_subjects() {
             stats.unlabelled.fetch_add(1, Ordering::Relaxed);
@@ -494,35 +779,62 @@ impl Decode for ViconInput {
                 "Vicon: waiting for the subject table (frames before it count as before-labels)"
                     .into()
             });
-            return Decoded::Skip;
+            return Ok(());
         }
-        frame.xyz[..self.rig.len() * 3].fill(f32::NAN);
-        let mut matched = 0;
-        for s in &f.subjects {
-            for (name, pos) in &s.markers {
-                if let Some(&(_, _, r)) = self
-                    .map
+        if self.actors.iter().all(|a| a.subject.is_some()) {
+            for s in &f.subjects {
+                if !self
+                    .actors
                     .iter()
-                    .find(|(sub, m, _)| m == name && sub.as_ref().is_none_or(|x| *x == s.name))
+                    .any(|a| a.subject.as_deref() == Some(s.name.as_str()))
                 {
-                    matched += 1;
-                    let Some(p) = pos else { continue };
-                    let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
-                    for a in 0..3 {
-                        frame.xyz[3 * r + a] = q[a] as f32;
-                    }
+                    stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+                    once.say(Note::Unclaimed, || {
+                        format!("Vicon subject {:?} is no actor's; its frames are ignored (counted as unclaimed; said for the first such subject)", s.name)
+                    });
                 }
             }
-        }
-        if matched == 0 && f.subjects.iter().any(|s| !s.markers.is_empty()) {
-            once.say(Note::NoRigMarker, || unmatched(&f, &self.rig));
         }
         let rate = f.rate_hz.unwrap_or(120.0);
         // 0 means "unknown" to the pipeline (its frames would be timed by arrival), and frame
         // 0's time is 0: the stream's clock starts at 1 us instead, so every frame is on one
         // clock.
-        frame.capture_us = ((f.frame_id as f64 * 1e6 / rate) as u64).max(1);
-        Decoded::Frame(f.frame_id)
+        let capture_us = ((f.frame_id as f64 * 1e6 / rate) as u64).max(1);
+        for a in &self.actors {
+            let mine = |name: &str| a.subject.as_deref().is_none_or(|s| s == name);
+            if !f.subjects.iter().any(|s| mine(&s.name)) {
+                continue;
+            }
+            let frame = out.frame(a.slot);
+            frame.xyz[..a.rig.len() * 3].fill(f32::NAN);
+            let mut matched = 0;
+            for s in f.subjects.iter().filter(|s| mine(&s.name)) {
+                for (name, pos) in &s.markers {
+                    if let Some(&(_, _, r)) = a
+                        .map
+                        .iter()
+                        .find(|(sub, m, _)| m == name && sub.as_ref().is_none_or(|x| *x == s.name))
+                    {
+                        matched += 1;
+                        let Some(p) = pos else { continue };
+                        let q = if f.y_up { [p[0], -p[2], p[1]] } else { *p };
+                        for k in 0..3 {
+                            frame.xyz[3 * r + k] = q[k] as f32;
+                        }
+                    }
+                }
+            }
+            if matched == 0
+                && f.subjects
+                    .iter()
+                    .any(|s| mine(&s.name) && !s.markers.is_empty())
+            {
+                once.say(Note::NoRigMarker, || unmatched(&f, &a.rig));
+            }
+            frame.capture_us = capture_us;
+            out.done(a.slot, f.frame_id);
+        }
+        Ok(())
     }
 }
 
@@ -685,13 +997,13 @@ fn labels_file(cfg: &Config) -> Result<Option<Vec<String>>> {
 }
 
 /// A marker map file's lines, `first,second,rig_label` (blank lines and `#` comments
-/// skipped): each line's number, its first two fields and its rig marker's index. `form`
-/// names the fields for the error a line of another shape gets.
+/// skipped): each line's number, its fields. Every label must be a marker of one of `rigs`.
+/// `form` names the fields for the error a line of another shape gets.
 fn map_lines(
     path: &std::path::Path,
-    rig: &[String],
+    rigs: &[&[String]],
     form: &str,
-) -> Result<Vec<(usize, String, String, usize)>> {
+) -> Result<Vec<(usize, String, String, String)>> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::read(path, e))?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
@@ -708,49 +1020,16 @@ fn map_lines(
                 format!("expected {form}; found {line:?}"),
             ));
         }
-        let r = rig
-            .iter()
-            .position(|l| l == f[2])
-            .ok_or_else(|| Error::input(path, &place, format!("{:?} is not a rig marker", f[2])))?;
-        out.push((i + 1, f[0].to_string(), f[1].to_string(), r));
-    }
-    Ok(out)
-}
-
-/// The NatNet marker table: (model id, marker id) -> rig marker index; without a map file,
-/// model 1's markers 1, 2, ... are the rig's in order.
-fn natnet_map(cfg: &Config, rig: &[String]) -> Result<HashMap<(u16, u16), usize>> {
-    let Some(path) = &cfg.input.natnet_map else {
-        return Ok((0..rig.len()).map(|k| ((1u16, k as u16 + 1), k)).collect());
-    };
-    let form = "model_id,marker_id,label";
-    let mut map = HashMap::new();
-    for (line, a, b, r) in map_lines(path, rig, form)? {
-        let (Ok(m), Ok(k)) = (a.parse::<u16>(), b.parse::<u16>()) else {
+        if !rigs.iter().any(|r| r.iter().any(|l| l == f[2])) {
             return Err(Error::input(
                 path,
-                format!("line {line}"),
-                format!("expected {form}; found ids {a:?},{b:?}"),
+                &place,
+                format!("{:?} is not a rig marker", f[2]),
             ));
-        };
-        map.insert((m, k), r);
+        }
+        out.push((i + 1, f[0].to_string(), f[1].to_string(), f[2].to_string()));
     }
-    Ok(map)
-}
-
-/// The Vicon marker table; without a map file, any subject's markers named as the rig's.
-fn vicon_map(cfg: &Config, rig: &[String]) -> Result<ViconMap> {
-    let Some(path) = &cfg.input.vicon_map else {
-        return Ok(rig
-            .iter()
-            .enumerate()
-            .map(|(i, l)| (None, l.clone(), i))
-            .collect());
-    };
-    Ok(map_lines(path, rig, "subject,marker,label")?
-        .into_iter()
-        .map(|(_, s, m, r)| (Some(s), m, r))
-        .collect())
+    Ok(out)
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@
 //!   [`record`]: `expressd record`; [`realtime`]: idle-state and processor requests;
 //! - [`builtin`]: the built-in model and rig.
 
+mod actors;
 pub mod builtin;
 pub mod config;
 mod control;

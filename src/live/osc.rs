@@ -265,26 +265,38 @@ fn number(a: &OscType) -> Option<f32> {
     .filter(|v| v.is_finite())
 }
 
-/// Parses a control datagram (a message or a bundle of them); unknown or malformed ones are `Err`.
-pub fn parse_control(d: &[u8]) -> Result<Vec<Control>, String> {
+/// Parses a control datagram (a message or a bundle of them): each message's actor
+/// (`/expressd/<actor>/intensity`; `None` for the unprefixed forms, which act on every actor)
+/// and what it asks. Unknown or malformed ones are `Err`.
+pub fn parse_control(d: &[u8]) -> Result<Vec<(Option<String>, Control)>, String> {
     let (_, p) = rosc::decoder::decode_udp(d).map_err(|e| format!("not OSC: {e}"))?;
     let mut out = Vec::new();
     let mut stack = vec![p];
     while let Some(p) = stack.pop() {
         match p {
             OscPacket::Bundle(b) => stack.extend(b.content),
-            OscPacket::Message(m) => out.push(match (m.addr.as_str(), m.args.as_slice()) {
-                ("/expressd/intensity", [a]) => {
-                    Control::Intensity(number(a).ok_or("intensity needs a number")?.clamp(0.0, 1.0))
-                }
-                ("/expressd/expression", [OscType::String(s)]) => Control::Expression(s.clone()),
-                ("/expressd/mix", [OscType::String(s), a]) => Control::Mix(
-                    s.clone(),
-                    number(a).ok_or("mix needs a number")?.clamp(0.0, 1.0),
-                ),
-                ("/expressd/calibrate", _) => Control::Calibrate,
-                (addr, _) => return Err(format!("unknown control message {addr}")),
-            }),
+            OscPacket::Message(m) => {
+                let unknown = || format!("unknown control message {}", m.addr);
+                let rest = m.addr.strip_prefix("/expressd/").ok_or_else(unknown)?;
+                let (actor, what) = match rest.split_once('/') {
+                    Some((a, w)) if crate::live::config::valid_name(a) => (Some(a.to_string()), w),
+                    Some(_) => return Err(unknown()),
+                    None => (None, rest),
+                };
+                let c = match (what, m.args.as_slice()) {
+                    ("intensity", [a]) => Control::Intensity(
+                        number(a).ok_or("intensity needs a number")?.clamp(0.0, 1.0),
+                    ),
+                    ("expression", [OscType::String(s)]) => Control::Expression(s.clone()),
+                    ("mix", [OscType::String(s), a]) => Control::Mix(
+                        s.clone(),
+                        number(a).ok_or("mix needs a number")?.clamp(0.0, 1.0),
+                    ),
+                    ("calibrate", _) => Control::Calibrate,
+                    _ => return Err(unknown()),
+                };
+                out.push((actor, c));
+            }
         }
     }
     Ok(out)
@@ -329,7 +341,31 @@ mod tests {
                     .unwrap()
             )
             .unwrap(),
-            vec![Control::Intensity(0.4)]
+            vec![(None, Control::Intensity(0.4))]
         );
+        assert_eq!(
+            parse_control(
+                &rosc::encoder::encode(&msg(
+                    "/expressd/ana/mix",
+                    vec![OscType::String("sad".into()), OscType::Float(0.25)]
+                ))
+                .unwrap()
+            )
+            .unwrap(),
+            vec![(Some("ana".into()), Control::Mix("sad".into(), 0.25))]
+        );
+        for bad in [
+            "/expressd/ana/nothing",
+            "/expressd/a b/intensity",
+            "/other/intensity",
+        ] {
+            assert!(
+                parse_control(
+                    &rosc::encoder::encode(&msg(bad, vec![OscType::Float(0.4)])).unwrap()
+                )
+                .is_err(),
+                "{bad}"
+            );
+        }
     }
 }

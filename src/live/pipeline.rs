@@ -16,7 +16,7 @@
 //! eases to neutral; when frames return the face eases back in.
 
 use super::resample::{ResampleParams, Resampler, Sample};
-use super::stats::Stats;
+use super::stats::{ActorStats, Stats};
 use crate::model::Model;
 use crate::rig::solve::{Solver, SolverParams};
 use crate::rig::Rig;
@@ -30,10 +30,14 @@ use std::time::{Duration, Instant};
 pub const MAX_MARKERS: usize = 256;
 /// Most shapes a rig may have for live output.
 pub const MAX_SHAPES: usize = 64;
+/// Most actors one daemon holds (each has a slot; a slot's number names it on the rings).
+pub const MAX_ACTORS: usize = 1024;
 
 /// A marker frame on its way to the synthesis thread (markers in rig order, mm, NaN = missing).
 #[derive(Clone, Copy)]
 pub struct InFrame {
+    /// The actor (slot) whose markers these are.
+    pub actor: u32,
     /// Receive time, seconds since the daemon started.
     pub recv_s: f64,
     /// Sender capture time, microseconds (0 = unknown).
@@ -51,6 +55,7 @@ impl InFrame {
     /// An empty frame.
     pub fn empty() -> Self {
         InFrame {
+            actor: 0,
             recv_s: 0.0,
             capture_us: 0,
             frame_number: 0,
@@ -63,6 +68,8 @@ impl InFrame {
 /// What a tick produced.
 #[derive(Clone, Copy, Debug)]
 pub struct OutFrame {
+    /// The actor (slot) it is for.
+    pub actor: u32,
     /// Tick number.
     pub tick: u64,
     /// Tick time, seconds since start.
@@ -92,6 +99,7 @@ impl OutFrame {
     /// A neutral frame with no weights yet (what the synthesis thread fills in).
     pub fn empty() -> Self {
         OutFrame {
+            actor: 0,
             tick: 0,
             t_s: 0.0,
             frame_number: 0,
@@ -188,6 +196,8 @@ pub struct Core {
     /// Index of the oldest of `arrivals` (a ring: no shifting per frame).
     arrivals_head: usize,
     calibrate: bool,
+    /// Set when a calibration has changed `offset` (until [`Core::take_calibrated`]).
+    calibrated: bool,
     rig_neutral: Vec<f64>,
     n_shapes: usize,
 }
@@ -259,6 +269,7 @@ impl Core {
             n_arrivals: 0,
             arrivals_head: 0,
             calibrate: false,
+            calibrated: false,
             rig_neutral: rig.neutral.clone(),
             n_shapes: rig.shapes.len(),
         })
@@ -272,6 +283,32 @@ impl Core {
     /// Each emotion's intensity, in the order of [`Core::emotions`].
     pub fn intensities(&self) -> &[f32] {
         &self.intensities
+    }
+
+    /// The current emotion (index into [`Core::emotions`]).
+    pub fn emotion(&self) -> usize {
+        self.emotion
+    }
+
+    /// The calibration: what is taken off each marker coordinate of the stabilised face
+    /// (rig order, mm; zeros until a calibration).
+    pub fn calibration(&self) -> &[f64] {
+        &self.offset
+    }
+
+    /// Sets the calibration (a saved one, restored at start); a length other than the rig's
+    /// markers times 3 is refused.
+    pub fn set_calibration(&mut self, offset: &[f64]) -> bool {
+        if offset.len() != self.offset.len() || offset.iter().any(|v| !v.is_finite()) {
+            return false;
+        }
+        self.offset.copy_from_slice(offset);
+        true
+    }
+
+    /// Whether a calibration changed the offset since the last call.
+    pub fn take_calibrated(&mut self) -> bool {
+        std::mem::take(&mut self.calibrated)
     }
 
     /// The solver (for its counters).
@@ -406,6 +443,7 @@ impl Core {
                         }
                     }
                     self.calibrate = false;
+                    self.calibrated = true;
                 }
                 if let Some(d) = disp {
                     for (k, &r) in self.model_to_rig.iter().enumerate() {
@@ -550,67 +588,187 @@ impl Pacer {
     }
 }
 
-/// Runs the synthesis thread until `stop` is set: ticks on absolute deadlines, reading input
-/// and control without waiting, writing output without waiting.
-#[allow(clippy::too_many_arguments)]
+/// One actor as the synthesis thread holds it: its slot (which names it on the rings and in
+/// control), its core, and the counters it publishes for the status line and the state file.
+pub struct Actor {
+    /// Slot, below [`MAX_ACTORS`].
+    pub slot: usize,
+    /// The actor's synthesis.
+    pub core: Core,
+    /// What it publishes.
+    pub stats: Arc<ActorStats>,
+}
+
+impl Actor {
+    /// Publishes the emotion and every emotion's intensity (after control), and marks the
+    /// actor's state changed.
+    fn publish_mix(&self) {
+        let st = &self.stats;
+        st.emotion.store(self.core.emotion(), Ordering::Relaxed);
+        for (slot, &v) in st.mix.iter().zip(self.core.intensities()) {
+            slot.store(v.to_bits(), Ordering::Relaxed);
+        }
+        st.state_gen.fetch_add(1, Ordering::Release);
+    }
+
+    /// Publishes the calibration after it changed.
+    fn publish_calibration(&self) {
+        let st = &self.stats;
+        for (slot, &v) in st.calibration.iter().zip(self.core.calibration()) {
+            slot.store(v.to_bits(), Ordering::Relaxed);
+        }
+        st.state_gen.fetch_add(1, Ordering::Release);
+    }
+}
+
+/// A change to a synthesis thread's actors (a reload that adds or removes `[[actor]]`s).
+pub enum Change {
+    /// Take this actor into its slot.
+    Add(Box<Actor>),
+    /// Give the actor in this slot back (on the `retired` channel, to be freed off the thread).
+    Remove(usize),
+}
+
+/// A synthesis thread's connections: its actors' frames in, control and changes in, the
+/// actors it lets go, and the weights out.
+pub struct Links<I, O> {
+    /// Input frames (tagged with their actor's slot).
+    pub input: I,
+    /// Commands for one actor (its slot).
+    pub control: crossbeam_channel::Receiver<(usize, Command)>,
+    /// Actors added and removed.
+    pub changes: crossbeam_channel::Receiver<Change>,
+    /// Removed actors go back here (freeing them is not the synthesis thread's work).
+    pub retired: crossbeam_channel::Sender<Box<Actor>>,
+    /// Output frames (tagged).
+    pub output: O,
+}
+
+/// A synthesis thread's actors, by slot. Every slot exists from the start, so taking an
+/// actor in on the thread never allocates.
+pub struct Cast {
+    table: Vec<Option<Box<Actor>>>,
+    /// The slots in use, in order.
+    order: Vec<usize>,
+}
+
+impl Cast {
+    /// The actors a thread starts with (made before it starts: this allocates).
+    pub fn new(actors: Vec<Box<Actor>>) -> Cast {
+        let mut table: Vec<Option<Box<Actor>>> = (0..MAX_ACTORS).map(|_| None).collect();
+        let mut order: Vec<usize> = Vec::with_capacity(MAX_ACTORS);
+        for a in actors {
+            let slot = a.slot;
+            if slot < MAX_ACTORS && table[slot].is_none() {
+                order.push(slot);
+                table[slot] = Some(a);
+            }
+        }
+        order.sort_unstable();
+        Cast { table, order }
+    }
+}
+
+/// Runs a synthesis thread until `stop` is set: ticks every actor, in slot order, on absolute
+/// deadlines of one grid at `rate_hz`, reading input and control without waiting and writing
+/// output without waiting.
 pub fn run(
     wait: Wait,
-    mut core: Core,
-    mut input: impl Consumer<Item = InFrame>,
-    control: crossbeam_channel::Receiver<Command>,
-    mut output: impl Producer<Item = OutFrame>,
+    rate_hz: f64,
+    cast: Cast,
+    mut links: Links<impl Consumer<Item = InFrame>, impl Producer<Item = OutFrame>>,
     stats: Arc<Stats>,
     start: Instant,
     stop: Arc<AtomicBool>,
 ) {
-    let period = Duration::from_secs_f64(1.0 / core.timing.rate_hz);
+    let Cast {
+        mut table,
+        mut order,
+    } = cast;
+    let period = Duration::from_secs_f64(1.0 / rate_hz);
     let mut out = OutFrame::empty();
     let mut pacer = Pacer::new(wait);
     let mut k: u64 = 0;
     let first = Instant::now().duration_since(start).as_secs_f64();
-    let k0 = (first * core.timing.rate_hz).ceil() as u64;
+    let k0 = (first * rate_hz).ceil() as u64;
     while !stop.load(Ordering::Relaxed) {
         let tick = k0 + k;
-        let t = tick as f64 / core.timing.rate_hz;
+        let t = tick as f64 / rate_hz;
         let deadline = start + period.mul_f64(tick as f64);
         let now = Instant::now();
         if deadline > now {
             pacer.wait_until(deadline);
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
-            let behind = ((now - deadline).as_secs_f64() * core.timing.rate_hz) as u64;
+            let behind = ((now - deadline).as_secs_f64() * rate_hz) as u64;
             stats.overruns.fetch_add(behind, Ordering::Relaxed);
             k += behind;
             continue;
         }
         let t0 = Instant::now();
         let c0 = thread_cpu_ns();
-        while let Ok(c) = control.try_recv() {
-            core.command(c);
-            for (slot, &v) in stats.mix.iter().zip(core.intensities()) {
-                slot.store(v.to_bits(), Ordering::Relaxed);
+        // Control before changes: a command sent before an actor is removed reaches it.
+        while let Ok((slot, c)) = links.control.try_recv() {
+            if let Some(a) = table.get_mut(slot).and_then(Option::as_mut) {
+                a.core.command(c);
+                a.publish_mix();
+            }
+        }
+        while let Ok(c) = links.changes.try_recv() {
+            match c {
+                Change::Add(a) => {
+                    let slot = a.slot;
+                    if slot < MAX_ACTORS && table[slot].is_none() {
+                        let at = order.partition_point(|&s| s < slot);
+                        order.insert(at, slot);
+                        table[slot] = Some(a);
+                    } else {
+                        let _ = links.retired.try_send(a);
+                    }
+                }
+                Change::Remove(slot) => {
+                    if let Some(a) = table.get_mut(slot).and_then(Option::take) {
+                        order.retain(|&s| s != slot);
+                        let _ = links.retired.try_send(a);
+                    }
+                }
             }
         }
         // Read the frames in place (a frame is 3 KB: no copies out of the ring).
         let mut n_in = 0;
-        for f in input.iter() {
-            core.push(f);
+        for f in links.input.iter() {
+            match table.get_mut(f.actor as usize).and_then(Option::as_mut) {
+                Some(a) => a.core.push(f),
+                // An actor removed while its frames were on their way.
+                None => {
+                    stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+                }
+            }
             n_in += 1;
         }
-        input.skip(n_in);
+        links.input.skip(n_in);
         if n_in > 0 {
             pacer.input_arrived(t0);
         }
-        core.tick(tick, t, &mut out);
+        for &slot in &order {
+            let Some(a) = table[slot].as_mut() else {
+                continue;
+            };
+            a.core.tick(tick, t, &mut out);
+            if a.core.take_calibrated() {
+                a.publish_calibration();
+            }
+            out.actor = slot as u32;
+            if links.output.try_push(out).is_err() {
+                stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
+            }
+        }
         // Both clocks are read before either figure is recorded (recording is not the tick's).
         let cost = t0.elapsed();
         let cpu = thread_cpu_ns().saturating_sub(c0);
         stats.record_synth(cost.as_nanos() as u64);
         stats.synth_cpu.record(cpu);
         stats.ticks.fetch_add(1, Ordering::Relaxed);
-        if output.try_push(out).is_err() {
-            stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
-        }
         k += 1;
     }
 }

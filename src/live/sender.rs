@@ -3,130 +3,222 @@
 //! each, so a target that is down is counted and never waited for. It wakes a fixed margin
 //! after the deadline of each frame it sends.
 
+use super::actors::{ActorView, Roster};
 use super::osc::{Encoder, FrameInfo};
 use super::pipeline::{self, OutFrame, State};
 use super::realtime;
 use super::stats::{self, Stats};
 use ringbuf::traits::Consumer;
+use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// One output of one actor, as the sender keeps it.
+struct Out {
+    enc: Encoder,
+    /// Send every `step`th tick's frame (the average of the ticks since the last).
+    step: u64,
+    acc: [f32; pipeline::MAX_SHAPES],
+    count: u64,
+    targets: Vec<SocketAddr>,
+    last_names: Option<Instant>,
+}
+
+/// An actor, as the sender keeps it: its view (to see when a reload changed it) and outputs.
+struct Slot {
+    view: Arc<ActorView>,
+    outs: Vec<Out>,
+    /// Its stream id, for the compact profile.
+    stream_id: u32,
+}
+
+fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
+    let outs = view
+        .outputs
+        .iter()
+        .map(|o| Out {
+            enc: Encoder::new(
+                &o.names,
+                o.cfg.profile == super::config::Profile::Vmc,
+                o.cfg.bundle,
+                o.cfg.head_pose,
+                o.cfg.max_datagram,
+            ),
+            step: (rate_hz / o.cfg.rate_hz).round().max(1.0) as u64,
+            acc: [0.0; pipeline::MAX_SHAPES],
+            count: 0,
+            targets: o.cfg.targets.clone(),
+            last_names: None,
+        })
+        .collect();
+    Slot {
+        view: view.clone(),
+        outs,
+        stream_id: view.cfg.stream_id.unwrap_or(0),
+    }
+}
+
+/// The sender: frames of every synthesis thread's ring, each actor's to its outputs.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn send_loop(
-    mut ring: impl Consumer<Item = OutFrame>,
-    mut enc: Encoder,
-    step: u64,
-    tick: Duration,
+    mut rings: Vec<impl Consumer<Item = OutFrame>>,
+    rate_hz: f64,
     delay: f64,
-    targets: Arc<Mutex<Vec<SocketAddr>>>,
+    mut roster_rx: tokio::sync::watch::Receiver<Roster>,
     stats: Arc<Stats>,
     start: Instant,
     stop: Arc<AtomicBool>,
 ) {
-    // One socket per target: a target that is down answers with ICMP errors, which Linux
-    // reports on the sending socket's next send; separate sockets keep that from the others.
-    let mut socks: Vec<(SocketAddr, std::net::UdpSocket)> = Vec::new();
-    let mut acc = [0f32; pipeline::MAX_SHAPES];
-    let mut count = 0u64;
-    let mut last_names = Instant::now() - Duration::from_secs(2);
+    let tick = Duration::from_secs_f64(1.0 / rate_hz);
+    // One socket per target, shared by the actors sending there: a target that is down
+    // answers with ICMP errors, which Linux reports on the sending socket's next send;
+    // separate sockets keep that from the other targets.
+    let mut socks: HashMap<SocketAddr, std::net::UdpSocket> = HashMap::new();
+    let mut slots: Vec<Option<Slot>> = (0..pipeline::MAX_ACTORS).map(|_| None).collect();
     let mut said_down = super::reject::Once::new();
-    let mut dests: Vec<SocketAddr> = Vec::new();
-    let mut last_tick = None;
+    // The newest tick each ring has given.
+    let mut last_tick: Vec<Option<u64>> = vec![None; rings.len()];
+    // The coarsest output step (for when to wake).
+    let mut step = 1u64;
+    let mut first = true;
     loop {
-        let mut any = false;
-        while let Some(f) = ring.try_pop() {
-            any = true;
-            last_tick = Some(f.tick);
-            stats.emotion.store(f.emotion, Ordering::Relaxed);
-            stats
-                .intensity
-                .store(f.intensity.to_bits(), Ordering::Relaxed);
-            // Lower output rates average the frames in between (a causal low-pass), then decimate.
-            for k in 0..f.n {
-                acc[k] += f.weights[k];
-            }
-            count += 1;
-            if f.tick % step != step - 1 {
-                continue;
-            }
-            let n = f.n;
-            for v in acc[..n].iter_mut() {
-                *v /= count as f32;
-            }
-            let info = FrameInfo {
-                weights: &acc[..n],
-                time_s: f.t_s as f32,
-                head: if f.state == State::Neutral {
-                    None
-                } else {
-                    f.head
-                },
-                stream_id: 0,
-                frame_number: f.tick as u32,
-                capture_time_us: f.capture_us,
-            };
-            if let Ok(g) = targets.lock() {
-                if *g != dests {
-                    dests.clear();
-                    dests.extend_from_slice(&g);
-                    socks = dests
-                        .iter()
-                        .filter_map(|t| {
-                            let s = std::net::UdpSocket::bind(if t.is_ipv4() {
-                                "0.0.0.0:0"
-                            } else {
-                                "[::]:0"
-                            })
-                            .ok()?;
-                            s.set_nonblocking(true).ok()?;
-                            Some((*t, s))
-                        })
-                        .collect();
-                }
-            }
-            let dgrams = enc.encode(&info);
-            for (t, sock) in &socks {
-                for d in dgrams {
-                    if sock.send_to(d, t).is_err() {
-                        stats.send_errors.fetch_add(1, Ordering::Relaxed);
-                        said_down.say(*t, || {
-                            format!("OSC target {t} refuses datagrams (counted; output goes on)")
-                        });
+        if first || roster_rx.has_changed().unwrap_or(false) {
+            first = false;
+            let roster = roster_rx.borrow_and_update().clone();
+            for (k, s) in slots.iter_mut().enumerate() {
+                match roster.iter().find(|v| v.slot == k) {
+                    None => *s = None,
+                    Some(v) => {
+                        if s.as_ref().is_none_or(|s| !Arc::ptr_eq(&s.view, v)) {
+                            *s = Some(slot_for(v, rate_hz));
+                        }
                     }
                 }
             }
-            if !enc.names().is_empty()
-                && last_names.elapsed() >= Duration::from_secs(1)
-                && !enc_is_vmc(&enc)
-            {
-                let nd = enc.names_datagram();
-                for (t, sock) in &socks {
-                    let _ = sock.send_to(&nd, t);
+            let wanted: std::collections::HashSet<SocketAddr> = slots
+                .iter()
+                .flatten()
+                .flat_map(|s| s.outs.iter().flat_map(|o| o.targets.iter().copied()))
+                .collect();
+            socks.retain(|t, _| wanted.contains(t));
+            for t in wanted {
+                if let std::collections::hash_map::Entry::Vacant(e) = socks.entry(t) {
+                    let bound =
+                        std::net::UdpSocket::bind(if t.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" });
+                    match bound.and_then(|s| s.set_nonblocking(true).map(|_| s)) {
+                        Ok(s) => {
+                            e.insert(s);
+                        }
+                        Err(err) => {
+                            said_down.say(t, || {
+                                format!("OSC target {t}: no socket to send from: {err}")
+                            });
+                        }
+                    }
                 }
-                last_names = Instant::now();
             }
-            if f.recv_s.is_finite() {
-                // Receive-to-send time beyond the configured resampling delay.
-                let lat = start.elapsed().as_secs_f64() - f.recv_s - delay;
-                stats.latency.record((lat.max(0.0) * 1e9) as u64);
+            step = slots
+                .iter()
+                .flatten()
+                .flat_map(|s| s.outs.iter().map(|o| o.step))
+                .min()
+                .unwrap_or(1);
+        }
+        let mut any = false;
+        for (ring, last) in rings.iter_mut().zip(last_tick.iter_mut()) {
+            while let Some(f) = ring.try_pop() {
+                any = true;
+                *last = Some(f.tick);
+                let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
+                    continue;
+                };
+                let mut sent = false;
+                for o in slot.outs.iter_mut() {
+                    // Lower output rates average the frames in between (a causal low-pass),
+                    // then decimate.
+                    for k in 0..f.n {
+                        o.acc[k] += f.weights[k];
+                    }
+                    o.count += 1;
+                    if f.tick % o.step != o.step - 1 {
+                        continue;
+                    }
+                    let n = f.n;
+                    for v in o.acc[..n].iter_mut() {
+                        *v /= o.count as f32;
+                    }
+                    let info = FrameInfo {
+                        weights: &o.acc[..n],
+                        time_s: f.t_s as f32,
+                        head: if f.state == State::Neutral {
+                            None
+                        } else {
+                            f.head
+                        },
+                        stream_id: slot.stream_id,
+                        frame_number: f.tick as u32,
+                        capture_time_us: f.capture_us,
+                    };
+                    let dgrams = o.enc.encode(&info);
+                    for t in &o.targets {
+                        let Some(sock) = socks.get(t) else { continue };
+                        for d in dgrams {
+                            if sock.send_to(d, t).is_err() {
+                                stats.send_errors.fetch_add(1, Ordering::Relaxed);
+                                said_down.say(*t, || {
+                                    format!("OSC target {t} refuses datagrams (counted; output goes on)")
+                                });
+                            }
+                        }
+                    }
+                    if !o.enc.is_vmc()
+                        && !o.enc.names().is_empty()
+                        && o.last_names
+                            .is_none_or(|at| at.elapsed() >= Duration::from_secs(1))
+                    {
+                        let nd = o.enc.names_datagram();
+                        for t in &o.targets {
+                            if let Some(sock) = socks.get(t) {
+                                let _ = sock.send_to(&nd, t);
+                            }
+                        }
+                        o.last_names = Some(Instant::now());
+                    }
+                    o.acc[..n].fill(0.0);
+                    o.count = 0;
+                    sent = true;
+                }
+                if !sent {
+                    continue;
+                }
+                // One clock reading for both figures of this frame.
+                let sent_s = start.elapsed().as_secs_f64();
+                let st = &slot.view.stats;
+                if f.recv_s.is_finite() {
+                    // Receive-to-send time beyond the configured resampling delay.
+                    let lat = ((sent_s - f.recv_s - delay).max(0.0) * 1e9) as u64;
+                    stats.latency.record(lat);
+                    st.latency.record(lat);
+                }
+                stats.frames_out.fetch_add(1, Ordering::Relaxed);
+                st.frames_out.fetch_add(1, Ordering::Relaxed);
+                if sent_s - f.t_s > stats::SENT_LATE.as_secs_f64() {
+                    stats.sent_late.fetch_add(1, Ordering::Relaxed);
+                }
             }
-            stats.frames_out.fetch_add(1, Ordering::Relaxed);
-            if start.elapsed().as_secs_f64() - f.t_s > stats::SENT_LATE.as_secs_f64() {
-                stats.sent_late.fetch_add(1, Ordering::Relaxed);
-            }
-            acc[..n].fill(0.0);
-            count = 0;
         }
         if stop.load(Ordering::Relaxed) && !any {
             break;
         }
-        // The synthesis thread writes a frame per tick on the grid `start + k * tick`. Wake for
-        // the next frame that will be sent (the ones decimated away are read with it)
-        // `SEND_MARGIN` after its deadline, then look again every `SEND_POLL` until it is there.
-        let due = match last_tick {
-            Some(last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
+        // The synthesis threads write a frame per actor per tick on the grid
+        // `start + k * tick`. Wake for the next tick whose frames are sent (the ones
+        // decimated away are read with it) `SEND_MARGIN` after its deadline, then look again
+        // every `SEND_POLL` until they are there (a thread behind the others is waited for
+        // the same way).
+        let due = match last_tick.iter().flatten().min() {
+            Some(&last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
             None => Instant::now() + SEND_POLL,
         };
         if due > Instant::now() {
@@ -149,10 +241,6 @@ fn next_sent(last: u64, step: u64) -> u64 {
 const SEND_MARGIN: Duration = Duration::from_micros(300);
 /// How often the sender looks again for a frame that is not there yet (or before the first).
 const SEND_POLL: Duration = Duration::from_micros(200);
-
-fn enc_is_vmc(e: &Encoder) -> bool {
-    e.names().is_empty() || e.is_vmc()
-}
 
 #[cfg(test)]
 mod tests {

@@ -79,8 +79,8 @@ pub struct Stats {
     pub far_ahead: AtomicU64,
     /// Datagrams from sources not allowed.
     pub not_allowed: AtomicU64,
-    /// Frames from other streams.
-    pub other_stream: AtomicU64,
+    /// Frames of a stream no actor claims (and frames for an actor just removed).
+    pub unclaimed: AtomicU64,
     /// Frames before their labels were known.
     pub unlabelled: AtomicU64,
     /// Frames dropped because the input ring was full.
@@ -122,6 +122,83 @@ pub struct Stats {
     pub fader_ignored: AtomicU64,
 }
 
+/// What one actor counts and publishes: for its status line, its summary, and its state file.
+#[derive(Debug)]
+pub struct ActorStats {
+    /// Good marker frames received for this actor.
+    pub frames_in: AtomicU64,
+    /// Frames sent for this actor (to all its targets).
+    pub frames_out: AtomicU64,
+    /// Late or duplicate frames.
+    pub late: AtomicU64,
+    /// New input sequences.
+    pub restarts: AtomicU64,
+    /// Frames dropped because the input ring was full.
+    pub drop_input_ring: AtomicU64,
+    /// Receive-to-send latency beyond the delay.
+    pub latency: Histogram,
+    /// The rig's markers, and how many the newest frame carried.
+    pub markers_rig: AtomicU64,
+    /// See `markers_rig`.
+    pub markers_seen: AtomicU64,
+    /// The current emotion (index into the actor's emotions).
+    pub emotion: AtomicUsize,
+    /// Every emotion's intensity (`f32` bits; the first [`MIX`]).
+    pub mix: [AtomicU32; MIX],
+    /// The calibration offset (`f64` bits, rig order, 3 per marker).
+    pub calibration: Box<[AtomicU64]>,
+    /// Bumped (release) after each change to the emotion, the mix or the calibration; the
+    /// state writer compares it with what it last wrote.
+    pub state_gen: AtomicU64,
+}
+
+impl ActorStats {
+    /// Counters for an actor whose rig has `markers` markers, starting from its first state.
+    pub fn new(markers: usize, emotion: usize, mix: &[f32], calibration: &[f64]) -> Self {
+        let st = ActorStats {
+            frames_in: AtomicU64::new(0),
+            frames_out: AtomicU64::new(0),
+            late: AtomicU64::new(0),
+            restarts: AtomicU64::new(0),
+            drop_input_ring: AtomicU64::new(0),
+            latency: Histogram::default(),
+            markers_rig: AtomicU64::new(markers as u64),
+            markers_seen: AtomicU64::new(0),
+            emotion: AtomicUsize::new(emotion),
+            mix: std::array::from_fn(|_| AtomicU32::new(0)),
+            calibration: (0..markers * 3).map(|_| AtomicU64::new(0)).collect(),
+            state_gen: AtomicU64::new(0),
+        };
+        for (s, v) in st.mix.iter().zip(mix) {
+            s.store(v.to_bits(), Ordering::Relaxed);
+        }
+        for (s, v) in st.calibration.iter().zip(calibration) {
+            s.store(v.to_bits(), Ordering::Relaxed);
+        }
+        st
+    }
+
+    /// The emotion and the mix as last published.
+    pub fn mix(&self, emotions: usize) -> (usize, Vec<f32>) {
+        (
+            self.emotion.load(Ordering::Relaxed),
+            self.mix
+                .iter()
+                .take(emotions)
+                .map(|v| f32::from_bits(v.load(Ordering::Relaxed)))
+                .collect(),
+        )
+    }
+
+    /// The calibration as last published.
+    pub fn calibration(&self) -> Vec<f64> {
+        self.calibration
+            .iter()
+            .map(|v| f64::from_bits(v.load(Ordering::Relaxed)))
+            .collect()
+    }
+}
+
 /// Emotions whose mix levels the status line can show.
 pub const MIX: usize = 16;
 
@@ -144,7 +221,7 @@ impl Stats {
     pub fn ignored(&self) -> Vec<(&'static str, u64)> {
         [
             ("not-allowed", &self.not_allowed),
-            ("other-stream", &self.other_stream),
+            ("unclaimed", &self.unclaimed),
             ("before-labels", &self.unlabelled),
             ("far-ahead", &self.far_ahead),
             ("control", &self.control_bad),

@@ -1,65 +1,94 @@
 //! What the daemon tells its user while it runs: the start line, and the status line every
 //! `log.status_interval_s` (rates, drops and rejects by cause, latency, expression).
 
+use super::actors::{ActorView, Roster};
 use super::config::Config;
 use super::daemon::Bound;
-use super::stats::{percentile, Stats};
+use super::stats::{percentile, Stats, BINS};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 use std::time::Duration;
 
+/// The expression an actor's counters show: "happy 0.50 + sad 0.20", or "off".
+pub(crate) fn expression_text(v: &ActorView) -> String {
+    let (e, mix) = v.stats.mix(v.emotions.len());
+    let Some(name) = v.emotions.get(e) else {
+        return "off".to_string();
+    };
+    let mut t = format!("{name} {:.2}", mix.get(e).copied().unwrap_or(0.0));
+    // The other emotions mixed in (`/expressd/mix`, named faders).
+    for (k, other) in v.emotions.iter().enumerate() {
+        if k != e && mix.get(k).is_some_and(|m| *m > 0.0) {
+            t += &format!(" + {other} {:.2}", mix[k]);
+        }
+    }
+    t
+}
+
+/// What names an actor's stream in its status line.
+fn stream_text(v: &ActorView) -> String {
+    match (&v.cfg.stream_id, &v.cfg.vicon_subject) {
+        (Some(id), _) => format!("stream {id}"),
+        (None, Some(s)) => format!("subject {s}"),
+        (None, None) => "first stream".to_string(),
+    }
+}
+
 pub(crate) async fn status_loop(
     stats: Arc<Stats>,
-    emotions: Vec<String>,
+    roster: tokio::sync::watch::Receiver<Roster>,
     every: f64,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     let period = Duration::from_secs_f64(every);
     let (mut fin, mut fout) = (0u64, 0u64);
     let (mut lat0, mut syn0) = (stats.latency.snapshot(), stats.synth.snapshot());
+    // Each actor's counters at the last line, by slot.
+    let mut before: std::collections::HashMap<usize, (u64, u64, [u64; BINS])> = Default::default();
     loop {
         tokio::select! {
             _ = tokio::time::sleep(period) => {}
             _ = stop.changed() => break,
         }
+        let roster = roster.borrow().clone();
         let (a, b) = (
             stats.frames_in.load(Ordering::Relaxed),
             stats.frames_out.load(Ordering::Relaxed),
         );
         let (lat, syn) = (stats.latency.snapshot(), stats.synth.snapshot());
-        let dl: [u64; super::stats::BINS] = std::array::from_fn(|i| lat[i] - lat0[i]);
-        let ds: [u64; super::stats::BINS] = std::array::from_fn(|i| syn[i] - syn0[i]);
+        let dl: [u64; BINS] = std::array::from_fn(|i| lat[i] - lat0[i]);
+        let ds: [u64; BINS] = std::array::from_fn(|i| syn[i] - syn0[i]);
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
-        let (e, v) = stats.expression();
-        let mut expression = match emotions.get(e) {
-            Some(name) => format!("{name} {v:.2}"),
-            None => "off".to_string(),
-        };
-        // The other emotions mixed in (`/expressd/mix`, named faders).
-        for (k, name) in emotions.iter().enumerate().take(super::stats::MIX) {
-            let m = f32::from_bits(stats.mix[k].load(Ordering::Relaxed));
-            if k != e && m > 0.0 {
-                expression += &format!(" + {name} {m:.2}");
+        let seen = |v: &ActorView, live: bool| {
+            if live {
+                format!(
+                    "{}/{}",
+                    v.stats.markers_seen.load(Ordering::Relaxed),
+                    v.stats.markers_rig.load(Ordering::Relaxed)
+                )
+            } else {
+                "- (no input)".to_string()
             }
-        }
+        };
+        let (markers, expression) = match roster.as_slice() {
+            [one] => (
+                format!("rig markers seen {}", seen(one, a > fin)),
+                format!("expression {}", expression_text(one)),
+            ),
+            many => (
+                format!("actors {}", many.len()),
+                "expression per actor below".to_string(),
+            ),
+        };
         tracing::info!(
-            "in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | rig markers seen {} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | sent over 2 ms late {} | expression {}",
+            "in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | {markers} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | sent over 2 ms late {} | {expression}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
             stats.drop_input_ring.load(Ordering::Relaxed),
             stats.drop_output_ring.load(Ordering::Relaxed),
             stats.late.load(Ordering::Relaxed),
             format!("{}{}", stats.bad_total(), stats.bad_causes()),
-            if a > fin {
-                format!(
-                    "{}/{}",
-                    stats.markers_seen.load(Ordering::Relaxed),
-                    stats.markers_rig.load(Ordering::Relaxed)
-                )
-            } else {
-                "- (no input)".to_string()
-            },
             stats.ignored_text(),
             stats.restarts.load(Ordering::Relaxed),
             ms(percentile(&dl, 0.5)),
@@ -68,8 +97,34 @@ pub(crate) async fn status_loop(
             stats.send_errors.load(Ordering::Relaxed),
             stats.overruns.load(Ordering::Relaxed),
             stats.sent_late.load(Ordering::Relaxed),
-            expression,
         );
+        if roster.len() > 1 {
+            for v in roster.iter() {
+                let st = &v.stats;
+                let (i, o, l) = (
+                    st.frames_in.load(Ordering::Relaxed),
+                    st.frames_out.load(Ordering::Relaxed),
+                    st.latency.snapshot(),
+                );
+                let (i0, o0, l0) = before.get(&v.slot).cloned().unwrap_or((0, 0, [0; BINS]));
+                let d: [u64; BINS] = std::array::from_fn(|k| l[k].saturating_sub(l0[k]));
+                tracing::info!(
+                    "actor {} ({}): in {:.0}/s out {:.0}/s | late {} restarts {} drops {} | rig markers seen {} | latency beyond delay p99 {} ms | expression {}",
+                    v.name(),
+                    stream_text(v),
+                    i.saturating_sub(i0) as f64 / every,
+                    o.saturating_sub(o0) as f64 / every,
+                    st.late.load(Ordering::Relaxed),
+                    st.restarts.load(Ordering::Relaxed),
+                    st.drop_input_ring.load(Ordering::Relaxed),
+                    seen(v, i > i0),
+                    ms(percentile(&d, 0.99)),
+                    expression_text(v),
+                );
+                before.insert(v.slot, (i, o, l));
+            }
+            before.retain(|slot, _| roster.iter().any(|v| v.slot == *slot));
+        }
         fin = a;
         fout = b;
         lat0 = lat;
@@ -78,7 +133,7 @@ pub(crate) async fn status_loop(
 }
 
 /// The one line that says where the daemon listens, where it sends, and what it runs.
-pub(crate) fn start_line(cfg: &Config, bound: &Bound, emotions: &[String]) -> String {
+pub(crate) fn start_line(cfg: &Config, bound: &Bound, roster: &[Arc<ActorView>]) -> String {
     let what = |p: &Option<std::path::PathBuf>| {
         p.as_ref()
             .map_or("built-in".to_string(), |p| p.display().to_string())
@@ -90,27 +145,62 @@ pub(crate) fn start_line(cfg: &Config, bound: &Bound, emotions: &[String]) -> St
     let control = bound.control.map_or("no OSC control".to_string(), |c| {
         format!("OSC control on {c}")
     });
-    let expression = if emotions.is_empty() {
-        "expression off (no model fits the rig)".to_string()
-    } else {
-        format!(
-            "expression {} {:.2} (of {})",
-            cfg.expression.emotion,
-            cfg.expression.intensity,
-            emotions.join(", ")
-        )
-    };
-    format!(
-        "listening for {input}, {control}; sending {} at {} Hz to {}; model {}, rig {}, {expression}",
-        cfg.output.profile,
-        cfg.output.rate_hz,
-        if cfg.output.targets.is_empty() {
+    let targets = |o: &super::config::Output| {
+        if o.targets.is_empty() {
             "no target".to_string()
         } else {
-            let t: Vec<String> = cfg.output.targets.iter().map(|t| t.to_string()).collect();
+            let t: Vec<String> = o.targets.iter().map(|t| t.to_string()).collect();
             t.join(", ")
-        },
-        what(&cfg.model.path),
-        what(&cfg.rig.path),
+        }
+    };
+    if let [one] = roster {
+        let expression = if one.emotions.is_empty() {
+            "expression off (no model fits the rig)".to_string()
+        } else {
+            format!(
+                "expression {} (of {})",
+                expression_text(one),
+                one.emotions.join(", ")
+            )
+        };
+        return format!(
+            "listening for {input}, {control}; sending {} at {} Hz to {}; model {}, rig {}, {expression}",
+            cfg.output.profile,
+            cfg.output.rate_hz,
+            targets(&cfg.output),
+            what(&one.cfg.model),
+            what(&one.cfg.rig),
+        );
+    }
+    let threads = cfg.realtime.threads.max(1);
+    let per: Vec<String> = (0..threads)
+        .map(|t| roster.iter().filter(|v| v.thread == t).count().to_string())
+        .collect();
+    let actors: Vec<String> = roster
+        .iter()
+        .map(|v| {
+            format!(
+                "{} ({}, {}, {})",
+                v.name(),
+                stream_text(v),
+                expression_text(v),
+                if v.cfg.output.is_empty() {
+                    "shared targets".to_string()
+                } else {
+                    let t: Vec<String> = v.outputs.iter().map(|o| targets(&o.cfg)).collect();
+                    format!("to {}", t.join(", "))
+                }
+            )
+        })
+        .collect();
+    format!(
+        "listening for {input}, {control}; sending {} at {} Hz to {}; {} actors on {threads} synthesis thread{} ({} actors each): {}",
+        cfg.output.profile,
+        cfg.output.rate_hz,
+        targets(&cfg.output),
+        roster.len(),
+        if threads == 1 { "" } else { "s" },
+        per.join(", "),
+        actors.join("; ")
     )
 }

@@ -42,9 +42,13 @@ pub struct Daemon {
 impl Daemon {
     /// Starts `serve` with this configuration and these assets; the daemon's error if it does not start.
     pub fn start(
-        cfg: expressd::live::config::Config,
+        mut cfg: expressd::live::config::Config,
         assets: Option<(Option<expressd::model::Model>, expressd::rig::Rig)>,
     ) -> Result<Daemon, expressd::Error> {
+        // State is kept only where a test names the folder.
+        if cfg.state.dir.is_none() {
+            cfg.state.keep = false;
+        }
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .enable_all()
@@ -253,6 +257,9 @@ impl Served {
         let mut child = std::process::Command::new(bin())
             .args(["serve", "--config"])
             .arg(&config)
+            // Each daemon keeps its actors' state in a folder of its own (a test that restarts
+            // one names the folder in `env` or in the configuration).
+            .env("STATE_DIRECTORY", dir.path().join("state"))
             .envs(env.iter().copied())
             .stderr(std::process::Stdio::piped())
             .spawn()

@@ -1,0 +1,379 @@
+//! The actors on the stage (SPEC section 9) as the I/O side sees them, and their state files
+//! (SPEC section 15).
+//!
+//! Each actor has a slot: a number below [`MAX_ACTORS`] that tags its frames on the rings and
+//! its commands on the control channels, and a synthesis thread (slots are dealt out over
+//! `[realtime] threads` in turn). The input, the sender, control and the status line read the
+//! [`Roster`]: what each slot's actor is called, which stream is its, its rig's markers, its
+//! emotions and outputs. A reload publishes a new roster; nothing on the synthesis thread
+//! reads it.
+
+use super::config::{ActorCfg, Config, Output};
+use super::pipeline::{Actor, Core, Timing, MAX_ACTORS};
+use super::stats::ActorStats;
+use crate::error::{Error, Result};
+use crate::model::Model;
+use crate::rig::Rig;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+/// One output of an actor: how its frames are encoded and where they go.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct OutSpec {
+    /// The output's settings (`[output]` or the actor's `[[actor.output]]`).
+    pub cfg: Output,
+    /// The shapes' names as this output sends them (rig order).
+    pub names: Vec<String>,
+}
+
+/// One actor, as everything but the synthesis thread sees it.
+#[derive(Debug)]
+pub(crate) struct ActorView {
+    pub slot: usize,
+    /// The synthesis thread that ticks it.
+    pub thread: usize,
+    /// The configuration it was made from (filled from the shared sections).
+    pub cfg: ActorCfg,
+    /// Its rig's markers, in rig order.
+    pub markers: Vec<String>,
+    /// Its rig's shapes, in rig order.
+    pub shapes: Vec<String>,
+    /// Its model's emotions (empty when expression is off).
+    pub emotions: Vec<String>,
+    /// Where its frames go.
+    pub outputs: Vec<OutSpec>,
+    /// What it counts and publishes.
+    pub stats: Arc<ActorStats>,
+}
+
+impl ActorView {
+    pub fn name(&self) -> &str {
+        &self.cfg.name
+    }
+}
+
+/// Every actor, by slot order.
+pub(crate) type Roster = Arc<Vec<Arc<ActorView>>>;
+
+/// The model and rig an actor uses; the built-in ones are loaded once and shared.
+#[derive(Default)]
+pub(crate) struct Assets {
+    builtin: Option<(Model, Rig)>,
+}
+
+impl Assets {
+    fn builtin(&mut self) -> Result<&(Model, Rig)> {
+        if self.builtin.is_none() {
+            self.builtin = Some(super::builtin::assets(true)?);
+        }
+        Ok(self.builtin.as_ref().expect("set above"))
+    }
+
+    /// The actor's model and rig (its own files, else built in).
+    pub fn load(&mut self, a: &ActorCfg) -> Result<(Option<Model>, Rig)> {
+        let rig = match &a.rig {
+            None => self.builtin()?.1.clone(),
+            Some(p) => Rig::load(p)?,
+        };
+        let model = match &a.model {
+            None => self.builtin()?.0.clone(),
+            Some(p) => Model::load(p)?,
+        };
+        Ok((Some(model), rig))
+    }
+}
+
+/// A model and rig handed in by the caller, used for every actor that names none.
+pub(crate) struct Preset {
+    pub model: Option<Model>,
+    pub rig: Rig,
+}
+
+/// The output names of a rig's shapes for one output's naming and rename table.
+fn output_names(o: &Output, shapes: &[String]) -> Result<Vec<String>> {
+    let renames = match &o.rename {
+        None => Default::default(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::read(p, e))?;
+            crate::rig::naming::parse_renames(&text, shapes).map_err(|e| e.in_file(p))?
+        }
+    };
+    Ok(crate::rig::naming::output_names(shapes, o.naming, &renames))
+}
+
+/// The outputs of an actor: its own, else the shared `[output]`.
+pub(crate) fn outputs(cfg: &Config, a: &ActorCfg, shapes: &[String]) -> Result<Vec<OutSpec>> {
+    let list = if a.output.is_empty() {
+        std::slice::from_ref(&cfg.output)
+    } else {
+        &a.output[..]
+    };
+    list.iter()
+        .map(|o| {
+            Ok(OutSpec {
+                cfg: o.clone(),
+                names: output_names(o, shapes)?,
+            })
+        })
+        .collect()
+}
+
+/// Makes an actor: its core (with its saved state, when kept), its counters, and its view.
+/// `preset` stands in for the actor's files when it names none.
+pub(crate) fn make(
+    cfg: &Config,
+    a: &ActorCfg,
+    slot: usize,
+    assets: &mut Assets,
+    preset: Option<&Preset>,
+) -> Result<(Box<Actor>, Arc<ActorView>)> {
+    let (model, rig) = match preset {
+        Some(p) if a.rig.is_none() && a.model.is_none() => (p.model.clone(), p.rig.clone()),
+        _ => assets.load(a)?,
+    };
+    let named = |e: Error| match e {
+        Error::Usage(m) => Error::Usage(format!("actor {}: {m}", a.name)),
+        e => e,
+    };
+    let mut core = Core::new(
+        &rig,
+        model.as_ref(),
+        &a.expression,
+        a.intensity as f32,
+        cfg.expression.seed.wrapping_add(slot as u64),
+        Timing::from(&cfg.resample),
+    )
+    .map_err(named)?;
+    if !core.expression_on() {
+        tracing::warn!(
+            "actor {}: the model's markers are not all in the rig: expression is off, weights are the solve of the input alone",
+            a.name
+        );
+    }
+    let emotions = core.emotions().to_vec();
+    let outputs = outputs(cfg, a, &rig.shapes)?;
+    if let Some(dir) = cfg.state.directory() {
+        restore(&dir, a, &mut core, &emotions);
+    }
+    let stats = Arc::new(ActorStats::new(
+        rig.markers.len(),
+        core.emotion(),
+        core.intensities(),
+        core.calibration(),
+    ));
+    let view = Arc::new(ActorView {
+        slot,
+        thread: slot % cfg.realtime.threads.max(1),
+        cfg: a.clone(),
+        markers: rig.markers.clone(),
+        shapes: rig.shapes.clone(),
+        emotions,
+        outputs,
+        stats: stats.clone(),
+    });
+    Ok((Box::new(Actor { slot, core, stats }), view))
+}
+
+/// The first free slot (none in use by `taken`).
+pub(crate) fn free_slot(taken: &[Arc<ActorView>]) -> Option<usize> {
+    (0..MAX_ACTORS).find(|s| !taken.iter().any(|v| v.slot == *s))
+}
+
+/// What an actor's state file holds (SPEC section 15).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SavedState {
+    /// The actor's name.
+    pub actor: String,
+    /// The current emotion.
+    pub emotion: String,
+    /// Every emotion's intensity.
+    pub mix: std::collections::BTreeMap<String, f32>,
+    /// The rig's markers the calibration is for, in order.
+    pub markers: Vec<String>,
+    /// The calibration: mm taken off each coordinate of the stabilised face (3 per marker);
+    /// empty when the actor keeps it in its `calibration` file.
+    #[serde(default)]
+    pub calibration: Vec<f64>,
+}
+
+/// A calibration file (an actor's `calibration` key).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrationFile {
+    markers: Vec<String>,
+    offset_mm: Vec<f64>,
+}
+
+/// The state file of an actor.
+pub fn state_path(dir: &Path, actor: &str) -> PathBuf {
+    dir.join(format!("{actor}.json"))
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, fsync, rename (and the
+/// directory synced, so the rename survives a power cut).
+pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(
+        ".{}.{}.tmp",
+        path.file_name()
+            .map_or("state".into(), |n| n.to_string_lossy()),
+        std::process::id()
+    ));
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    drop(f);
+    std::fs::rename(&tmp, path)?;
+    if let Ok(d) = std::fs::File::open(dir) {
+        let _ = d.sync_all();
+    }
+    Ok(())
+}
+
+/// Sets a damaged file aside (renamed with `.corrupt`) and says so.
+fn set_aside(path: &Path, what: &str) {
+    let aside = path.with_extension("json.corrupt");
+    let moved = std::fs::rename(path, &aside).is_ok();
+    tracing::warn!(
+        "{}: {what}; ignored{}",
+        path.display(),
+        if moved {
+            format!(" and set aside as {}", aside.display())
+        } else {
+            String::new()
+        }
+    );
+}
+
+/// Restores an actor's saved state into its core (a file that is missing is a first start; a
+/// damaged one is named, set aside and ignored).
+fn restore(dir: &Path, a: &ActorCfg, core: &mut Core, emotions: &[String]) {
+    let path = state_path(dir, &a.name);
+    if let Ok(text) = std::fs::read_to_string(&path) {
+        match serde_json::from_str::<SavedState>(&text) {
+            Err(e) => set_aside(&path, &format!("not a state file ({e})")),
+            Ok(s) if s.actor != a.name => set_aside(
+                &path,
+                &format!("the state of actor {:?}, not {:?}", s.actor, a.name),
+            ),
+            Ok(s) => {
+                if let Some(i) = emotions.iter().position(|e| *e == s.emotion) {
+                    core.command(super::pipeline::Command::Expression(i));
+                }
+                for (k, e) in emotions.iter().enumerate() {
+                    if let Some(&v) = s.mix.get(e) {
+                        core.command(super::pipeline::Command::Mix(k, v));
+                    }
+                }
+                if a.calibration.is_none() && !s.calibration.is_empty() {
+                    restore_calibration(&path, core, &s.markers, &s.calibration);
+                }
+                tracing::info!(
+                    "actor {}: restored {} (emotion {}, intensity {:.2})",
+                    a.name,
+                    path.display(),
+                    emotions.get(core.emotion()).map_or("off", |e| e.as_str()),
+                    core.intensities()
+                        .get(core.emotion())
+                        .copied()
+                        .unwrap_or(0.0)
+                );
+            }
+        }
+    }
+    if let Some(p) = &a.calibration {
+        if let Ok(text) = std::fs::read_to_string(p) {
+            match serde_json::from_str::<CalibrationFile>(&text) {
+                Ok(c) => restore_calibration(p, core, &c.markers, &c.offset_mm),
+                Err(e) => set_aside(p, &format!("not a calibration file ({e})")),
+            }
+        }
+    }
+}
+
+fn restore_calibration(path: &Path, core: &mut Core, markers: &[String], offset: &[f64]) {
+    if markers.len() * 3 != core.calibration().len() || !core.set_calibration(offset) {
+        tracing::warn!(
+            "{}: its calibration is for {} markers, the rig has {}; ignored",
+            path.display(),
+            markers.len(),
+            core.calibration().len() / 3
+        );
+    }
+}
+
+/// What the state writer last wrote for each slot (its `state_gen`).
+pub(crate) struct StateWriter {
+    dir: Option<PathBuf>,
+    written: Vec<u64>,
+    said: super::reject::Once<String>,
+}
+
+impl StateWriter {
+    pub fn new(dir: Option<PathBuf>) -> Self {
+        StateWriter {
+            dir,
+            written: vec![0; MAX_ACTORS],
+            said: super::reject::Once::new(),
+        }
+    }
+
+    /// Writes the state of every actor whose state changed since the last call.
+    pub fn write_changed(&mut self, roster: &[Arc<ActorView>]) {
+        for v in roster {
+            let g = v.stats.state_gen.load(Ordering::Acquire);
+            if g == self.written[v.slot] {
+                continue;
+            }
+            self.written[v.slot] = g;
+            if let Err(e) = self.write(v) {
+                self.said.say(v.cfg.name.clone(), || {
+                    format!(
+                        "actor {}: cannot keep its state: {e} (the daemon goes on; said once)",
+                        v.cfg.name
+                    )
+                });
+            }
+        }
+    }
+
+    /// Starts counting an actor's state from what it has now (a new actor's state is its
+    /// start, already written or restored).
+    pub fn adopt(&mut self, v: &ActorView) {
+        self.written[v.slot] = v.stats.state_gen.load(Ordering::Acquire);
+    }
+
+    fn write(&self, v: &ActorView) -> std::result::Result<(), String> {
+        let (emotion, mix) = v.stats.mix(v.emotions.len());
+        let calibration = v.stats.calibration();
+        if let Some(p) = &v.cfg.calibration {
+            let c = CalibrationFile {
+                markers: v.markers.clone(),
+                offset_mm: calibration.clone(),
+            };
+            let text = serde_json::to_vec_pretty(&c).map_err(|e| e.to_string())?;
+            write_atomic(p, &text).map_err(|e| format!("{}: {e}", p.display()))?;
+        }
+        let Some(dir) = &self.dir else {
+            return Ok(());
+        };
+        let s = SavedState {
+            actor: v.cfg.name.clone(),
+            emotion: v.emotions.get(emotion).cloned().unwrap_or_default(),
+            mix: v.emotions.iter().cloned().zip(mix).collect(),
+            markers: v.markers.clone(),
+            calibration: if v.cfg.calibration.is_some() {
+                Vec::new()
+            } else {
+                calibration
+            },
+        };
+        let text = serde_json::to_vec_pretty(&s).map_err(|e| e.to_string())?;
+        let path = state_path(dir, &v.cfg.name);
+        write_atomic(&path, &text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+}

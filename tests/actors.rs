@@ -1,0 +1,492 @@
+//! A stage of actors in one daemon (SPEC section 9), through the real binary: three replayed
+//! takes on streams 1, 2 and 3 into one port, each actor with its own emotion, intensity and
+//! target; control for one actor; a fourth actor added by SIGHUP mid-stream; and an actor's
+//! state kept across a SIGKILL (SPEC section 15).
+
+mod common;
+
+use common::{Kill, Served, StageAssets};
+use std::net::UdpSocket;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// The corpus's neutral takes (the stage assets' corpus), longest first.
+fn takes(a: &StageAssets) -> Vec<(PathBuf, usize)> {
+    let dir = a.take.parent().unwrap();
+    let mut v: Vec<(PathBuf, usize)> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "c3d"))
+        .map(|p| {
+            let n = expressd::formats::read_c3d_file(&p).unwrap().take.frames();
+            (p, n)
+        })
+        .collect();
+    v.sort_by_key(|(p, n)| (std::cmp::Reverse(*n), p.clone()));
+    v
+}
+
+/// `expressd solve` of a take: each frame's weights.
+fn solve(a: &StageAssets, take: &Path, dir: &Path) -> Vec<Vec<f32>> {
+    let csv = dir.join(format!(
+        "{}.csv",
+        take.file_stem().unwrap().to_string_lossy()
+    ));
+    let out = std::process::Command::new(common::bin())
+        .args(["solve", "--rig"])
+        .arg(&a.rig)
+        .arg(take)
+        .arg("-o")
+        .arg(&csv)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::read_to_string(&csv)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').skip(2).map(|v| v.parse().unwrap()).collect())
+        .collect()
+}
+
+/// Pearson correlation of `a` with `b` shifted by the best lag (b's frame k against a's
+/// frame k + lag), over lags up to `max_lag`.
+fn best_correlation(a: &[f32], b: &[f32], max_lag: usize) -> f64 {
+    let mut best = f64::NEG_INFINITY;
+    for lag in 0..=max_lag.min(a.len().saturating_sub(b.len().min(a.len()))) {
+        let n = b.len().min(a.len() - lag);
+        if n < 60 {
+            continue;
+        }
+        let (x, y) = (&a[lag..lag + n], &b[..n]);
+        let mx = x.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let my = y.iter().map(|&v| v as f64).sum::<f64>() / n as f64;
+        let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+        for k in 0..n {
+            let (dx, dy) = (x[k] as f64 - mx, y[k] as f64 - my);
+            sxy += dx * dy;
+            sxx += dx * dx;
+            syy += dy * dy;
+        }
+        if sxx > 0.0 && syy > 0.0 {
+            best = best.max(sxy / (sxx * syy).sqrt());
+        }
+    }
+    best
+}
+
+fn replay(to: std::net::SocketAddr, take: &Path, stream: u32) -> Kill {
+    Kill(
+        std::process::Command::new(common::bin())
+            .arg("replay")
+            .arg(take)
+            .args(["--to", &to.to_string(), "--stream-id", &stream.to_string()])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn actor(name: &str, stream: u32, emotion: &str, intensity: f64, port: u16) -> String {
+    format!(
+        "[[actor]]\nname = \"{name}\"\nstream_id = {stream}\nexpression = \"{emotion}\"\nintensity = {intensity:?}\n[[actor.output]]\ntargets = [\"127.0.0.1:{port}\"]\nrate_hz = 60.0\n"
+    )
+}
+
+fn config(a: &StageAssets, actors: &[String]) -> String {
+    format!(
+        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"127.0.0.1:0\"\n[output]\ntargets = [\"127.0.0.1:9\"]\n[log]\nstatus_interval_s = 0.5\n{}",
+        a.model.to_str().unwrap(),
+        a.rig.to_str().unwrap(),
+        actors.join("")
+    )
+}
+
+/// The control address from the start line ("OSC control on 127.0.0.1:PORT").
+fn control_addr(d: &Served) -> std::net::SocketAddr {
+    let l = d
+        .log
+        .iter()
+        .find(|l| l.contains("OSC control on "))
+        .expect("a start line");
+    l.split("OSC control on ")
+        .nth(1)
+        .unwrap()
+        .split([';', ',', ' '])
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
+}
+
+fn send_control(to: std::net::SocketAddr, addr: &str, args: Vec<rosc::OscType>) {
+    let m = rosc::OscPacket::Message(rosc::OscMessage {
+        addr: addr.into(),
+        args,
+    });
+    let s = UdpSocket::bind("127.0.0.1:0").unwrap();
+    s.send_to(&rosc::encoder::encode(&m).unwrap(), to).unwrap();
+}
+
+/// An actor's stop line: frames in, out, dropped, late.
+fn stop_figures(log: &str, name: &str) -> (u64, u64, u64, u64) {
+    let l = log
+        .lines()
+        .find(|l| l.starts_with(&format!("expressd: actor {name}: ")))
+        .unwrap_or_else(|| panic!("no stop line for actor {name}: {log}"));
+    let n = |what: &str| -> u64 {
+        let before = l.split(what).next().unwrap();
+        before
+            .rsplit([' ', ','])
+            .find(|w| !w.is_empty())
+            .unwrap()
+            .parse()
+            .unwrap_or_else(|_| panic!("{what} in {l}"))
+    };
+    (n(" frames in"), n(" out"), n(" dropped"), n(" late"))
+}
+
+#[test]
+fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sighup() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let takes = takes(a);
+    let socks: Vec<UdpSocket> = (0..4)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect();
+    let port = |k: usize| socks[k].local_addr().unwrap().port();
+    let three = vec![
+        actor("ana", 1, "happy", 0.4, port(0)),
+        actor("bob", 2, "sad", 0.7, port(1)),
+        actor("cy", 3, "angry", 0.2, port(2)),
+    ];
+    let mut d = Served::start_text(&config(a, &three), &[]);
+    let start = d
+        .log
+        .iter()
+        .find(|l| l.contains("listening"))
+        .unwrap()
+        .clone();
+    assert!(
+        start.contains("3 actors on 1 synthesis thread (3 actors each)")
+            && start.contains("ana (stream 1, happy 0.40, to 127.0.0.1:")
+            && start.contains("bob (stream 2, sad 0.70")
+            && start.contains("cy (stream 3, angry 0.20"),
+        "{start}"
+    );
+    let ctl = control_addr(&d);
+    let solved: Vec<Vec<Vec<f32>>> = (0..3).map(|k| solve(a, &takes[k].0, dir.path())).collect();
+    let players: Vec<Kill> = (0..3)
+        .map(|k| replay(d.input, &takes[k].0, k as u32 + 1))
+        .collect();
+    // Each actor's output, on its own target, while the takes play.
+    let shapes = a.shapes.len();
+    let seconds = takes[0].1 as f64 / 120.0 + 1.5;
+    let until = Instant::now() + Duration::from_secs_f64(seconds);
+    let (got, hup_seen) = std::thread::scope(|s| {
+        let readers: Vec<_> = socks[..3]
+            .iter()
+            .map(|sock| {
+                s.spawn(move || {
+                    let t0 = Instant::now();
+                    let f = common::collect_vmc(sock, until, shapes);
+                    (f, t0.elapsed().as_secs_f64())
+                })
+            })
+            .collect();
+        // Mid-stream, once every actor's frames flow: a fourth actor joins on SIGHUP.
+        for name in ["ana", "bob", "cy"] {
+            d.wait_line(
+                |l| l.starts_with(&format!("expressd: actor {name} ")) && !l.contains(" in 0/s"),
+                Duration::from_secs(5),
+            )
+            .unwrap_or_else(|| panic!("actor {name} gets no frames"));
+        }
+        let mut four = three.clone();
+        four.push(actor("dee", 4, "happy", 1.0, port(3)));
+        std::fs::write(&d.config, config(a, &four)).unwrap();
+        d.drain();
+        d.signal("HUP");
+        let hup = d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10));
+        (
+            readers
+                .into_iter()
+                .map(|r| r.join().unwrap())
+                .collect::<Vec<_>>(),
+            hup,
+        )
+    });
+    drop(players);
+    let hup = hup_seen.expect("the reload is said");
+    assert!(hup.contains("actor dee added"), "{hup}");
+    // Each actor's output follows its own take's motion (the offline solve at intensity 0)
+    // far better than the others' (the expression is added on top).
+    let jaw = a.shape("jawOpen");
+    for (k, name) in ["ana", "bob", "cy"].iter().enumerate() {
+        let (frames, secs) = &got[k];
+        let rate = frames.len() as f64 / secs;
+        assert!(
+            (55.0..=62.0).contains(&rate),
+            "actor {name}: {} frames in {secs:.1} s is not the output rate 60 Hz",
+            frames.len()
+        );
+        let series: Vec<f32> = frames.iter().map(|w| w[jaw]).collect();
+        let c: Vec<f64> = solved
+            .iter()
+            .map(|s| {
+                let at60: Vec<f32> = s
+                    .chunks(2)
+                    .map(|p| p.iter().map(|w| w[jaw]).sum::<f32>() / p.len() as f32)
+                    .collect();
+                best_correlation(&series, &at60, 120)
+            })
+            .collect();
+        eprintln!(
+            "actor {name}: {} frames at {rate:.1} Hz, correlation with the takes {c:.3?}",
+            frames.len()
+        );
+        for (j, other) in c.iter().enumerate() {
+            if j != k {
+                assert!(
+                    c[k] > 0.8 && c[k] > other + 0.2,
+                    "actor {name}: correlation with its take {:.3}, with take {} {other:.3}",
+                    c[k],
+                    j + 1
+                );
+            }
+        }
+    }
+    // The fourth actor's stream reaches the fourth target.
+    let dee = replay(d.input, &takes[3].0, 4);
+    let f = common::collect_vmc(
+        &socks[3],
+        Instant::now() + Duration::from_secs_f64(takes[3].1 as f64 / 120.0 + 0.5),
+        shapes,
+    );
+    drop(dee);
+    assert!(
+        f.iter().any(|w| w[jaw] > 0.05),
+        "actor dee's target gets its motion ({} frames)",
+        f.len()
+    );
+
+    // A control message to one actor changes that actor only.
+    d.drain();
+    send_control(
+        ctl,
+        "/expressd/bob/intensity",
+        vec![rosc::OscType::Float(0.0)],
+    );
+    d.wait_line(
+        |l| l.starts_with("expressd: actor bob ") && l.ends_with("expression sad 0.00"),
+        Duration::from_secs(5),
+    )
+    .expect("bob's intensity is 0");
+    let others: Vec<String> = ["ana", "cy"]
+        .iter()
+        .map(|n| {
+            d.wait_line(
+                |l| l.starts_with(&format!("expressd: actor {n} ")),
+                Duration::from_secs(2),
+            )
+            .unwrap()
+        })
+        .collect();
+    assert!(
+        others[0].ends_with("expression happy 0.40"),
+        "{}",
+        others[0]
+    );
+    assert!(
+        others[1].ends_with("expression angry 0.20"),
+        "{}",
+        others[1]
+    );
+    // One that names no actor on the stage is counted and named.
+    send_control(
+        ctl,
+        "/expressd/zed/intensity",
+        vec![rosc::OscType::Float(0.5)],
+    );
+    d.wait_line(
+        |l| l.contains("names actor \"zed\", which is not on the stage"),
+        Duration::from_secs(3),
+    )
+    .expect("the unknown actor is named");
+
+    let log = d.stop();
+    // Not a frame of the three lost to the reload, nor of the fourth.
+    for (k, name) in ["ana", "bob", "cy", "dee"].iter().enumerate() {
+        let (fin, out, dropped, late) = stop_figures(&log, name);
+        eprintln!("actor {name}: {fin} in, {out} out, {dropped} dropped, {late} late");
+        assert_eq!(
+            (fin, dropped, late),
+            (takes[k].1 as u64, 0, 0),
+            "actor {name}: frames in, dropped, late"
+        );
+        assert!(out > 0);
+    }
+}
+
+#[test]
+fn an_actors_calibration_and_intensity_survive_a_sigkill() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let text = format!(
+        "{}[state]\ndir = {:?}\n",
+        common::stage_config(
+            a,
+            osc.local_addr().unwrap().port(),
+            0.0,
+            &[("control", "listen = \"127.0.0.1:0\"")]
+        ),
+        state.to_str().unwrap()
+    );
+    let shapes = a.shapes.len();
+    let first_frames = |d: &Served| {
+        let _still = d.replay_loop(&a.still);
+        // Skip the first frames (easing in); take a second of the held face.
+        let _ = common::collect_vmc(&osc, Instant::now() + Duration::from_millis(700), shapes);
+        common::collect_vmc(&osc, Instant::now() + Duration::from_millis(800), shapes)
+    };
+    let biggest = |f: &[Vec<f32>]| {
+        f.iter()
+            .flat_map(|w| w.iter().copied())
+            .fold(0f32, |m, v| m.max(v.abs()))
+    };
+    // Before: the still face at intensity 1, uncalibrated.
+    let mut d = Served::start_text(&text, &[]);
+    let ctl = control_addr(&d);
+    let before = first_frames(&d);
+    assert!(!before.is_empty());
+    // Intensity 0 and a calibration on the still face: the output goes to zero.
+    let player = d.replay_loop(&a.still);
+    let _ = common::collect_vmc(&osc, Instant::now() + Duration::from_millis(500), shapes);
+    send_control(ctl, "/expressd/intensity", vec![rosc::OscType::Float(0.0)]);
+    send_control(ctl, "/expressd/calibrate", vec![]);
+    let file = state.join("default.json");
+    // Ready when the state file holds both.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let saved = loop {
+        if let Ok(t) = std::fs::read_to_string(&file) {
+            let v: serde_json::Value = serde_json::from_str(&t).unwrap();
+            let calibrated = v["calibration"]
+                .as_array()
+                .is_some_and(|c| c.iter().any(|x| x.as_f64().unwrap() != 0.0));
+            if v["mix"]["happy"].as_f64() == Some(0.0) && calibrated {
+                break v;
+            }
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no state written: {}",
+            d.log.join("\n")
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(saved["actor"], "default");
+    drop(player);
+    d.signal("KILL");
+    let _ = d.child.wait();
+    drop(d);
+
+    // Started again: the same calibration and intensity from the first frames on.
+    let d = Served::start_text(&text, &[]);
+    let start = d.log.iter().find(|l| l.contains("listening")).unwrap();
+    assert!(start.contains("expression happy 0.00"), "{start}");
+    assert!(
+        d.log
+            .iter()
+            .any(|l| l.contains("restored") && l.contains("default.json")),
+        "{}",
+        d.log.join("\n")
+    );
+    let after = first_frames(&d);
+    assert!(!after.is_empty());
+    eprintln!(
+        "still face: peak weight {:.3} before, {:.3} restored",
+        biggest(&before),
+        biggest(&after)
+    );
+    assert!(
+        biggest(&before) > 0.05 && biggest(&after) < 0.02,
+        "uncalibrated at intensity 1 the still face peaks at {:.3}; restored (calibrated, intensity 0) at {:.3}",
+        biggest(&before),
+        biggest(&after)
+    );
+    d.stop();
+
+    // A damaged state file is named, set aside, and the actor starts from its configuration.
+    std::fs::write(&file, "{ not json").unwrap();
+    let d = Served::start_text(&text, &[]);
+    assert!(
+        d.log
+            .iter()
+            .any(|l| l.contains("default.json") && l.contains("set aside")),
+        "{}",
+        d.log.join("\n")
+    );
+    let start = d.log.iter().find(|l| l.contains("listening")).unwrap();
+    assert!(start.contains("expression happy 1.00"), "{start}");
+    assert!(state.join("default.json.corrupt").exists());
+    d.stop();
+}
+
+#[test]
+fn bad_stages_are_refused_at_check_naming_the_actor() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let cases: Vec<(String, &str)> = vec![
+        (
+            format!(
+                "{}{}",
+                actor("ana", 1, "happy", 0.4, 9),
+                actor("bob", 1, "sad", 0.4, 9)
+            ),
+            "actors \"ana\" and \"bob\" both claim stream 1",
+        ),
+        (
+            format!(
+                "{}{}",
+                actor("ana", 1, "happy", 0.4, 9),
+                actor("ana", 2, "sad", 0.4, 9)
+            ),
+            "two actors are named \"ana\"",
+        ),
+        (actor("a b", 1, "happy", 0.4, 9), "an actor's name is"),
+        (
+            format!(
+                "{}rig = \"{}\"\n",
+                actor("ana", 1, "happy", 0.4, 9).replace(
+                    "[[actor.output]]\ntargets = [\"127.0.0.1:9\"]\nrate_hz = 60.0\n",
+                    ""
+                ),
+                dir.path().join("missing.rig.json").display()
+            ),
+            "missing.rig.json",
+        ),
+        (
+            actor("ana", 1, "nosuch", 0.4, 9),
+            "actor ana: the model has no emotion \"nosuch\"",
+        ),
+    ];
+    for (k, (actors, says)) in cases.iter().enumerate() {
+        let cfg = dir.path().join(format!("c{k}.toml"));
+        std::fs::write(&cfg, config(a, std::slice::from_ref(actors))).unwrap();
+        let out = common::output_within(
+            std::process::Command::new(common::bin())
+                .args(["serve", "--check", "--config"])
+                .arg(&cfg),
+            30.0,
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "case {k}: {err}");
+        assert!(err.contains(says), "case {k}: wanted {says:?} in {err}");
+    }
+}
