@@ -214,7 +214,7 @@ fn trial(
                 field(&l, "dropped"),
                 field(&l, "late"),
             );
-            let lat = after(&l, " p99", 0);
+            let lat = after(&l, "latency beyond delay p50", 2);
             o.worst_latency_ms = o.worst_latency_ms.max(lat);
             let want_out = seconds * 60.0;
             let fine = status.success()
@@ -227,6 +227,9 @@ fn trial(
                 o.ok = false;
                 if o.failures.len() < 3 {
                     o.failures.push(format!("actor {a}: {status}; {l}"));
+                    if streams.len() > 1 && o.failures.len() == 1 {
+                        o.failures.push(format!("the daemon: {s}"));
+                    }
                 }
             }
         }

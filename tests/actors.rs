@@ -97,9 +97,9 @@ fn actor(name: &str, stream: u32, emotion: &str, intensity: f64, port: u16) -> S
     )
 }
 
-fn config(a: &StageAssets, actors: &[String]) -> String {
+fn config(a: &StageAssets, threads: usize, actors: &[String]) -> String {
     format!(
-        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"127.0.0.1:0\"\n[output]\ntargets = [\"127.0.0.1:9\"]\n[log]\nstatus_interval_s = 0.5\n{}",
+        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"127.0.0.1:0\"\n[output]\ntargets = [\"127.0.0.1:9\"]\n[log]\nstatus_interval_s = 0.5\n[realtime]\nthreads = {threads}\n{}",
         a.model.to_str().unwrap(),
         a.rig.to_str().unwrap(),
         actors.join("")
@@ -164,7 +164,8 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         actor("bob", 2, "sad", 0.7, port(1)),
         actor("cy", 3, "angry", 0.2, port(2)),
     ];
-    let mut d = Served::start_text(&config(a, &three), &[]);
+    // Two synthesis threads: ana and cy on one, bob on the other.
+    let mut d = Served::start_text(&config(a, 2, &three), &[]);
     let start = d
         .log
         .iter()
@@ -172,7 +173,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         .unwrap()
         .clone();
     assert!(
-        start.contains("3 actors on 1 synthesis thread (3 actors each)")
+        start.contains("3 actors on 2 synthesis threads (2, 1 actors each)")
             && start.contains("ana (stream 1, happy 0.40, to 127.0.0.1:")
             && start.contains("bob (stream 2, sad 0.70")
             && start.contains("cy (stream 3, angry 0.20"),
@@ -208,7 +209,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         }
         let mut four = three.clone();
         four.push(actor("dee", 4, "happy", 1.0, port(3)));
-        std::fs::write(&d.config, config(a, &four)).unwrap();
+        std::fs::write(&d.config, config(a, 2, &four)).unwrap();
         d.drain();
         d.signal("HUP");
         let hup = d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10));
@@ -478,7 +479,7 @@ fn bad_stages_are_refused_at_check_naming_the_actor() {
     ];
     for (k, (actors, says)) in cases.iter().enumerate() {
         let cfg = dir.path().join(format!("c{k}.toml"));
-        std::fs::write(&cfg, config(a, std::slice::from_ref(actors))).unwrap();
+        std::fs::write(&cfg, config(a, 1, std::slice::from_ref(actors))).unwrap();
         let out = common::output_within(
             std::process::Command::new(common::bin())
                 .args(["serve", "--check", "--config"])
@@ -489,4 +490,79 @@ fn bad_stages_are_refused_at_check_naming_the_actor() {
         assert_eq!(out.status.code(), Some(2), "case {k}: {err}");
         assert!(err.contains(says), "case {k}: wanted {says:?} in {err}");
     }
+}
+
+/// On Vicon input each actor takes its own subject's markers; a subject no actor claims is
+/// named once and counted as unclaimed.
+#[test]
+fn vicon_subjects_pick_their_actors() {
+    let a = StageAssets::get();
+    let (_server, at) = common::vicon_server(&a.take, &["--loop", "--subject", "Ana"]);
+    let socks: Vec<UdpSocket> = (0..2)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect();
+    let vicon = |actors: &[(&str, &str, u16)]| {
+        let mut t = config(a, 1, &[]).replace(
+            "[input]\nbind = \"127.0.0.1:0\"\n",
+            &format!("[input]\nbind = \"127.0.0.1:0\"\nformat = \"vicon\"\nserver = \"{at}\"\n"),
+        );
+        for (name, subject, port) in actors {
+            t += &format!(
+                "[[actor]]\nname = \"{name}\"\nvicon_subject = \"{subject}\"\n[[actor.output]]\ntargets = [\"127.0.0.1:{port}\"]\n"
+            );
+        }
+        t
+    };
+    let port = |k: usize| socks[k].local_addr().unwrap().port();
+    let mut d = Served::start_text(
+        &vicon(&[("ana", "Ana", port(0)), ("bob", "Bob", port(1))]),
+        &[],
+    );
+    let jaw = a.shape("jawOpen");
+    let shapes = a.shapes.len();
+    let (ana, bob) = std::thread::scope(|s| {
+        let until = Instant::now() + Duration::from_secs(3);
+        let r: Vec<_> = socks
+            .iter()
+            .map(|sock| s.spawn(move || common::collect_vmc(sock, until, shapes)))
+            .collect();
+        let mut r = r.into_iter().map(|h| h.join().unwrap());
+        (r.next().unwrap(), r.next().unwrap())
+    });
+    assert!(
+        ana.iter().any(|w| w[jaw] > 0.05),
+        "ana moves ({} frames)",
+        ana.len()
+    );
+    assert!(
+        !bob.is_empty() && bob.iter().all(|w| w.iter().all(|v| *v == 0.0)),
+        "bob, whose subject is not streamed, stays neutral"
+    );
+    let bob_status = d
+        .wait_line(
+            |l| l.starts_with("expressd: actor bob "),
+            Duration::from_secs(3),
+        )
+        .unwrap();
+    assert!(
+        bob_status.contains(" in 0/s") && bob_status.contains("(subject Bob)"),
+        "{bob_status}"
+    );
+    let log = d.stop();
+    assert!(!log.contains("unclaimed"), "{log}");
+
+    let mut d = Served::start_text(
+        &vicon(&[("bob", "Bob", port(1)), ("cy", "Cy", port(0))]),
+        &[],
+    );
+    d.wait_line(
+        |l| l.contains("Vicon subject \"Ana\" is no actor's") && l.contains("unclaimed"),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    let status = d
+        .wait_line(|l| l.contains("ignored unclaimed "), Duration::from_secs(3))
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    assert!(status.contains("actors 2"), "{status}");
+    d.stop();
 }
