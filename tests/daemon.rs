@@ -577,7 +577,15 @@ fn synth_thread_busy(over: Duration) -> f64 {
             .and_then(|s| s.split_whitespace().next()?.parse().ok())
             .unwrap_or(0)
     };
-    let d = synth_thread_dir().expect("the synthesis thread");
+    // A new thread names itself once it runs: wait for it.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let d = loop {
+        match synth_thread_dir() {
+            Some(d) => break d,
+            None if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+            None => panic!("no thread named expressd-synth"),
+        }
+    };
     let (c0, t0) = (on_cpu(&d), Instant::now());
     std::thread::sleep(over);
     (on_cpu(&d) - c0) as f64 * 1e-9 / t0.elapsed().as_secs_f64()

@@ -189,16 +189,7 @@ mod live {
         let mut cur = Vec::new();
         while Instant::now() < until {
             let Ok(n) = sock.recv(&mut buf) else { continue };
-            let (_, p) = rosc::decoder::decode_udp(&buf[..n]).unwrap();
-            let mut stack = vec![p];
-            let mut msgs = Vec::new();
-            while let Some(p) = stack.pop() {
-                match p {
-                    rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
-                    rosc::OscPacket::Message(m) => msgs.push(m),
-                }
-            }
-            for m in msgs {
+            for m in super::common::osc_messages(&buf[..n]) {
                 if m.addr == "/VMC/Ext/Blend/Val" {
                     if let Some(rosc::OscType::Float(v)) = m.args.get(1) {
                         cur.push(*v);
