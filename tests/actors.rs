@@ -566,3 +566,101 @@ fn vicon_subjects_pick_their_actors() {
     assert!(status.contains("actors 2"), "{status}");
     d.stop();
 }
+
+/// The serial fader's `name=value` lines move the actor whose `fader` is that name, and only
+/// that actor; a name that is no actor's fader and no emotion is named once.
+#[test]
+fn a_named_fader_line_moves_its_actor_only() {
+    if !common::tool("socat") {
+        return;
+    }
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let (dev, feed) = (dir.path().join("ttyFader"), dir.path().join("ttyFeed"));
+    let _socat = Kill(
+        std::process::Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
+            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = Instant::now();
+    while !(dev.exists() && feed.exists()) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "socat made no pty pair"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let actors = [
+        format!(
+            "{}fader = \"ana\"\n",
+            actor("ana", 1, "happy", 0.1, 9)
+                .split("[[actor.output]]")
+                .next()
+                .unwrap()
+        ),
+        format!(
+            "{}fader = \"bob\"\n",
+            actor("bob", 2, "sad", 0.2, 9)
+                .split("[[actor.output]]")
+                .next()
+                .unwrap()
+        ),
+    ];
+    // A table after the [[actor]] tables is top-level again.
+    let text = format!(
+        "{}[fader]\ndevice = {:?}\n",
+        config(a, 1, &actors),
+        dev.to_str().unwrap()
+    );
+    let mut d = Served::start_text(&text, &[]);
+    d.wait_line(
+        |l| l.contains("fader") && l.contains("open"),
+        Duration::from_secs(10),
+    )
+    .expect("the daemon says the fader is open");
+    // Readings count from 2 s after the port opens (boards reset when it opens).
+    std::thread::sleep(Duration::from_millis(2200));
+    let mut w = std::fs::OpenOptions::new().write(true).open(&feed).unwrap();
+    let mut expect = [("ana", "happy 0.10"), ("bob", "sad 0.20")];
+    for (line, who, value) in [
+        ("ana=0.8", 0, "happy 0.80"),
+        ("bob=512", 1, "sad 0.50"),
+        ("ana=0.3", 0, "happy 0.30"),
+    ] {
+        use std::io::Write;
+        w.write_all(format!("{line}\r\n").as_bytes()).unwrap();
+        w.flush().unwrap();
+        expect[who].1 = value;
+        d.drain();
+        // The next round of status lines shows both actors as they now are.
+        let name = expect[who].0;
+        d.wait_line(
+            |l| l.starts_with(&format!("expressd: actor {name} ")) && l.ends_with(value),
+            Duration::from_secs(3),
+        )
+        .unwrap_or_else(|| panic!("{line}: {}", d.log.join("\n")));
+        for (n, v) in expect {
+            let l = d
+                .wait_line(
+                    |l| l.starts_with(&format!("expressd: actor {n} ")),
+                    Duration::from_secs(2),
+                )
+                .unwrap();
+            assert!(l.ends_with(&format!("expression {v}")), "after {line}: {l}");
+        }
+    }
+    {
+        use std::io::Write;
+        w.write_all(b"zed=0.5\r\n").unwrap();
+        w.flush().unwrap();
+    }
+    d.wait_line(
+        |l| l.contains("\"zed\" is no actor's fader and no emotion"),
+        Duration::from_secs(3),
+    )
+    .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    d.stop();
+}
