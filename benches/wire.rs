@@ -1,6 +1,6 @@
 //! The wire formats on the per-frame path: an MKF1 frame of 102 markers decoded, and an output
-//! frame of 52 weights encoded as OSC (VMC bundled, VMC unbundled, compact) into reused
-//! buffers. Target: a few microseconds each, so neither matters beside the synthesis tick.
+//! frame of 52 weights encoded as OSC (VMC bundled, VMC unbundled, compact) and as Live Link Face into
+//! reused buffers. Target: a few microseconds each, so neither matters beside the synthesis tick.
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use expressd::live::mkf1::{self, FrameHeader};
@@ -51,6 +51,16 @@ fn bench(c: &mut Criterion) {
             })
         });
     }
+    let id = expressd::live::livelink::device_id("ana");
+    let mut llf = expressd::live::livelink::Encoder::new(&id, "ana", &names, 60.0);
+    let head = Some([0.01, 0.02, 0.0, 0.9997]);
+    let mut k = 0u32;
+    c.bench_function("livelink_encode_61", |b| {
+        b.iter(|| {
+            k = k.wrapping_add(1);
+            llf.encode(k, black_box(&weights), black_box(head)).len()
+        })
+    });
 }
 
 criterion_group!(benches, bench);

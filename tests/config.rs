@@ -147,3 +147,36 @@ fn serve_check_validates_and_exits() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("expressd.toml"));
 }
+
+#[test]
+fn a_live_link_output_without_targets_goes_to_port_11111() {
+    let parse = |t: &str| Config::parse(t, Path::new("x.toml")).unwrap();
+    let port = |o: &expressd::live::config::Output| -> Vec<String> {
+        o.targets.iter().map(|t| t.to_string()).collect()
+    };
+    assert_eq!(port(&parse("").output), ["127.0.0.1:39539"]);
+    assert_eq!(
+        port(&parse("[output]\nprofile = \"livelink\"\n").output),
+        ["127.0.0.1:11111"]
+    );
+    let written = parse("[output]\nprofile = \"livelink\"\ntargets = [\"10.0.0.5:11111\"]\n");
+    assert_eq!(port(&written.output), ["10.0.0.5:11111"]);
+    let c = parse(
+        "[[actor]]\nname = \"ana\"\n[[actor.output]]\ntargets = [\"127.0.0.1:9000\"]\n\
+         [[actor.output]]\nprofile = \"livelink\"\n\
+         [[actor]]\nname = \"bob\"\nstream_id = 2\n[[actor.output]]\nprofile = \"livelink\"\ntargets = [\"127.0.0.1:7\"]\n",
+    );
+    let outs: Vec<Vec<String>> = c
+        .actors
+        .iter()
+        .flat_map(|a| a.output.iter().map(port))
+        .collect();
+    assert_eq!(
+        outs,
+        [
+            vec!["127.0.0.1:9000"],
+            vec!["127.0.0.1:11111"],
+            vec!["127.0.0.1:7"]
+        ]
+    );
+}

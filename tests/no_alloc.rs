@@ -103,6 +103,46 @@ fn solver_frame_allocates_nothing() {
     );
 }
 
+#[test]
+fn output_encoders_allocate_nothing() {
+    let names: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let mut weights = vec![0f32; 52];
+    let mut vmc = expressd::live::osc::Encoder::new(&names, true, true, true, 1472);
+    let id = expressd::live::livelink::device_id("ana");
+    let mut llf = expressd::live::livelink::Encoder::new(&id, "ana", &names, 60.0);
+    let mut sink = 0usize;
+    let before = allocations();
+    for k in 0..20_000u32 {
+        for (i, w) in weights.iter_mut().enumerate() {
+            *w = ((k as usize + i) % 100) as f32 / 100.0;
+        }
+        let head = (k % 3 != 0).then_some([0.0, 1.6, 0.1, 0.01, 0.02, 0.0, 0.9997]);
+        let frame = expressd::live::osc::FrameInfo {
+            weights: &weights,
+            time_s: k as f32 / 60.0,
+            head,
+            stream_id: 1,
+            frame_number: k,
+            capture_time_us: 0,
+        };
+        sink += vmc.encode(&frame).len();
+        sink += llf
+            .encode(k, &weights, head.map(|h| [h[3], h[4], h[5], h[6]]))
+            .len();
+    }
+    let after = allocations();
+    assert!(sink > 0);
+    assert_eq!(
+        after - before,
+        0,
+        "the encoders allocated {} times in 20,000 frames",
+        after - before
+    );
+}
+
 /// A small performer corpus, its model and rig, and one neutral take (the directory is kept
 /// while the tests run).
 fn live_fixture() -> (

@@ -5,9 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet 2>&1 \
+python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet pylivelinkface timecode 2>&1 \
   | grep -v "Running pip as the 'root' user" || true
-python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet" || { echo "interop: python readers failed to install" >&2; exit 1; }
+python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet, pylivelinkface" || { echo "interop: python readers failed to install" >&2; exit 1; }
 if ! command -v oscdump >/dev/null; then
   (apt-get install -y -q liblo-tools || { apt-get update -q && apt-get install -y -q liblo-tools; }) >/dev/null 2>&1
 fi

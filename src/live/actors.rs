@@ -99,7 +99,13 @@ fn output_names(o: &Output, shapes: &[String]) -> Result<Vec<String>> {
             crate::rig::naming::parse_renames(&text, shapes).map_err(|e| e.in_file(p))?
         }
     };
-    Ok(crate::rig::naming::output_names(shapes, o.naming, &renames))
+    // Live Link Face's shapes are ARKit's, in Apple's order: the rig's shapes are matched to
+    // them by their ARKit names (after the renames), whatever `naming` says.
+    let naming = match o.profile {
+        super::config::Profile::Livelink => crate::rig::naming::Preset::Arkit,
+        _ => o.naming,
+    };
+    Ok(crate::rig::naming::output_names(shapes, naming, &renames))
 }
 
 /// The outputs of an actor: its own, else the shared `[output]`.

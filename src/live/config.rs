@@ -37,6 +37,9 @@ pub enum Profile {
     Vmc,
     /// One message per frame with every weight.
     Compact,
+    /// Live Link Face, the datagram Unreal's built-in receiver reads (SPEC section 10; not
+    /// OSC; default port 11111).
+    Livelink,
 }
 
 impl std::fmt::Display for Profile {
@@ -44,6 +47,7 @@ impl std::fmt::Display for Profile {
         f.write_str(match self {
             Profile::Vmc => "vmc",
             Profile::Compact => "compact",
+            Profile::Livelink => "livelink",
         })
     }
 }
@@ -521,9 +525,39 @@ impl Config {
             });
             Error::input(source, place.unwrap_or_default(), e.message().to_string())
         })?;
+        let mut c = c;
+        c.default_livelink_targets(text);
         c.validate()
             .map_err(|(place, what)| Error::input(source, place, what))?;
         Ok(c)
+    }
+
+    /// An output with `profile = "livelink"` and no `targets` written sends to Live Link Face's
+    /// port on this machine (the OSC default, port 39539, is for VMC).
+    fn default_livelink_targets(&mut self, text: &str) {
+        let Ok(table) = text.parse::<toml::Table>() else {
+            return;
+        };
+        let has_targets = |t: Option<&toml::Value>| t.and_then(|t| t.get("targets")).is_some();
+        let local = vec![SocketAddr::from((
+            [127, 0, 0, 1],
+            crate::live::livelink::PORT,
+        ))];
+        if self.output.profile == Profile::Livelink && !has_targets(table.get("output")) {
+            self.output.targets = local.clone();
+        }
+        let actors = table.get("actor").and_then(|a| a.as_array());
+        for (i, a) in self.actors.iter_mut().enumerate() {
+            let outs = actors
+                .and_then(|v| v.get(i))
+                .and_then(|a| a.get("output"))
+                .and_then(|o| o.as_array());
+            for (j, o) in a.output.iter_mut().enumerate() {
+                if o.profile == Profile::Livelink && !has_targets(outs.and_then(|v| v.get(j))) {
+                    o.targets = local.clone();
+                }
+            }
+        }
     }
 
     /// Reads a configuration file.

@@ -20,6 +20,7 @@ pub mod daemon;
 pub mod demo;
 pub mod fader;
 mod ingest;
+pub mod livelink;
 pub mod mkf1;
 pub mod natnet;
 pub mod osc;

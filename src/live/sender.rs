@@ -4,6 +4,8 @@
 //! after the deadline of each frame it sends.
 
 use super::actors::{ActorView, Roster};
+use super::config::Profile;
+use super::livelink;
 use super::osc::{Encoder, FrameInfo};
 use super::pipeline::{self, OutFrame, State};
 use super::realtime;
@@ -15,9 +17,17 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+/// How an output puts a frame on the wire.
+enum Wire {
+    /// OSC (VMC or compact).
+    Osc(Encoder),
+    /// Live Link Face.
+    LiveLink(Box<livelink::Encoder>),
+}
+
 /// One output of one actor, as the sender keeps it.
 struct Out {
-    enc: Encoder,
+    wire: Wire,
     /// Send every `step`th tick's frame (the average of the ticks since the last).
     step: u64,
     acc: [f32; pipeline::MAX_SHAPES],
@@ -39,13 +49,21 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
         .outputs
         .iter()
         .map(|o| Out {
-            enc: Encoder::new(
-                &o.names,
-                o.cfg.profile == super::config::Profile::Vmc,
-                o.cfg.bundle,
-                o.cfg.head_pose,
-                o.cfg.max_datagram,
-            ),
+            wire: match o.cfg.profile {
+                Profile::Livelink => Wire::LiveLink(Box::new(livelink::Encoder::new(
+                    &livelink::device_id(&view.cfg.name),
+                    &view.cfg.name,
+                    &o.names,
+                    o.cfg.rate_hz,
+                ))),
+                p => Wire::Osc(Encoder::new(
+                    &o.names,
+                    p == Profile::Vmc,
+                    o.cfg.bundle,
+                    o.cfg.head_pose,
+                    o.cfg.max_datagram,
+                )),
+            },
             step: (rate_hz / o.cfg.rate_hz).round().max(1.0) as u64,
             acc: [0.0; pipeline::MAX_SHAPES],
             count: 0,
@@ -161,30 +179,42 @@ pub(crate) fn send_loop(
                         frame_number: f.tick as u32,
                         capture_time_us: f.capture_us,
                     };
-                    let dgrams = o.enc.encode(&info);
+                    // OSC's datagrams, or Live Link Face's one.
+                    let (many, one): (&[Vec<u8>], &[u8]) = match &mut o.wire {
+                        Wire::Osc(enc) => (enc.encode(&info), &[]),
+                        Wire::LiveLink(enc) => {
+                            let head = info.head.map(|h| [h[3], h[4], h[5], h[6]]);
+                            (&[], enc.encode((f.tick / o.step) as u32, &o.acc[..n], head))
+                        }
+                    };
                     for t in &o.targets {
                         let Some(sock) = socks.get(t) else { continue };
-                        for d in dgrams {
+                        let dgrams = many.iter().map(Vec::as_slice);
+                        for d in dgrams.chain((!one.is_empty()).then_some(one)) {
                             if sock.send_to(d, t).is_err() {
                                 stats.send_errors.fetch_add(1, Ordering::Relaxed);
                                 said_down.say(*t, || {
-                                    format!("OSC target {t} refuses datagrams (counted; output goes on)")
+                                    format!(
+                                        "target {t} refuses datagrams (counted; output goes on)"
+                                    )
                                 });
                             }
                         }
                     }
-                    if !o.enc.is_vmc()
-                        && !o.enc.names().is_empty()
-                        && o.last_names
-                            .is_none_or(|at| at.elapsed() >= Duration::from_secs(1))
-                    {
-                        let nd = o.enc.names_datagram();
-                        for t in &o.targets {
-                            if let Some(sock) = socks.get(t) {
-                                let _ = sock.send_to(&nd, t);
+                    if let Wire::Osc(enc) = &o.wire {
+                        if !enc.is_vmc()
+                            && !enc.names().is_empty()
+                            && o.last_names
+                                .is_none_or(|at| at.elapsed() >= Duration::from_secs(1))
+                        {
+                            let nd = enc.names_datagram();
+                            for t in &o.targets {
+                                if let Some(sock) = socks.get(t) {
+                                    let _ = sock.send_to(&nd, t);
+                                }
                             }
+                            o.last_names = Some(Instant::now());
                         }
-                        o.last_names = Some(Instant::now());
                     }
                     o.acc[..n].fill(0.0);
                     o.count = 0;
