@@ -46,7 +46,12 @@ wait "$dumper" 2>/dev/null || true
 vals=$(grep -c '/VMC/Ext/Blend/Val sf' "$work/oscdump.txt" || true)
 applies=$(grep -c '/VMC/Ext/Blend/Apply' "$work/oscdump.txt" || true)
 [ "$vals" -ge $((52 * 100)) ] && [ "$applies" -ge 100 ] || { echo "interop: oscdump saw $vals values, $applies frames" >&2; head "$work/oscdump.txt" >&2; exit 1; }
-echo "oscdump: $applies frames, $vals blend values decoded"
+oks=$(grep -c '/VMC/Ext/OK i 1' "$work/oscdump.txt" || true)
+[ "$oks" -ge 2 ] || { echo "interop: oscdump saw /VMC/Ext/OK $oks times in 3 s" >&2; exit 1; }
+# Each frame after the first Apply: T, then the values, then Apply.
+awk '/\/VMC\/Ext\/T /{t=1} /Blend\/Val/{if(seen && !t) bad=1} /Blend\/Apply/{if(seen && !t) bad=1; t=0; seen=1} END{exit bad}' "$work/oscdump.txt" \
+  || { echo "interop: oscdump saw a frame out of VMC's order" >&2; exit 1; }
+echo "oscdump: $applies frames, $vals blend values decoded, in VMC's order; OK $oks times"
 
 # The serial fader through a socat pty pair, unplugged and plugged back in.
 python3 tools/fader_check.py "$bin" "$work"

@@ -14,6 +14,8 @@ pub const VMC_BLEND_APPLY: &str = "/VMC/Ext/Blend/Apply";
 pub const VMC_TIME: &str = "/VMC/Ext/T";
 /// VMC bone position.
 pub const VMC_BONE_POS: &str = "/VMC/Ext/Bone/Pos";
+/// VMC "the sender is here" (`,i 1`, once a second).
+pub const VMC_OK: &str = "/VMC/Ext/OK";
 
 const IMMEDIATE: OscTime = OscTime {
     seconds: 0,
@@ -38,13 +40,20 @@ pub struct FrameInfo<'a> {
 }
 
 /// Builds and encodes the datagrams of each output frame.
+///
+/// VMC frames go out as `/VMC/Ext/OK` (when asked for, once a second), `/VMC/Ext/T`, the
+/// shapes' `/VMC/Ext/Blend/Val`, the head's `/VMC/Ext/Bone/Pos`, and `/VMC/Ext/Blend/Apply`
+/// last: in one bundle when it fits `max_datagram`, else split over several, Apply in the
+/// last.
 #[derive(Debug)]
 pub struct Encoder {
     vmc: bool,
     bundle: bool,
     head_pose: bool,
     names: Vec<String>,
-    /// Datagram groups: each a packet (a bundle, or a single message).
+    /// Datagram groups: each a packet (a bundle, or a single message). For VMC, `/VMC/Ext/OK`
+    /// is the first message of the first bundle (unbundled: the first packet), taken out for
+    /// the frames that do not carry it.
     packets: Vec<OscPacket>,
     /// For each shape, (packet, element) of its message.
     slots: Vec<(usize, usize)>,
@@ -75,8 +84,12 @@ impl Encoder {
         max_datagram: usize,
     ) -> Self {
         let mut messages: Vec<OscPacket> = Vec::new();
-        let mut roles: Vec<u8> = Vec::new(); // 0 shape, 1 apply, 2 time, 3 head
+        let mut roles: Vec<u8> = Vec::new(); // 0 shape, 1 apply, 2 time, 3 head, 4 compact, 5 OK
         if vmc {
+            messages.push(msg(VMC_OK, vec![OscType::Int(1)]));
+            roles.push(5);
+            messages.push(msg(VMC_TIME, vec![OscType::Float(0.0)]));
+            roles.push(2);
             for n in names {
                 messages.push(msg(
                     VMC_BLEND_VAL,
@@ -100,8 +113,6 @@ impl Encoder {
                 ));
                 roles.push(3);
             }
-            messages.push(msg(VMC_TIME, vec![OscType::Float(0.0)]));
-            roles.push(2);
             messages.push(msg(VMC_BLEND_APPLY, vec![]));
             roles.push(1);
         } else {
@@ -196,8 +207,15 @@ impl Encoder {
         }
     }
 
-    /// Encodes a frame; returns the datagrams (valid until the next call).
+    /// Encodes a frame without `/VMC/Ext/OK`; returns the datagrams (valid until the next
+    /// call).
     pub fn encode(&mut self, f: &FrameInfo) -> &[Vec<u8>] {
+        self.encode_with(f, false)
+    }
+
+    /// Encodes a frame, VMC's `/VMC/Ext/OK ,i 1` first when `ok` (the sender asks once a
+    /// second); returns the datagrams (valid until the next call). Allocates nothing.
+    pub fn encode_with(&mut self, f: &FrameInfo, ok: bool) -> &[Vec<u8>] {
         if self.vmc {
             for k in 0..self.slots.len().min(f.weights.len()) {
                 let at = self.slots[k];
@@ -229,11 +247,28 @@ impl Encoder {
                 }
             }
         }
+        // A bundled frame without OK takes it out of the first bundle for this encoding (the
+        // bundle's vector keeps its capacity, so this allocates nothing); unbundled, its
+        // datagram is left out.
+        let drop_ok = self.vmc && !ok;
+        let held = match (drop_ok && self.bundle, self.packets.first_mut()) {
+            (true, Some(OscPacket::Bundle(b))) if !b.content.is_empty() => {
+                Some(b.content.remove(0))
+            }
+            _ => None,
+        };
         for (p, buf) in self.packets.iter().zip(self.bufs.iter_mut()) {
             buf.clear();
             let _ = rosc::encoder::encode_into(p, buf);
         }
-        &self.bufs
+        if let (Some(m), Some(OscPacket::Bundle(b))) = (held, self.packets.first_mut()) {
+            b.content.insert(0, m);
+        }
+        if drop_ok && !self.bundle {
+            &self.bufs[1..]
+        } else {
+            &self.bufs
+        }
     }
 
     /// The `/expressd/names` datagram (compact profile, sent once a second).
@@ -366,6 +401,55 @@ mod tests {
                 .is_err(),
                 "{bad}"
             );
+        }
+    }
+
+    /// Every message of `dgrams`, in order, bundles opened.
+    fn addresses(dgrams: &[Vec<u8>]) -> Vec<String> {
+        let mut addrs = Vec::new();
+        for d in dgrams {
+            match rosc::decoder::decode_udp(d).unwrap().1 {
+                OscPacket::Bundle(b) => addrs.extend(b.content.into_iter().map(|c| match c {
+                    OscPacket::Message(m) => m.addr,
+                    OscPacket::Bundle(_) => "bundle".into(),
+                })),
+                OscPacket::Message(m) => addrs.push(m.addr),
+            }
+        }
+        addrs
+    }
+
+    #[test]
+    fn a_vmc_frame_is_ok_time_values_head_apply_and_one_bundle_when_it_fits() {
+        let names: Vec<String> = crate::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+        let w = vec![0.5f32; 52];
+        let frame = FrameInfo {
+            weights: &w,
+            time_s: 2.0,
+            head: Some([0.0, 1.2, 0.0, 0.0, 0.0, 0.0, 1.0]),
+            stream_id: 0,
+            frame_number: 0,
+            capture_time_us: 0,
+        };
+        let mut want: Vec<String> = vec![VMC_OK.into(), VMC_TIME.into()];
+        want.extend((0..52).map(|_| VMC_BLEND_VAL.to_string()));
+        want.extend([VMC_BONE_POS.to_string(), VMC_BLEND_APPLY.to_string()]);
+        for (bundle, max) in [(true, 9000), (true, 1472), (true, 300), (false, 1472)] {
+            let mut e = Encoder::new(&names, true, bundle, true, max);
+            // Twice each way: taking OK out for a frame puts it back for the next.
+            for ok in [true, false, true, false] {
+                let d = e.encode_with(&frame, ok).to_vec();
+                assert!(d.iter().all(|d| d.len() <= max), "{bundle} {max}");
+                let got = addresses(&d);
+                let want = if ok { &want[..] } else { &want[1..] };
+                assert_eq!(got, want, "bundle {bundle}, max {max}, ok {ok}");
+                if bundle && max == 9000 {
+                    assert_eq!(d.len(), 1, "one bundle per frame");
+                }
+                if bundle && max == 1472 {
+                    assert_eq!(d.len(), 2);
+                }
+            }
         }
     }
 }

@@ -30,6 +30,8 @@ struct Out {
     wire: Wire,
     /// Send every `step`th tick's frame (the average of the ticks since the last).
     step: u64,
+    /// Frames sent per second (VMC's `/VMC/Ext/OK` goes with every this-many-th).
+    per_second: u64,
     acc: [f32; pipeline::MAX_SHAPES],
     count: u64,
     targets: Vec<SocketAddr>,
@@ -65,6 +67,7 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
                 )),
             },
             step: (rate_hz / o.cfg.rate_hz).round().max(1.0) as u64,
+            per_second: o.cfg.rate_hz.round().max(1.0) as u64,
             acc: [0.0; pipeline::MAX_SHAPES],
             count: 0,
             targets: o.cfg.targets.clone(),
@@ -181,7 +184,10 @@ pub(crate) fn send_loop(
                     };
                     // OSC's datagrams, or Live Link Face's one.
                     let (many, one): (&[Vec<u8>], &[u8]) = match &mut o.wire {
-                        Wire::Osc(enc) => (enc.encode(&info), &[]),
+                        Wire::Osc(enc) => {
+                            let ok = (f.tick / o.step) % o.per_second == 0;
+                            (enc.encode_with(&info, ok), &[])
+                        }
                         Wire::LiveLink(enc) => {
                             let head = info.head.map(|h| [h[3], h[4], h[5], h[6]]);
                             (&[], enc.encode((f.tick / o.step) as u32, &o.acc[..n], head))
