@@ -128,7 +128,7 @@ fn output_encoders_allocate_nothing() {
             frame_number: k,
             capture_time_us: 0,
         };
-        sink += vmc.encode(&frame).len();
+        sink += vmc.encode_with(&frame, k % 60 == 0).len();
         sink += llf
             .encode(k, &weights, head.map(|h| [h[3], h[4], h[5], h[6]]))
             .len();
