@@ -61,6 +61,48 @@ fn bench(c: &mut Criterion) {
             llf.encode(k, black_box(&weights), black_box(head)).len()
         })
     });
+    // A target's response stage: a One Euro filter on the 14 eye shapes, a gain on the smile,
+    // a curve on jawOpen, then VRM 1.0 names.
+    use expressd::live::response::{FilterRule, Located, NameMap, Names, ResponseRule, Stage};
+    let dir = tempfile::tempdir().unwrap();
+    let curve = dir.path().join("c.csv");
+    std::fs::write(&curve, "0,0\n0.5,0.25\n1,1\n").unwrap();
+    let rule = |shapes: &str, gain: f64, curve: Option<std::path::PathBuf>| ResponseRule {
+        shapes: Located::new(shapes.into()),
+        gain,
+        offset: 0.0,
+        min: 0.0,
+        max: 1.0,
+        curve,
+    };
+    let filter = FilterRule {
+        shapes: Located::new("eye*".into()),
+        min_cutoff_hz: Located::new(1.0),
+        beta: Located::new(0.5),
+        d_cutoff_hz: Located::new(1.0),
+    };
+    let mut stage = Stage::new(
+        &[
+            rule("mouthSmile*", 2.0, None),
+            rule("jawOpen", 1.0, Some(curve)),
+        ],
+        &[filter],
+        &names,
+        60.0,
+    )
+    .unwrap()
+    .unwrap();
+    let vrm = NameMap::new(&Located::new(Names::Preset("vrm1".into())), &names, &names).unwrap();
+    let mut named = vec![0f32; vrm.names.len()];
+    let mut w = weights.clone();
+    c.bench_function("response_stage_52", |b| {
+        b.iter(|| {
+            w.copy_from_slice(&weights);
+            stage.apply(black_box(&mut w));
+            vrm.apply(&w, &mut named);
+            named[0]
+        })
+    });
 }
 
 criterion_group!(benches, bench);

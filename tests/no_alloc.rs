@@ -104,7 +104,7 @@ fn solver_frame_allocates_nothing() {
 }
 
 #[test]
-fn output_encoders_allocate_nothing() {
+fn output_encoders_and_the_response_stage_allocate_nothing() {
     let names: Vec<String> = expressd::shapes::ARKIT
         .iter()
         .map(|s| s.to_string())
@@ -113,6 +113,38 @@ fn output_encoders_allocate_nothing() {
     let mut vmc = expressd::live::osc::Encoder::new(&names, true, true, true, 1472);
     let id = expressd::live::livelink::device_id("ana");
     let mut llf = expressd::live::livelink::Encoder::new(&id, "ana", &names, 60.0);
+    // The response stage and names of a target: a filter, a gain, a curve, VRM names.
+    use expressd::live::response::{FilterRule, Located, NameMap, Names, ResponseRule, Stage};
+    let dir = tempfile::tempdir().unwrap();
+    let curve = dir.path().join("c.csv");
+    std::fs::write(&curve, "0,0\n0.5,0.25\n1,1\n").unwrap();
+    let rule = |shapes: &str, gain: f64, curve: Option<std::path::PathBuf>| ResponseRule {
+        shapes: Located::new(shapes.into()),
+        gain,
+        offset: 0.0,
+        min: 0.0,
+        max: 1.0,
+        curve,
+    };
+    let filter = FilterRule {
+        shapes: Located::new("eye*".into()),
+        min_cutoff_hz: Located::new(1.0),
+        beta: Located::new(0.5),
+        d_cutoff_hz: Located::new(1.0),
+    };
+    let mut stage = Stage::new(
+        &[
+            rule("mouthSmile*", 2.0, None),
+            rule("jawOpen", 1.0, Some(curve)),
+        ],
+        &[filter],
+        &names,
+        60.0,
+    )
+    .unwrap()
+    .unwrap();
+    let vrm = NameMap::new(&Located::new(Names::Preset("vrm1".into())), &names, &names).unwrap();
+    let mut named = vec![0f32; vrm.names.len()];
     let mut sink = 0usize;
     let before = allocations();
     for k in 0..20_000u32 {
@@ -132,13 +164,16 @@ fn output_encoders_allocate_nothing() {
         sink += llf
             .encode(k, &weights, head.map(|h| [h[3], h[4], h[5], h[6]]))
             .len();
+        stage.apply(&mut weights);
+        vrm.apply(&weights, &mut named);
+        sink += (named[0] > 0.5) as usize;
     }
     let after = allocations();
     assert!(sink > 0);
     assert_eq!(
         after - before,
         0,
-        "the encoders allocated {} times in 20,000 frames",
+        "the encoders and the response stage allocated {} times in 20,000 frames",
         after - before
     );
 }

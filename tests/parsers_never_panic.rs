@@ -128,6 +128,42 @@ proptest! {
         }
         check_text(&b);
     }
+
+    #[test]
+    fn curve_random_text(s in "[0-9.,eE+\\-\n #xy]{0,300}") {
+        // Any text: a curve that keeps within its points and its direction, or an error
+        // naming a line.
+        match expressd::live::response::Curve::parse(&s) {
+            Err(e) => prop_assert!(e.to_string().contains("line") || e.to_string().contains("two points"), "{}", e),
+            Ok(c) => {
+                let (lo, hi) = (c.eval(f64::NEG_INFINITY), c.eval(f64::INFINITY));
+                let mut last = lo;
+                for k in -10..=110 {
+                    let v = c.eval(k as f64 / 100.0);
+                    prop_assert!(v.is_finite());
+                    prop_assert!((v - last) * (hi - lo) >= -1e-9 * (1.0 + v.abs()));
+                    last = v;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn curve_monotone_points_pass_through_their_points(steps in proptest::collection::vec((0.01f64..1.0, 0.0f64..1.0), 2..12)) {
+        let (mut x, mut y) = (0.0, 0.0);
+        let mut text = String::from("x,y\n0,0\n");
+        let mut pts = vec![(0.0, 0.0)];
+        for (dx, dy) in steps {
+            x += dx;
+            y += dy;
+            text += &format!("{x},{y}\n");
+            pts.push((x, y));
+        }
+        let c = expressd::live::response::Curve::parse(&text).unwrap();
+        for (px, py) in pts {
+            prop_assert!((c.eval(px) - py).abs() < 1e-9 * (1.0 + py));
+        }
+    }
 }
 
 #[test]

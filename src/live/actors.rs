@@ -10,6 +10,7 @@
 
 use super::config::{ActorCfg, Config, Output};
 use super::pipeline::{Actor, Core, Timing, MAX_ACTORS};
+use super::response::{NameMap, Stage};
 use super::stats::ActorStats;
 use crate::error::{Error, Result};
 use crate::model::Model;
@@ -23,8 +24,13 @@ use std::sync::Arc;
 pub(crate) struct OutSpec {
     /// The output's settings (`[output]` or the actor's `[[actor.output]]`).
     pub cfg: Output,
-    /// The shapes' names as this output sends them (rig order).
+    /// The names this output sends, in order.
     pub names: Vec<String>,
+    /// What each name is made of (the rig's shapes).
+    pub map: super::response::NameMap,
+    /// The actor's response rules, then the output's (filters keep their state in the
+    /// sender's copy).
+    pub stages: Vec<super::response::Stage>,
 }
 
 /// One actor, as everything but the synthesis thread sees it.
@@ -116,10 +122,43 @@ pub(crate) fn outputs(cfg: &Config, a: &ActorCfg, shapes: &[String]) -> Result<V
         &a.output[..]
     };
     list.iter()
-        .map(|o| {
+        .enumerate()
+        .map(|(j, o)| {
+            let named = output_names(o, shapes)?;
+            let which = || {
+                if a.output.is_empty() {
+                    "output".to_string()
+                } else {
+                    format!("actor {} output {}", a.name, j + 1)
+                }
+            };
+            let in_output = |e: Error| match e {
+                Error::Usage(m) => Error::Usage(format!("{}: {m}", which())),
+                e => e,
+            };
+            let map = match (&o.names, o.profile) {
+                (None, _) => NameMap::identity(&named),
+                (Some(_), super::config::Profile::Livelink) => {
+                    return Err(Error::Usage(format!(
+                        "{}: Live Link Face sends ARKit's 52 shapes in Apple's order; `names` does not apply",
+                        which()
+                    )))
+                }
+                (Some(n), _) => NameMap::new(n, shapes, &named).map_err(in_output)?,
+            };
+            // An actor's own rules run at its outputs' rates (the same filter, once per output).
+            let mut stages = Vec::new();
+            let of_actor = |e: Error| match e {
+                Error::Usage(m) => Error::Usage(format!("actor {}: {m}", a.name)),
+                e => e,
+            };
+            stages.extend(Stage::new(&a.response, &a.filter, shapes, o.rate_hz).map_err(of_actor)?);
+            stages.extend(Stage::new(&o.response, &o.filter, shapes, o.rate_hz).map_err(in_output)?);
             Ok(OutSpec {
                 cfg: o.clone(),
-                names: output_names(o, shapes)?,
+                names: map.names.clone(),
+                map,
+                stages,
             })
         })
         .collect()

@@ -91,7 +91,7 @@ mod text_or_none {
 }
 
 /// A path, where `""` means none.
-mod path_or_none {
+pub(crate) mod path_or_none {
     use serde::{Deserialize, Deserializer, Serializer};
     use std::path::PathBuf;
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<PathBuf>, D::Error> {
@@ -193,6 +193,10 @@ pub struct ActorCfg {
     /// This actor's own outputs (`[[actor.output]]`, the keys of `[output]`); none = the shared
     /// `[output]` targets, which receive every actor.
     pub output: Vec<Output>,
+    /// This actor's response (`[[actor.response]]`), before each output's own.
+    pub response: Vec<super::response::ResponseRule>,
+    /// This actor's smoothing (`[[actor.filter]]`), before each output's own.
+    pub filter: Vec<super::response::FilterRule>,
 }
 
 impl Default for ActorCfg {
@@ -208,6 +212,8 @@ impl Default for ActorCfg {
             fader: String::new(),
             calibration: None,
             output: Vec::new(),
+            response: Vec::new(),
+            filter: Vec::new(),
         }
     }
 }
@@ -446,6 +452,14 @@ pub struct Output {
     pub max_datagram: usize,
     /// Send the head pose (`/VMC/Ext/Bone/Pos` Head).
     pub head_pose: bool,
+    /// Names sent (SPEC section 14): a preset, or a table that renames, drops and merges;
+    /// none = `naming` and `rename`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub names: Option<super::response::Located<super::response::Names>>,
+    /// Per-shape response (`[[output.response]]`).
+    pub response: Vec<super::response::ResponseRule>,
+    /// Smoothing per shape group (`[[output.filter]]`).
+    pub filter: Vec<super::response::FilterRule>,
 }
 
 impl Default for Output {
@@ -459,6 +473,9 @@ impl Default for Output {
             bundle: true,
             max_datagram: 1472,
             head_pose: true,
+            names: None,
+            response: Vec::new(),
+            filter: Vec::new(),
         }
     }
 }
@@ -527,9 +544,38 @@ impl Config {
         })?;
         let mut c = c;
         c.default_livelink_targets(text);
+        c.locate(text);
         c.validate()
             .map_err(|(place, what)| Error::input(source, place, what))?;
         Ok(c)
+    }
+
+    /// Sets the lines of the values whose errors show only once the rig is loaded.
+    fn locate(&mut self, text: &str) {
+        fn rules(
+            r: &mut [super::response::ResponseRule],
+            f: &mut [super::response::FilterRule],
+            text: &str,
+        ) {
+            r.iter_mut().for_each(|r| r.shapes.locate(text));
+            for f in f.iter_mut() {
+                f.shapes.locate(text);
+                f.min_cutoff_hz.locate(text);
+                f.beta.locate(text);
+                f.d_cutoff_hz.locate(text);
+            }
+        }
+        fn output(o: &mut Output, text: &str) {
+            if let Some(n) = &mut o.names {
+                n.locate_all(text);
+            }
+            rules(&mut o.response, &mut o.filter, text);
+        }
+        output(&mut self.output, text);
+        for a in self.actors.iter_mut() {
+            rules(&mut a.response, &mut a.filter, text);
+            a.output.iter_mut().for_each(|o| output(o, text));
+        }
     }
 
     /// An output with `profile = "livelink"` and no `targets` written sends to Live Link Face's

@@ -30,6 +30,7 @@ pub mod record;
 pub mod reject;
 pub mod replay;
 mod resample;
+pub mod response;
 mod sender;
 mod sequence;
 pub mod stats;

@@ -9,6 +9,7 @@ use super::livelink;
 use super::osc::{Encoder, FrameInfo};
 use super::pipeline::{self, OutFrame, State};
 use super::realtime;
+use super::response::{NameMap, Stage};
 use super::stats::{self, Stats};
 use ringbuf::traits::Consumer;
 use std::collections::HashMap;
@@ -34,6 +35,11 @@ struct Out {
     per_second: u64,
     acc: [f32; pipeline::MAX_SHAPES],
     count: u64,
+    /// The actor's response rules, then the output's.
+    stages: Vec<Stage>,
+    /// What each name sent is made of, and its values for the frame being sent.
+    map: NameMap,
+    named: Vec<f32>,
     targets: Vec<SocketAddr>,
     last_names: Option<Instant>,
 }
@@ -70,6 +76,9 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
             per_second: o.cfg.rate_hz.round().max(1.0) as u64,
             acc: [0.0; pipeline::MAX_SHAPES],
             count: 0,
+            stages: o.stages.clone(),
+            map: o.map.clone(),
+            named: vec![0.0; o.map.names.len()],
             targets: o.cfg.targets.clone(),
             last_names: None,
         })
@@ -170,8 +179,17 @@ pub(crate) fn send_loop(
                     for v in o.acc[..n].iter_mut() {
                         *v /= o.count as f32;
                     }
+                    for s in o.stages.iter_mut() {
+                        s.apply(&mut o.acc[..n]);
+                    }
+                    let weights: &[f32] = if o.map.is_identity() {
+                        &o.acc[..n]
+                    } else {
+                        o.map.apply(&o.acc[..n], &mut o.named);
+                        &o.named
+                    };
                     let info = FrameInfo {
-                        weights: &o.acc[..n],
+                        weights,
                         time_s: f.t_s as f32,
                         head: if f.state == State::Neutral {
                             None
