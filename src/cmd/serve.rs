@@ -66,6 +66,11 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed{}, {} late, {}, {} restarts, {} send errors, {} ticks skipped, {} sent over 2 ms late; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us); latency beyond delay {latency}",
         s.frames_in, s.frames_out, s.ring_drops, s.bad, s.bad_causes, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.sent_late, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
     ));
+    if let Some((n, dropped, errors)) = s.recorded {
+        report.err.push(format!(
+            "expressd: recorded {n} output frames ({dropped} dropped, {errors} write errors)"
+        ));
+    }
     if s.actors.len() > 1 {
         for a in &s.actors {
             report.err.push(format!(

@@ -153,6 +153,8 @@ pub struct Config {
     pub log: Log,
     /// How the synthesis thread asks the machine for steady timing.
     pub realtime: Realtime,
+    /// Recording what is sent.
+    pub record: RecordCfg,
     /// Where each actor's state (calibration, emotion, intensity, mix) is kept.
     pub state: StateCfg,
     /// The actors on the stage (`[[actor]]`, SPEC section 9); none = one actor `default` on
@@ -214,6 +216,28 @@ impl Default for ActorCfg {
             output: Vec::new(),
             response: Vec::new(),
             filter: Vec::new(),
+        }
+    }
+}
+
+/// `[record]`
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecordCfg {
+    /// Every output frame of each actor's first output, to this CSV file (with several actors,
+    /// one file each, `-NAME` before the extension); none = not recorded.
+    #[serde(with = "path_or_none")]
+    pub weights: Option<PathBuf>,
+    /// `csv` (time_s, timecode, actor, the names sent) or `livelinkface` (the CSV the Live
+    /// Link Face app exports and Unreal imports).
+    pub format: super::weights_record::WeightsFormat,
+}
+
+impl Default for RecordCfg {
+    fn default() -> Self {
+        RecordCfg {
+            weights: None,
+            format: super::weights_record::WeightsFormat::Csv,
         }
     }
 }

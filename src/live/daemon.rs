@@ -91,6 +91,9 @@ pub struct Summary {
     pub sent_late: u64,
     /// Each actor's figures, in slot order.
     pub actors: Vec<ActorSummary>,
+    /// `[record] weights`: frames written, dropped (the recorder's ring full) and write
+    /// errors; none when not recording.
+    pub recorded: Option<(u64, u64, u64)>,
 }
 
 /// Loads the configured model and rig, or the built-in ones.
@@ -315,6 +318,28 @@ pub async fn serve(
                 .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?,
         );
     }
+    // The weights recorder, fed by the sender through a ring of its own.
+    let rec_stop = Arc::new(AtomicBool::new(false));
+    let (rec_prod, recorder) = match &cfg.record.weights {
+        None => (None, None),
+        Some(path) => {
+            let (p, c) = ringbuf::HeapRb::<super::weights_record::RecFrame>::new(4096).split();
+            // It stops once the sender has stopped (and so pushed its last frame).
+            let (stats, stop, roster) = (stats.clone(), rec_stop.clone(), roster_rx.clone());
+            let (path, format) = (path.clone(), cfg.record.format);
+            let several = cfg.actors.len() > 1;
+            let wall_start = std::time::SystemTime::now() - start.elapsed();
+            let t = std::thread::Builder::new()
+                .name("expressd-record".into())
+                .spawn(move || {
+                    super::weights_record::record_loop(
+                        c, path, format, several, roster, wall_start, stats, stop,
+                    )
+                })
+                .map_err(|e| Error::Other(format!("cannot start the recorder thread: {e}")))?;
+            (Some(p), Some(t))
+        }
+    };
     // The OSC sender thread.
     let sender = {
         let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
@@ -323,7 +348,9 @@ pub async fn serve(
             .name("expressd-osc".into())
             .spawn(move || {
                 super::realtime::tight_timer_slack();
-                super::sender::send_loop(out_conss, rate_hz, delay, roster, stats, start, stop)
+                super::sender::send_loop(
+                    out_conss, rate_hz, delay, roster, stats, start, stop, rec_prod,
+                )
             })
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
@@ -451,6 +478,10 @@ pub async fn serve(
         let _ = s.join();
     }
     let _ = sender.join();
+    rec_stop.store(true, Ordering::Relaxed);
+    if let Some(r) = recorder {
+        let _ = r.join();
+    }
     let roster = roster_rx.borrow().clone();
     stage.writer.write_changed(&roster);
     let (syn, lat, cpu) = (
@@ -483,6 +514,13 @@ pub async fn serve(
         send_errors: stats.send_errors.load(Ordering::Relaxed),
         skipped_ticks: stats.overruns.load(Ordering::Relaxed),
         sent_late: stats.sent_late.load(Ordering::Relaxed),
+        recorded: cfg.record.weights.as_ref().map(|_| {
+            (
+                stats.recorded.load(Ordering::Relaxed),
+                stats.record_dropped.load(Ordering::Relaxed),
+                stats.record_errors.load(Ordering::Relaxed),
+            )
+        }),
         frames_in: stats.frames_in.load(Ordering::Relaxed),
         frames_out: stats.frames_out.load(Ordering::Relaxed),
         bad: stats.bad_total(),

@@ -159,22 +159,34 @@ impl Encoder {
     /// order, `head` the head's rotation (x, y, z, w) when known. The datagram is valid until
     /// the next call.
     pub fn encode(&mut self, frame: u32, weights: &[f32], head: Option<[f32; 4]>) -> &[u8] {
-        for (k, f) in self.from.iter().enumerate() {
-            self.arkit[k] = f.and_then(|i| weights.get(i)).copied().unwrap_or(0.0);
-        }
-        let head = head.map_or([0.0; 3], head_angles);
-        let eyes = eye_angles(&self.arkit);
+        let values = self.values(weights, head);
         let t = self.time_at;
         self.buf[t..t + 4].copy_from_slice(&(frame as i32).to_be_bytes());
         self.buf[t + 4..t + 8].copy_from_slice(&0f32.to_be_bytes());
         self.buf[t + 8..t + 12].copy_from_slice(&self.rate.0.to_be_bytes());
         self.buf[t + 12..t + 16].copy_from_slice(&self.rate.1.to_be_bytes());
         let v = t + 17;
-        let values = self.arkit.iter().chain(head.iter()).chain(eyes.iter());
-        for (i, x) in values.enumerate() {
+        for (i, x) in values.iter().enumerate() {
             self.buf[v + 4 * i..v + 4 * i + 4].copy_from_slice(&x.to_be_bytes());
         }
         &self.buf
+    }
+}
+
+impl Encoder {
+    /// The 61 values of a frame: the 52 ARKit shapes (from the output's shapes `weights`),
+    /// the head's angles and the eyes'.
+    pub fn values(&mut self, weights: &[f32], head: Option<[f32; 4]>) -> [f32; VALUES] {
+        for (k, f) in self.from.iter().enumerate() {
+            self.arkit[k] = f.and_then(|i| weights.get(i)).copied().unwrap_or(0.0);
+        }
+        let head = head.map_or([0.0; 3], head_angles);
+        let eyes = eye_angles(&self.arkit);
+        let mut out = [0.0; VALUES];
+        out[..COUNT].copy_from_slice(&self.arkit);
+        out[COUNT..COUNT + 3].copy_from_slice(&head);
+        out[COUNT + 3..].copy_from_slice(&eyes);
+        out
     }
 }
 

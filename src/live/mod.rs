@@ -37,6 +37,7 @@ pub mod stats;
 mod status;
 pub mod vicon;
 pub mod vicon_server;
+pub mod weights_record;
 
 /// Receive buffer asked for on the input socket: about 2 s of a 102-marker stream at 1,200
 /// frames/s, so a busy machine that delays the ingest task does not lose frames in the kernel.

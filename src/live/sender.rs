@@ -11,7 +11,8 @@ use super::pipeline::{self, OutFrame, State};
 use super::realtime;
 use super::response::{NameMap, Stage};
 use super::stats::{self, Stats};
-use ringbuf::traits::Consumer;
+use super::weights_record::RecFrame;
+use ringbuf::traits::{Consumer, Producer};
 use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -100,6 +101,7 @@ pub(crate) fn send_loop(
     stats: Arc<Stats>,
     start: Instant,
     stop: Arc<AtomicBool>,
+    mut record: Option<impl Producer<Item = RecFrame>>,
 ) {
     let tick = Duration::from_secs_f64(1.0 / rate_hz);
     // One socket per target, shared by the actors sending there: a target that is down
@@ -165,7 +167,7 @@ pub(crate) fn send_loop(
                     continue;
                 };
                 let mut sent = false;
-                for o in slot.outs.iter_mut() {
+                for (j, o) in slot.outs.iter_mut().enumerate() {
                     // Lower output rates average the frames in between (a causal low-pass),
                     // then decimate.
                     for k in 0..f.n {
@@ -188,6 +190,25 @@ pub(crate) fn send_loop(
                         o.map.apply(&o.acc[..n], &mut o.named);
                         &o.named
                     };
+                    // The first output's frames, as sent, to `[record] weights`.
+                    if let (0, Some(r)) = (j, record.as_mut()) {
+                        let mut rf = RecFrame {
+                            actor: f.actor,
+                            t_s: f.t_s,
+                            rate_hz: o.per_second as f32,
+                            n: weights.len().min(pipeline::MAX_SHAPES),
+                            values: [0.0; pipeline::MAX_SHAPES],
+                            head: if f.state == State::Neutral {
+                                None
+                            } else {
+                                f.head.map(|h| [h[3], h[4], h[5], h[6]])
+                            },
+                        };
+                        rf.values[..rf.n].copy_from_slice(&weights[..rf.n]);
+                        if r.try_push(rf).is_err() {
+                            stats.record_dropped.fetch_add(1, Ordering::Relaxed);
+                        }
+                    }
                     let info = FrameInfo {
                         weights,
                         time_s: f.t_s as f32,

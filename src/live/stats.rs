@@ -95,6 +95,12 @@ pub struct Stats {
     pub frames_out: AtomicU64,
     /// Datagrams a target refused (target down).
     pub send_errors: AtomicU64,
+    /// Output frames written to `[record] weights`.
+    pub recorded: AtomicU64,
+    /// Output frames not recorded because the recorder's ring was full.
+    pub record_dropped: AtomicU64,
+    /// Failures to open or write the weights file.
+    pub record_errors: AtomicU64,
     /// Output frames sent more than [`SENT_LATE`] after their tick's grid instant.
     pub sent_late: AtomicU64,
     /// Control messages applied, and rejected.

@@ -1,0 +1,292 @@
+//! `[record] weights`: every output frame the daemon sends, written to CSV as it goes, so a
+//! performance is kept as the engine received it. The sender hands each actor's first
+//! output's frames (as sent: after response and names) through an SPSC ring to this thread,
+//! which writes them and pushes them to the operating system at least every half second:
+//! after `kill -9` the file holds every frame but the last half second's, each line whole.
+//!
+//! Two layouts: `csv` (`time_s,timecode,actor,` then the output's names) and `livelinkface`,
+//! the CSV Epic's Live Link Face app exports and Unreal imports (`Timecode,BlendShapeCount,`
+//! then the 52 ARKit shapes and the head's and eyes' angles, 61 values).
+
+use super::actors::Roster;
+use super::livelink;
+use super::pipeline::MAX_SHAPES;
+use super::stats::Stats;
+use crate::error::{Error, Result};
+use ringbuf::traits::Consumer;
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
+
+/// How often what was written is pushed to the operating system.
+pub const FLUSH_EVERY: Duration = Duration::from_millis(500);
+
+/// The layout of the weights file (`record.format`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WeightsFormat {
+    /// `time_s,timecode,actor,` then one column per name the output sends.
+    Csv,
+    /// The Live Link Face app's CSV: `Timecode,BlendShapeCount,` then 61 columns.
+    Livelinkface,
+}
+
+impl std::fmt::Display for WeightsFormat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            WeightsFormat::Csv => "csv",
+            WeightsFormat::Livelinkface => "livelinkface",
+        })
+    }
+}
+
+/// One frame an actor's first output sent.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RecFrame {
+    /// The actor's slot.
+    pub actor: u32,
+    /// Grid time, seconds since the daemon started (VMC's `/VMC/Ext/T`).
+    pub t_s: f64,
+    /// Output rate, Hz.
+    pub rate_hz: f32,
+    /// Values sent.
+    pub n: usize,
+    pub values: [f32; MAX_SHAPES],
+    /// Head rotation (x, y, z, w), when known.
+    pub head: Option<[f32; 4]>,
+}
+
+/// The Live Link Face app's column names: the 52 shapes as Unreal spells them, then the
+/// angles.
+pub fn livelinkface_header() -> String {
+    let mut h = String::from("Timecode,BlendShapeCount");
+    for s in crate::shapes::ARKIT {
+        h.push(',');
+        h.push_str(&crate::rig::naming::preset_name(
+            s,
+            crate::rig::naming::Preset::Unreal,
+        ));
+    }
+    for a in [
+        "HeadYaw",
+        "HeadPitch",
+        "HeadRoll",
+        "LeftEyeYaw",
+        "LeftEyePitch",
+        "LeftEyeRoll",
+        "RightEyeYaw",
+        "RightEyePitch",
+        "RightEyeRoll",
+    ] {
+        h.push(',');
+        h.push_str(a);
+    }
+    h
+}
+
+/// A timecode `HH:MM:SS:FF.fff` (UTC time of day; frames at `rate_hz`, with the fraction of
+/// a frame), as the Live Link Face app writes it.
+pub fn timecode(at: SystemTime, rate_hz: f64) -> String {
+    let secs = at
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .unwrap_or_default()
+        .as_secs_f64();
+    let day = secs.rem_euclid(86_400.0);
+    let whole = day.floor();
+    let frames = (day - whole) * rate_hz;
+    let w = whole as u64;
+    format!(
+        "{:02}:{:02}:{:02}:{:02}.{:03}",
+        w / 3600,
+        w / 60 % 60,
+        w % 60,
+        frames.floor() as u64,
+        ((frames - frames.floor()) * 1000.0).floor() as u64
+    )
+}
+
+/// The file an actor's frames go to: `path` itself, or with several actors on the stage,
+/// `path` with `-NAME` before its extension.
+pub fn actor_path(path: &Path, actor: &str, several: bool) -> PathBuf {
+    if !several {
+        return path.to_path_buf();
+    }
+    let stem = path
+        .file_stem()
+        .map_or_else(Default::default, |s| s.to_string_lossy());
+    let name = match path.extension() {
+        Some(e) => format!("{stem}-{actor}.{}", e.to_string_lossy()),
+        None => format!("{stem}-{actor}"),
+    };
+    path.with_file_name(name)
+}
+
+/// One actor's open file.
+struct File {
+    out: std::io::BufWriter<std::fs::File>,
+    name: String,
+    llf: Option<livelink::Encoder>,
+    path: PathBuf,
+}
+
+/// Opens (creating or truncating) an actor's file and writes its header.
+fn open(
+    path: &Path,
+    format: WeightsFormat,
+    name: &str,
+    names: &[String],
+    rate_hz: f64,
+) -> Result<File> {
+    let f = std::fs::File::create(path).map_err(|e| Error::write(path, e))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 16, f);
+    let header = match format {
+        WeightsFormat::Csv => format!("time_s,timecode,actor,{}", names.join(",")),
+        WeightsFormat::Livelinkface => livelinkface_header(),
+    };
+    writeln!(out, "{header}").map_err(|e| Error::write(path, e))?;
+    let llf = (format == WeightsFormat::Livelinkface)
+        .then(|| livelink::Encoder::new("", name, names, rate_hz));
+    if let Some(e) = &llf {
+        if e.matched() < crate::shapes::COUNT {
+            tracing::warn!(
+                "record: {}: actor {name}'s output sends {} of the 52 ARKit shapes; the others are written as 0",
+                path.display(),
+                e.matched()
+            );
+        }
+    }
+    Ok(File {
+        out,
+        name: name.to_string(),
+        llf,
+        path: path.to_path_buf(),
+    })
+}
+
+/// The recorder thread: frames from the sender's ring to each actor's file, until `stop` and
+/// the ring is empty.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn record_loop(
+    mut ring: impl Consumer<Item = RecFrame>,
+    path: PathBuf,
+    format: WeightsFormat,
+    several: bool,
+    roster_rx: tokio::sync::watch::Receiver<Roster>,
+    wall_start: SystemTime,
+    stats: Arc<Stats>,
+    stop: Arc<AtomicBool>,
+) {
+    let mut files: HashMap<u32, File> = HashMap::new();
+    let mut failed = super::reject::Once::new();
+    let mut last_flush = Instant::now();
+    let mut line = String::with_capacity(1024);
+    loop {
+        let stopping = stop.load(Ordering::Relaxed);
+        while let Some(f) = ring.try_pop() {
+            if let std::collections::hash_map::Entry::Vacant(slot) = files.entry(f.actor) {
+                let roster = roster_rx.borrow().clone();
+                let Some(v) = roster.iter().find(|v| v.slot == f.actor as usize) else {
+                    continue;
+                };
+                let Some(o) = v.outputs.first() else { continue };
+                let p = actor_path(&path, v.name(), several);
+                match open(&p, format, v.name(), &o.names, o.cfg.rate_hz) {
+                    Ok(file) => {
+                        tracing::info!(
+                            "recording actor {}'s output weights to {}",
+                            v.name(),
+                            p.display()
+                        );
+                        slot.insert(file);
+                    }
+                    Err(e) => {
+                        stats.record_errors.fetch_add(1, Ordering::Relaxed);
+                        failed.say(p.clone(), || {
+                            format!("record: {e}; its frames are not kept")
+                        });
+                        continue;
+                    }
+                }
+            }
+            let Some(file) = files.get_mut(&f.actor) else {
+                continue;
+            };
+            line.clear();
+            let tc = timecode(
+                wall_start + Duration::from_secs_f64(f.t_s.max(0.0)),
+                f.rate_hz as f64,
+            );
+            use std::fmt::Write as _;
+            match &mut file.llf {
+                None => {
+                    let _ = write!(line, "{},{tc},{}", f.t_s, file.name);
+                    for v in &f.values[..f.n] {
+                        let _ = write!(line, ",{v}");
+                    }
+                }
+                Some(enc) => {
+                    let _ = write!(line, "{tc},{}", livelink::VALUES);
+                    for v in enc.values(&f.values[..f.n], f.head) {
+                        let _ = write!(line, ",{v}");
+                    }
+                }
+            }
+            line.push('\n');
+            if let Err(e) = file.out.write_all(line.as_bytes()) {
+                stats.record_errors.fetch_add(1, Ordering::Relaxed);
+                let p = file.path.clone();
+                failed.say(p.clone(), || {
+                    format!("record: {}: {e} (counted; output goes on)", p.display())
+                });
+            } else {
+                stats.recorded.fetch_add(1, Ordering::Relaxed);
+            }
+        }
+        if stopping || last_flush.elapsed() >= FLUSH_EVERY {
+            for file in files.values_mut() {
+                if let Err(e) = file.out.flush() {
+                    stats.record_errors.fetch_add(1, Ordering::Relaxed);
+                    let p = file.path.clone();
+                    failed.say(p.clone(), || {
+                        format!("record: {}: {e} (counted; output goes on)", p.display())
+                    });
+                }
+            }
+            last_flush = Instant::now();
+        }
+        if stopping {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timecodes_and_paths() {
+        let at = SystemTime::UNIX_EPOCH + Duration::from_secs_f64(86_400.0 * 3.0 + 3723.5);
+        assert_eq!(timecode(at, 60.0), "01:02:03:30.000");
+        let at = SystemTime::UNIX_EPOCH + Duration::from_secs_f64(59.0 + 0.2575);
+        assert_eq!(timecode(at, 60.0), "00:00:59:15.450");
+        assert_eq!(
+            actor_path(Path::new("/r/w.csv"), "ana", false),
+            Path::new("/r/w.csv")
+        );
+        assert_eq!(
+            actor_path(Path::new("/r/w.csv"), "ana", true),
+            Path::new("/r/w-ana.csv")
+        );
+        assert_eq!(actor_path(Path::new("w"), "bob", true), Path::new("w-bob"));
+        let h = livelinkface_header();
+        assert!(h.starts_with("Timecode,BlendShapeCount,EyeBlinkLeft,EyeLookDownLeft,"));
+        assert!(h.ends_with(",TongueOut,HeadYaw,HeadPitch,HeadRoll,LeftEyeYaw,LeftEyePitch,LeftEyeRoll,RightEyeYaw,RightEyePitch,RightEyeRoll"));
+        assert_eq!(h.split(',').count(), 63);
+    }
+}
