@@ -164,6 +164,42 @@ proptest! {
             prop_assert!((c.eval(px) - py).abs() < 1e-9 * (1.0 + py));
         }
     }
+
+    #[test]
+    fn midi_messages_come_back_through_running_status_and_real_time_bytes(
+        msgs in proptest::collection::vec((0u8..16, 0u8..128, 0u8..128), 1..40),
+        clocks in proptest::collection::vec(0usize..3, 40),
+    ) {
+        // Control changes, the status byte sent only when the channel changes (running
+        // status), with clock bytes (0xF8) dropped in anywhere.
+        let mut bytes = Vec::new();
+        let mut last = None;
+        for (k, (ch, num, val)) in msgs.iter().enumerate() {
+            let status = 0xB0 | ch;
+            if last != Some(status) {
+                bytes.push(status);
+                last = Some(status);
+            }
+            bytes.push(*num);
+            bytes.extend(std::iter::repeat_n(0xF8, clocks[k % clocks.len()]));
+            bytes.push(*val);
+        }
+        let mut p = expressd::live::midi::Parser::new();
+        let got: Vec<_> = bytes.iter().filter_map(|&b| p.push(b)).collect();
+        let want: Vec<_> = msgs.iter().map(|&(c, n, v)| expressd::live::midi::Event::Cc(c + 1, n, v)).collect();
+        prop_assert_eq!(got, want);
+    }
+
+    #[test]
+    fn midi_random_bytes_and_maps(bytes in proptest::collection::vec(any::<u8>(), 0..512), s in "[a-z0-9 =*#\n]{0,200}") {
+        let mut p = expressd::live::midi::Parser::new();
+        for b in bytes {
+            let _ = p.push(b);
+        }
+        if let Err(e) = expressd::live::midi::parse_map(&s) {
+            prop_assert!(e.to_string().contains("line "), "{}", e);
+        }
+    }
 }
 
 #[test]

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Runs the daemon with every documented [realtime] option on (synth_cpu, cpu_dma_latency_us,
-# a fader device) under strace while a take streams through it, and checks each system call it
+# a fader device, a MIDI device, a weights recording) under strace while a take streams through it, and checks each system call it
 # made against systemd/expressd.service's filter (expanded by systemd-analyze syscall-filter):
 # each is allowed, or the unit makes it fail with an error (SystemCallErrorNumber) rather than
 # kill the daemon.
@@ -16,6 +16,7 @@ command -v strace >/dev/null || { echo "syscall_check: strace failed to install"
 
 export EXPRESSD_CACHE="${EXPRESSD_CACHE:-$work/cache}"
 "$bin" corpus -o "$work/corpus" --utterances 2 --seed 3 >/dev/null
+mkfifo "$work/midi"
 cat >"$work/c.toml" <<TOML
 [input]
 bind = "127.0.0.1:39661"
@@ -23,6 +24,10 @@ bind = "127.0.0.1:39661"
 path = "$work/corpus/rig.json"
 [fader]
 device = "$work/no-such-fader"
+[midi]
+device = "$work/midi"
+[record]
+weights = "$work/weights.csv"
 [control]
 listen = "127.0.0.1:39662"
 [output]
@@ -39,6 +44,9 @@ strace -f -qq -o "$work/trace" "$bin" serve --config "$work/c.toml" 2>"$work/log
 daemon=$!
 for _ in $(seq 100); do grep -q "listening" "$work/log" 2>/dev/null && break; sleep 0.1; done
 "$bin" replay "$work/corpus/neutral/utt001.c3d" --to 127.0.0.1:39661 --speed 4 >/dev/null
+# A MIDI fader message (control change 7 on channel 1) through the FIFO standing in for the
+# device; its writer closing reads as an unplug, so the daemon reopens it.
+printf '\260\007\100' > "$work/midi"
 # An intensity change, so the daemon writes the actor's state file (within a second).
 python3 -c 'import socket,struct; socket.socket(socket.AF_INET,socket.SOCK_DGRAM).sendto(b"/expressd/intensity\0,f\0\0"+struct.pack(">f",0.5),("127.0.0.1",39662))'
 for _ in $(seq 30); do [ -f "$work/state/default.json" ] && break; sleep 0.1; done
@@ -72,4 +80,6 @@ else
   echo "syscall-filter: all $n_used system calls the daemon made are allowed by the unit"
 fi
 grep -q "pinned to processor 0\|realtime.synth_cpu" "$work/log" || { echo "syscall_check: no word on synth_cpu" >&2; cat "$work/log" >&2; exit 1; }
+grep -q "midi .* open" "$work/log" || { echo "syscall_check: the MIDI device was not opened" >&2; cat "$work/log" >&2; exit 1; }
+[ -s "$work/weights.csv" ] || { echo "syscall_check: no weights recorded" >&2; cat "$work/log" >&2; exit 1; }
 grep -q "stopped:" "$work/log" || { echo "syscall_check: the daemon did not stop cleanly" >&2; cat "$work/log" >&2; exit 1; }

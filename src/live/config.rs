@@ -153,6 +153,8 @@ pub struct Config {
     pub log: Log,
     /// How the synthesis thread asks the machine for steady timing.
     pub realtime: Realtime,
+    /// MIDI faders and pads.
+    pub midi: Midi,
     /// Recording what is sent.
     pub record: RecordCfg,
     /// Where each actor's state (calibration, emotion, intensity, mix) is kept.
@@ -424,6 +426,19 @@ pub struct Fader {
     pub raw_max: f64,
     /// Changes smaller than this are ignored.
     pub deadband: f64,
+}
+
+/// `[midi]`
+#[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct Midi {
+    /// Linux raw MIDI device (`/dev/snd/midiC1D0`); none = no MIDI.
+    #[serde(with = "path_or_none")]
+    pub device: Option<PathBuf>,
+    /// Mapping file (`cc 1 7 = intensity`, `note 1 36 = expression happy`, ...); none = control
+    /// change 7 on any channel is the intensity.
+    #[serde(with = "path_or_none")]
+    pub map: Option<PathBuf>,
 }
 
 impl Default for Fader {
@@ -895,6 +910,7 @@ impl Config {
             ("rig.path", &self.rig.path),
             ("input.labels", &self.input.labels),
             ("output.rename", &self.output.rename),
+            ("midi.map", &self.midi.map),
             ("input.natnet_map", &self.input.natnet_map),
             ("input.vicon_map", &self.input.vicon_map),
         ] {

@@ -145,7 +145,27 @@ pub fn check(cfg: &Config) -> Result<()> {
     let (_, views) = make_actors(&quiet, &mut Assets::default(), None)?;
     let rigs: Vec<&[String]> = views.iter().map(|v| v.markers.as_slice()).collect();
     Maps::load(cfg, &rigs)?;
+    if cfg.midi.device.is_some() || cfg.midi.map.is_some() {
+        midi_map(cfg, &views)?;
+    }
     Ok(())
+}
+
+/// The MIDI mapping (`[midi] map`, else control change 7 is the intensity), checked against
+/// the stage's actors and emotions.
+fn midi_map(cfg: &Config, roster: &[Arc<ActorView>]) -> Result<Vec<super::midi::Mapping>> {
+    let map = match &cfg.midi.map {
+        None => super::midi::default_map(),
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| Error::read(p, e))?;
+            super::midi::parse_map(&text).map_err(|e| e.in_file(p))?
+        }
+    };
+    super::midi::check_map(&map, roster).map_err(|e| match &cfg.midi.map {
+        Some(p) => Error::input(p, "", e),
+        None => Error::Usage(format!("midi: {e}")),
+    })?;
+    Ok(map)
 }
 
 /// Sends a systemd notification when running under systemd (`NOTIFY_SOCKET`).
@@ -355,8 +375,24 @@ pub async fn serve(
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
 
-    // The serial fader, on its own blocking thread.
+    // The serial fader and the MIDI device, each on its own blocking thread.
     let fader_stop = Arc::new(AtomicBool::new(false));
+    let midi = match &cfg.midi.device {
+        None => None,
+        Some(device) => {
+            let map = midi_map(&cfg, &roster_rx.borrow())?;
+            let mc = super::midi::MidiConfig {
+                device: device.to_string_lossy().to_string(),
+                map,
+            };
+            let (ctl, roster, st) = (controls.clone(), roster_rx.clone(), fader_stop.clone());
+            let mstats = stats.clone();
+            std::thread::Builder::new()
+                .name("expressd-midi".into())
+                .spawn(move || super::midi::run(mc, roster, ctl, mstats, st))
+                .ok()
+        }
+    };
     let fader = if let Some(device) = &cfg.fader.device {
         let fc = super::fader::FaderConfig {
             device: device.to_string_lossy().to_string(),
@@ -463,6 +499,9 @@ pub async fn serve(
     fader_stop.store(true, Ordering::Relaxed);
     if let Some(f) = fader {
         let _ = f.join();
+    }
+    if let Some(m) = midi {
+        let _ = m.join();
     }
     let _ = ingest.await;
     if let Some(t) = ctl_task {

@@ -21,6 +21,7 @@ pub mod demo;
 pub mod fader;
 mod ingest;
 pub mod livelink;
+pub mod midi;
 pub mod mkf1;
 pub mod natnet;
 pub mod osc;

@@ -126,6 +126,12 @@ pub struct Stats {
     pub markers_seen: AtomicU64,
     /// Fader lines that were not values (or named no emotion).
     pub fader_ignored: AtomicU64,
+    /// MIDI messages that moved something.
+    pub midi_ok: AtomicU64,
+    /// MIDI messages no mapping takes (note offs aside), or whose target is gone.
+    pub midi_ignored: AtomicU64,
+    /// MIDI data bytes that belonged to no message.
+    pub midi_stray: AtomicU64,
 }
 
 /// What one actor counts and publishes: for its status line, its summary, and its state file.
@@ -232,6 +238,8 @@ impl Stats {
             ("far-ahead", &self.far_ahead),
             ("control", &self.control_bad),
             ("fader", &self.fader_ignored),
+            ("midi", &self.midi_ignored),
+            ("midi-stray", &self.midi_stray),
         ]
         .into_iter()
         .map(|(k, v)| (k, v.load(Ordering::Relaxed)))
