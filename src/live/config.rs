@@ -460,12 +460,16 @@ pub struct Control {
     /// UDP address for OSC control; none = no OSC control.
     #[serde(with = "text_or_none")]
     pub listen: Option<SocketAddr>,
+    /// Senders whose control is taken (IP, or IP:port; `"*"` = any); empty = any on a loopback
+    /// `listen`, and refused at start on any other address (say `["*"]` to mean it).
+    pub allow: Vec<String>,
 }
 
 impl Default for Control {
     fn default() -> Self {
         Control {
             listen: Some(SocketAddr::from(([127, 0, 0, 1], 39541))),
+            allow: Vec::new(),
         }
     }
 }
@@ -673,6 +677,25 @@ impl Config {
                 return err(
                     "input.multicast",
                     format!("{g} is not an IPv4 multicast group"),
+                );
+            }
+        }
+        for a in &self.control.allow {
+            if a != "*"
+                && a.parse::<std::net::IpAddr>().is_err()
+                && a.parse::<SocketAddr>().is_err()
+            {
+                return err(
+                    "control.allow",
+                    format!("{a:?} is not an IP address, address:port or \"*\""),
+                );
+            }
+        }
+        if let Some(l) = self.control.listen {
+            if !l.ip().is_loopback() && self.control.allow.is_empty() {
+                return err(
+                    "control.allow",
+                    format!("OSC control listens on {l}, which other machines reach: list the senders allowed (a tablet's IP) or say allow = [\"*\"] to take control from anyone"),
                 );
             }
         }

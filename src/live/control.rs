@@ -103,6 +103,7 @@ pub(crate) fn apply(
 
 pub(crate) async fn control_loop(
     sock: tokio::net::UdpSocket,
+    allow: Vec<String>,
     roster: tokio::sync::watch::Receiver<Roster>,
     controls: Controls,
     stats: Arc<Stats>,
@@ -117,6 +118,14 @@ pub(crate) async fn control_loop(
         let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await else {
             break;
         };
+        let any = allow.iter().any(|a| a == "*");
+        if !any && !super::ingest::allowed(&allow, src) {
+            stats.control_refused.fetch_add(1, Ordering::Relaxed);
+            said.say(format!("refused {}", src.ip()), || {
+                format!("control: ignoring {src}, which control.allow does not list (counted as control-refused)")
+            });
+            continue;
+        }
         match parse_control(&buf[..n]) {
             Ok(list) => {
                 let r = roster.borrow().clone();

@@ -421,6 +421,7 @@ pub async fn serve(
     let ctl_task = control.map(|c| {
         tokio::spawn(super::control::control_loop(
             c,
+            cfg.control.allow.clone(),
             roster_rx.clone(),
             controls.clone(),
             stats.clone(),

@@ -126,6 +126,8 @@ pub struct Stats {
     pub markers_seen: AtomicU64,
     /// Fader lines that were not values (or named no emotion).
     pub fader_ignored: AtomicU64,
+    /// OSC control datagrams from senders `control.allow` does not list.
+    pub control_refused: AtomicU64,
     /// MIDI messages that moved something.
     pub midi_ok: AtomicU64,
     /// MIDI messages no mapping takes (note offs aside), or whose target is gone.
@@ -237,6 +239,7 @@ impl Stats {
             ("before-labels", &self.unlabelled),
             ("far-ahead", &self.far_ahead),
             ("control", &self.control_bad),
+            ("control-refused", &self.control_refused),
             ("fader", &self.fader_ignored),
             ("midi", &self.midi_ignored),
             ("midi-stray", &self.midi_stray),
