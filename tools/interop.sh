@@ -5,9 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet pylivelinkface timecode 2>&1 \
+python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet pylivelinkface timecode prometheus_client jsonschema 2>&1 \
   | grep -v "Running pip as the 'root' user" || true
-python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet, pylivelinkface" || { echo "interop: python readers failed to install" >&2; exit 1; }
+python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet, pylivelinkface, prometheus_client, jsonschema" || { echo "interop: python readers failed to install" >&2; exit 1; }
 if ! command -v oscdump >/dev/null; then
   (apt-get install -y -q liblo-tools || { apt-get update -q && apt-get install -y -q liblo-tools; }) >/dev/null 2>&1
 fi
@@ -36,6 +36,9 @@ wait "$reader"
 # The demo's status line names the expression and the intensity its control messages set.
 grep -Eq 'expressd: in [0-9]+/s out [0-9]+/s \| drops in-ring 0 out-ring 0 .*\| expression happy [01]\.[0-9]{2}$' "$work/demo.log" \
   || { echo "interop: no status line with the expression in the demo's log" >&2; cat "$work/demo.log" >&2; exit 1; }
+# The demo says where its monitor is.
+grep -q 'expressd: monitor on http://127.0.0.1:39580/' "$work/demo.log" \
+  || { echo "interop: the demo did not print the monitor's address" >&2; cat "$work/demo.log" >&2; exit 1; }
 oscdump 39602 >"$work/oscdump.txt" 2>&1 &
 dumper=$!
 sleep 0.5

@@ -155,6 +155,8 @@ pub struct Config {
     pub realtime: Realtime,
     /// MIDI faders and pads.
     pub midi: Midi,
+    /// The monitor's HTTP server.
+    pub monitor: MonitorCfg,
     /// Recording what is sent.
     pub record: RecordCfg,
     /// Where each actor's state (calibration, emotion, intensity, mix) is kept.
@@ -428,6 +430,27 @@ pub struct Fader {
     pub deadband: f64,
 }
 
+/// `[monitor]`
+#[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct MonitorCfg {
+    /// HTTP address of the monitor (`/api/status`, `/metrics`, `/api/control`); none = off.
+    #[serde(with = "text_or_none")]
+    pub listen: Option<SocketAddr>,
+    /// Bearer token every request needs; required when `listen` is not a loopback address.
+    #[serde(with = "text_or_none")]
+    pub token: Option<String>,
+}
+
+impl Default for MonitorCfg {
+    fn default() -> Self {
+        MonitorCfg {
+            listen: Some(SocketAddr::from(([127, 0, 0, 1], 39580))),
+            token: None,
+        }
+    }
+}
+
 /// `[midi]`
 #[derive(Debug, Clone, Default, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -688,6 +711,14 @@ impl Config {
                 return err(
                     "control.allow",
                     format!("{a:?} is not an IP address, address:port or \"*\""),
+                );
+            }
+        }
+        if let (Some(l), None) = (self.monitor.listen, &self.monitor.token) {
+            if !l.ip().is_loopback() {
+                return err(
+                    "monitor.token",
+                    format!("the monitor listens on {l}, which other machines reach: set a token (clients send it as a bearer token) or listen on 127.0.0.1"),
                 );
             }
         }

@@ -418,6 +418,35 @@ pub async fn serve(
         Ingest::new(&cfg, in_prods, roster_rx.clone(), stats.clone(), start),
         stop_rx.clone(),
     );
+    // The monitor's HTTP server; an address in use leaves the daemon running without it.
+    let monitor_task = match cfg.monitor.listen {
+        None => None,
+        Some(addr) => match tokio::net::TcpListener::bind(addr).await {
+            Err(e) => {
+                tracing::warn!("monitor {addr}: {e}; running without the monitor");
+                None
+            }
+            Ok(l) => {
+                let at = l.local_addr().unwrap_or(addr);
+                tracing::info!("monitor on http://{at}/ (/api/status, /metrics)");
+                let app = super::monitor::router(super::monitor::Monitor {
+                    roster: roster_rx.clone(),
+                    stats: stats.clone(),
+                    controls: controls.clone(),
+                    start,
+                    token: cfg.monitor.token.clone(),
+                });
+                let mut stop = stop_rx.clone();
+                Some(tokio::spawn(async move {
+                    let _ = axum::serve(l, app)
+                        .with_graceful_shutdown(async move {
+                            let _ = stop.wait_for(|s| *s).await;
+                        })
+                        .await;
+                }))
+            }
+        },
+    };
     let ctl_task = control.map(|c| {
         tokio::spawn(super::control::control_loop(
             c,
@@ -510,6 +539,10 @@ pub async fn serve(
     }
     if let Some(t) = status_task {
         t.abort();
+    }
+    if let Some(t) = monitor_task {
+        // Open keep-alive connections are closed; a client that holds on is not waited for.
+        let _ = tokio::time::timeout(Duration::from_secs(1), t).await;
     }
     // Let the last frames drain through synthesis and out.
     tokio::time::sleep(Duration::from_millis(30)).await;

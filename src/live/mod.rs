@@ -23,6 +23,7 @@ mod ingest;
 pub mod livelink;
 pub mod midi;
 pub mod mkf1;
+mod monitor;
 pub mod natnet;
 pub mod osc;
 pub mod pipeline;

@@ -16,12 +16,15 @@ pub const BINS: usize = 336;
 #[derive(Debug)]
 pub struct Histogram {
     bins: [AtomicU64; BINS],
+    /// The sum of every duration recorded (for Prometheus's `_sum`).
+    sum_ns: AtomicU64,
 }
 
 impl Default for Histogram {
     fn default() -> Self {
         Histogram {
             bins: std::array::from_fn(|_| AtomicU64::new(0)),
+            sum_ns: AtomicU64::new(0),
         }
     }
 }
@@ -31,7 +34,8 @@ fn bin(ns: u64) -> usize {
     ((us.log2() * PER_OCTAVE) as usize).min(BINS - 1)
 }
 
-fn bin_upper_ns(b: usize) -> f64 {
+/// The upper edge of bin `b`, nanoseconds.
+pub fn bin_upper_ns(b: usize) -> f64 {
     2f64.powf((b + 1) as f64 / PER_OCTAVE) * 1000.0
 }
 
@@ -39,6 +43,12 @@ impl Histogram {
     /// Records one duration.
     pub fn record(&self, ns: u64) {
         self.bins[bin(ns)].fetch_add(1, Ordering::Relaxed);
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+    }
+
+    /// The sum of every duration recorded, nanoseconds.
+    pub fn sum_ns(&self) -> u64 {
+        self.sum_ns.load(Ordering::Relaxed)
     }
 
     /// A copy of the counts.
@@ -126,6 +136,8 @@ pub struct Stats {
     pub markers_seen: AtomicU64,
     /// Fader lines that were not values (or named no emotion).
     pub fader_ignored: AtomicU64,
+    /// Monitor requests without the token.
+    pub monitor_refused: AtomicU64,
     /// OSC control datagrams from senders `control.allow` does not list.
     pub control_refused: AtomicU64,
     /// MIDI messages that moved something.
@@ -240,6 +252,7 @@ impl Stats {
             ("far-ahead", &self.far_ahead),
             ("control", &self.control_bad),
             ("control-refused", &self.control_refused),
+            ("monitor-refused", &self.monitor_refused),
             ("fader", &self.fader_ignored),
             ("midi", &self.midi_ignored),
             ("midi-stray", &self.midi_stray),
