@@ -231,3 +231,176 @@ fn several_actors_record_a_file_each() {
     }
     assert!(!csv.exists());
 }
+
+/// Rows of a weights CSV by `time_s` (as f32 bits): the values.
+fn rows_by_time(body: &str) -> std::collections::BTreeMap<u32, Vec<f32>> {
+    body.lines()
+        .skip(1)
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            let t = f[0].parse::<f64>().unwrap() as f32;
+            (
+                t.to_bits(),
+                f[3..].iter().map(|v| v.parse().unwrap()).collect(),
+            )
+        })
+        .collect()
+}
+
+#[test]
+fn record_weights_keeps_what_a_vmc_sender_sent_through_kill_9() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let (theirs, ours) = (
+        dir.path().join("recorder.csv"),
+        dir.path().join("daemon.csv"),
+    );
+    // `expressd record --weights`, listening where the daemon sends VMC (split bundles at the
+    // default max_datagram).
+    let mut rec = std::process::Command::new(common::bin())
+        .args([
+            "record",
+            "--weights",
+            "--rate",
+            "60",
+            "--listen",
+            "127.0.0.1:0",
+            "-o",
+        ])
+        .arg(&theirs)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(rec.stderr.take().unwrap());
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut err, &mut first).unwrap();
+    let at = first
+        .split("sent to ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .unwrap_or_else(|| panic!("not the recorder's first line: {first:?}"))
+        .to_string();
+    let text = format!(
+        "{}[output]\ntargets = [\"{at}\"]\n[record]\nweights = {:?}\n",
+        base(a),
+        ours.to_str().unwrap()
+    );
+    let mut d = Served::start_text(&text, &[]);
+    let _replay = d.replay_loop(&a.take);
+    let t0 = Instant::now();
+    while std::fs::metadata(&theirs).map_or(0, |m| m.len()) < 20_000 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(15),
+            "the recorder wrote nothing"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    rec.kill().unwrap();
+    rec.wait().unwrap();
+    d.drain();
+    d.stop();
+    let body = std::fs::read_to_string(&theirs).unwrap();
+    assert!(body.ends_with('\n'), "a line cut short");
+    let header = body.lines().next().unwrap();
+    assert_eq!(
+        header,
+        std::fs::read_to_string(&ours)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap()
+    );
+    let (got, want) = (
+        rows_by_time(&body),
+        rows_by_time(&std::fs::read_to_string(&ours).unwrap()),
+    );
+    assert!(got.len() > 100, "{} rows", got.len());
+    for (t, v) in &got {
+        assert_eq!(
+            want.get(t),
+            Some(v),
+            "the recorder's frame at {} differs from what was sent",
+            f32::from_bits(*t)
+        );
+    }
+    // Every frame sent from the recorder's first to a second before its last is there.
+    let (lo, hi) = (
+        f32::from_bits(*got.keys().next().unwrap()),
+        f32::from_bits(*got.keys().last().unwrap()),
+    );
+    let missing: Vec<f32> = want
+        .keys()
+        .map(|t| f32::from_bits(*t))
+        .filter(|t| *t >= lo && *t <= hi - 1.0 && !got.contains_key(&t.to_bits()))
+        .collect();
+    assert!(missing.is_empty(), "sent but not recorded: {missing:?}");
+}
+
+#[test]
+fn record_weights_takes_live_link_face_packets_too() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let (theirs, ours) = (
+        dir.path().join("recorder.csv"),
+        dir.path().join("daemon.csv"),
+    );
+    let mut rec = std::process::Command::new(common::bin())
+        .args([
+            "record",
+            "--weights",
+            "--format",
+            "livelinkface",
+            "--rate",
+            "60",
+            "--listen",
+            "127.0.0.1:0",
+            "-o",
+        ])
+        .arg(&theirs)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut err = std::io::BufReader::new(rec.stderr.take().unwrap());
+    let mut first = String::new();
+    std::io::BufRead::read_line(&mut err, &mut first).unwrap();
+    let at = first
+        .split("sent to ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .unwrap()
+        .to_string();
+    let text = format!(
+        "{}[output]\nprofile = \"livelink\"\ntargets = [\"{at}\"]\n[record]\nweights = {:?}\nformat = \"livelinkface\"\n",
+        base(a),
+        ours.to_str().unwrap()
+    );
+    let mut d = Served::start_text(&text, &[]);
+    let replay = d.replay_loop(&a.take);
+    std::thread::sleep(Duration::from_secs(3));
+    drop(replay);
+    d.drain();
+    d.stop();
+    // SIGTERM: a clean stop writes everything.
+    let ok = std::process::Command::new("kill")
+        .args(["-TERM", &rec.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(ok.success());
+    assert!(rec.wait().unwrap().success());
+    let values = |body: &str| -> Vec<Vec<f32>> {
+        body.lines()
+            .skip(1)
+            .map(|l| l.split(',').skip(2).map(|v| v.parse().unwrap()).collect())
+            .collect()
+    };
+    let (b1, b2) = (
+        std::fs::read_to_string(&theirs).unwrap(),
+        std::fs::read_to_string(&ours).unwrap(),
+    );
+    assert_eq!(b1.lines().next(), b2.lines().next(), "the app's header");
+    let (got, want) = (values(&b1), values(&b2));
+    // The recorder heard every packet the daemon sent: the same rows, in order.
+    assert!(got.len() > 150, "{} rows", got.len());
+    assert_eq!(got, want);
+}

@@ -290,3 +290,200 @@ mod tests {
         assert_eq!(h.split(',').count(), 63);
     }
 }
+
+/// What `expressd record --weights` kept.
+#[derive(Debug, Clone, Default)]
+pub struct WeightsSummary {
+    /// Frames written.
+    pub frames: u64,
+    /// Datagrams that were neither VMC nor Live Link Face, or frames whose names differ from
+    /// the first frame's (the file's columns).
+    pub bad: u64,
+}
+
+/// A frame as `record --weights` assembles it from VMC messages.
+#[derive(Default)]
+struct Assembling {
+    t: Option<f32>,
+    names: Vec<String>,
+    values: Vec<f32>,
+    head: Option<[f32; 4]>,
+}
+
+/// `expressd record --weights`: the frames a sender sends to `sock` (VMC, each frame ended by
+/// `/VMC/Ext/Blend/Apply`, or Live Link Face packets) to a CSV file in `format`, pushed to disk
+/// every half second (after `kill -9` it holds all but the last half second), until `stop`.
+/// `rate_hz` numbers the timecode's frames.
+pub fn record_weights(
+    sock: &std::net::UdpSocket,
+    path: &Path,
+    format: WeightsFormat,
+    rate_hz: f64,
+    stop: &AtomicBool,
+) -> Result<WeightsSummary> {
+    sock.set_read_timeout(Some(Duration::from_millis(50)))
+        .map_err(|e| Error::Other(e.to_string()))?;
+    let mut buf = vec![0u8; 65_536];
+    let mut s = WeightsSummary::default();
+    let mut file: Option<(File, Vec<String>)> = None;
+    let mut cur = Assembling::default();
+    let mut last_flush = Instant::now();
+    let mut line = String::with_capacity(2048);
+    let llf_names: Vec<String> = crate::shapes::ARKIT.iter().map(|n| n.to_string()).collect();
+    while !stop.load(Ordering::Relaxed) {
+        if last_flush.elapsed() >= FLUSH_EVERY {
+            if let Some((f, _)) = &mut file {
+                f.out.flush().map_err(|e| Error::write(path, e))?;
+            }
+            last_flush = Instant::now();
+        }
+        let Ok((n, src)) = sock.recv_from(&mut buf) else {
+            continue;
+        };
+        let d = &buf[..n];
+        // A frame: (subject, time, names, values, head).
+        let llf = d.first() == Some(&livelink::VERSION);
+        let mut frames: Vec<Heard> = Vec::new();
+        if llf {
+            match decode_livelink(d) {
+                Some((subject, values)) => {
+                    let mut names = llf_names.clone();
+                    names.extend(ANGLES.iter().map(|a| a.to_string()));
+                    frames.push((subject, None, names, values, None));
+                }
+                None => s.bad += 1,
+            }
+        } else {
+            match rosc::decoder::decode_udp(d) {
+                Err(_) => s.bad += 1,
+                Ok((_, p)) => {
+                    let mut stack = vec![p];
+                    let mut msgs = Vec::new();
+                    while let Some(p) = stack.pop() {
+                        match p {
+                            rosc::OscPacket::Bundle(b) => stack.extend(b.content.into_iter().rev()),
+                            rosc::OscPacket::Message(m) => msgs.push(m),
+                        }
+                    }
+                    use rosc::OscType::{Float, String as S};
+                    for m in msgs {
+                        match (m.addr.as_str(), m.args.as_slice()) {
+                            (super::osc::VMC_TIME, [Float(t)]) => cur.t = Some(*t),
+                            (super::osc::VMC_BLEND_VAL, [S(name), Float(v)]) => {
+                                cur.names.push(name.clone());
+                                cur.values.push(*v);
+                            }
+                            (
+                                super::osc::VMC_BONE_POS,
+                                [S(b), _, _, _, Float(x), Float(y), Float(z), Float(w)],
+                            ) if b == "Head" => cur.head = Some([*x, *y, *z, *w]),
+                            (super::osc::VMC_BLEND_APPLY, _) => {
+                                let f = std::mem::take(&mut cur);
+                                if !f.names.is_empty() {
+                                    frames.push((src.to_string(), f.t, f.names, f.values, f.head));
+                                }
+                            }
+                            _ => {}
+                        }
+                    }
+                }
+            }
+        }
+        for (subject, t, names, values, head) in frames {
+            if file.is_none() {
+                let lf = if llf {
+                    &names[..crate::shapes::COUNT]
+                } else {
+                    &names[..]
+                };
+                let f = open(path, format, &subject, lf, rate_hz)?;
+                file = Some((f, names.clone()));
+            }
+            let Some((f, cols)) = &mut file else { continue };
+            if *cols != names {
+                s.bad += 1;
+                continue;
+            }
+            let now = SystemTime::now();
+            let tc = timecode(now, rate_hz);
+            line.clear();
+            use std::fmt::Write as _;
+            match &mut f.llf {
+                None => {
+                    match t {
+                        Some(t) => {
+                            let _ = write!(line, "{t},{tc},{subject}");
+                        }
+                        None => {
+                            let _ = write!(line, ",{tc},{subject}");
+                        }
+                    }
+                    for v in &values {
+                        let _ = write!(line, ",{v}");
+                    }
+                }
+                Some(enc) => {
+                    let _ = write!(line, "{tc},{}", livelink::VALUES);
+                    let vals: Vec<f32> = if llf {
+                        values.clone()
+                    } else {
+                        enc.values(&values, head).to_vec()
+                    };
+                    for v in vals {
+                        let _ = write!(line, ",{v}");
+                    }
+                }
+            }
+            line.push('\n');
+            f.out
+                .write_all(line.as_bytes())
+                .map_err(|e| Error::write(path, e))?;
+            s.frames += 1;
+        }
+    }
+    if let Some((f, _)) = &mut file {
+        f.out.flush().map_err(|e| Error::write(path, e))?;
+    }
+    Ok(s)
+}
+
+/// A frame heard: its subject (or sender), time, names, values and head rotation.
+type Heard = (String, Option<f32>, Vec<String>, Vec<f32>, Option<[f32; 4]>);
+
+/// The head's and eyes' angle columns of a Live Link Face frame.
+const ANGLES: [&str; 9] = [
+    "HeadYaw",
+    "HeadPitch",
+    "HeadRoll",
+    "LeftEyeYaw",
+    "LeftEyePitch",
+    "LeftEyeRoll",
+    "RightEyeYaw",
+    "RightEyePitch",
+    "RightEyeRoll",
+];
+
+/// A Live Link Face packet's subject and 61 values (SPEC section 10); none when it is not one.
+fn decode_livelink(d: &[u8]) -> Option<(String, Vec<f32>)> {
+    let mut at = 1usize;
+    let string = |at: &mut usize| -> Option<String> {
+        let n = i32::from_be_bytes(d.get(*at..*at + 4)?.try_into().ok()?);
+        let n = usize::try_from(n).ok()?;
+        let s = std::str::from_utf8(d.get(*at + 4..*at + 4 + n)?)
+            .ok()?
+            .to_string();
+        *at += 4 + n;
+        Some(s)
+    };
+    let _device = string(&mut at)?;
+    let subject = string(&mut at)?;
+    at += 16;
+    if *d.get(at)? as usize != livelink::VALUES || d.len() != at + 1 + 4 * livelink::VALUES {
+        return None;
+    }
+    let values = d[at + 1..]
+        .chunks(4)
+        .map(|c| f32::from_be_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Some((subject, values))
+}
