@@ -58,27 +58,7 @@ pub fn run(a: Args) -> expressd::Result<Report> {
             "--rate {rate} must be positive"
         )));
     }
-    let sock = std::net::UdpSocket::bind(&listen)
-        .map_err(|e| expressd::Error::Usage(format!("--listen {listen}: {e}")))?;
-    let at = sock
-        .local_addr()
-        .map_err(|e| expressd::Error::Other(e.to_string()))?;
-    // SIGTERM and Ctrl-C end the recording cleanly. The handlers are in place before the
-    // line below says the recorder is listening.
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| expressd::Error::Other(e.to_string()))?;
-    let stopped = {
-        let _in = rt.enter();
-        super::terminated()
-    };
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s2 = stop.clone();
-    std::thread::spawn(move || {
-        rt.block_on(stopped);
-        s2.store(true, std::sync::atomic::Ordering::Relaxed);
-    });
+    let (sock, at, stop) = listen_until_stopped(&listen)?;
     eprintln!(
         "expressd: recording {at} to {} (Ctrl-C stops)",
         output.display()
@@ -95,7 +75,8 @@ pub fn run(a: Args) -> expressd::Result<Report> {
     Ok(report)
 }
 
-/// Opens the socket and the stop signal (SIGTERM, Ctrl-C) for a recording.
+/// Opens the socket and the stop signal for a recording: SIGTERM and Ctrl-C end it cleanly,
+/// and the handlers are in place before the caller says the recorder is listening.
 fn listen_until_stopped(
     listen: &str,
 ) -> expressd::Result<(
