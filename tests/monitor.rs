@@ -221,3 +221,32 @@ fn a_monitor_other_machines_reach_needs_a_token() {
     .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
     d.stop();
 }
+
+#[test]
+fn a_monitor_address_in_use_is_said_and_the_daemon_runs_without_it() {
+    let a = StageAssets::get();
+    let mut first = Served::start_text(&config(a, "listen = \"127.0.0.1:0\""), &[]);
+    let taken = monitor_addr(&mut first);
+    let mut second = Served::start_text(&config(a, &format!("listen = \"{taken}\"")), &[]);
+    assert!(
+        second
+            .log
+            .iter()
+            .any(|l| l.contains(&format!("monitor {taken}:"))
+                && l.ends_with("running without the monitor")),
+        "{}",
+        second.log.join("\n")
+    );
+    // It streams on: a status line comes, and the first daemon's monitor still answers.
+    second
+        .wait_line(|l| l.starts_with("expressd: in "), Duration::from_secs(3))
+        .unwrap_or_else(|| panic!("{}", second.log.join("\n")));
+    assert_eq!(http(taken, "GET", "/api/status", "", "").0, 200);
+    let log = second.stop();
+    assert_eq!(
+        log.matches("running without the monitor").count(),
+        1,
+        "{log}"
+    );
+    first.stop();
+}
