@@ -101,7 +101,7 @@ fn the_daemon_streams_vmc_at_the_output_rate_and_survives_garbage() {
     let port = osc.local_addr().unwrap().port();
     let daemon =
         common::Daemon::start(cfg(port), Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
-    let bound = daemon.bound;
+    let bound = daemon.bound.clone();
 
     // A hostile sender: malformed datagrams of every kind, interleaved with the good stream.
     let bad_sent = std::thread::spawn(move || {
@@ -238,7 +238,7 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
         .push(format!("127.0.0.1:{dead_port}").parse().unwrap());
     c.output.rate_hz = 120.0;
     let daemon = common::Daemon::start(c, Some((Some(a.model.clone()), a.rig.clone()))).unwrap();
-    let bound = daemon.bound;
+    let bound = daemon.bound.clone();
     let take = a.neutral.clone();
     let to = bound.input;
     let play_stop = std::sync::Arc::new(AtomicBool::new(false));

@@ -84,7 +84,7 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
     )
     .unwrap();
     let text = format!(
-        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"127.0.0.1:0\"\n[output]\ntargets = [\"127.0.0.1:9\"]\n[log]\nstatus_interval_s = 0.3\n[midi]\ndevice = {:?}\nmap = {:?}\n\
+        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"127.0.0.1:0\"\n[output]\ntargets = [\"127.0.0.1:9\"]\n[log]\nstatus_interval_s = 0.3\n[monitor]\nlisten = \"127.0.0.1:0\"\n[midi]\ndevice = {:?}\nmap = {:?}\n\
          [[actor]]\nname = \"ana\"\nstream_id = 1\nexpression = \"happy\"\nintensity = 0.1\n\
          [[actor]]\nname = \"bob\"\nstream_id = 2\nexpression = \"angry\"\nintensity = 0.2\n",
         a.model.to_str().unwrap(),
@@ -98,6 +98,24 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
         Duration::from_secs(10),
     )
     .expect("the daemon says the MIDI device is open");
+    // The monitor shows the device's state too (the page's "midi open").
+    let mon = common::monitor_addr(&mut d);
+    let midi_state = |want: &str| {
+        let t0 = std::time::Instant::now();
+        loop {
+            let (_, body) = common::http(mon, "GET", "/api/status", "", "");
+            let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+            if v["surfaces"]["midi"] == want && v["surfaces"]["fader"] == "off" {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "midi not {want}: {v}"
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    };
+    midi_state("open");
     expect(
         &mut d,
         "start",
@@ -189,12 +207,14 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
         Duration::from_secs(5),
     )
     .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    midi_state("unplugged");
     link = socat(&dev, &feed);
     d.wait_line(
         |l| l.contains("midi") && l.contains("is back, open"),
         Duration::from_secs(10),
     )
     .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    midi_state("open");
     let mut w = std::fs::OpenOptions::new().write(true).open(&feed).unwrap();
     send(&mut w, &[0xB0, 7, 13]);
     expect(

@@ -6,50 +6,8 @@
 
 mod common;
 
-use common::{Served, StageAssets};
-use std::io::{Read, Write};
+use common::{http, monitor_addr, Served, StageAssets};
 use std::time::{Duration, Instant};
-
-/// One HTTP/1.1 request; (status, body).
-fn http(
-    to: std::net::SocketAddr,
-    method: &str,
-    path: &str,
-    headers: &str,
-    body: &str,
-) -> (u16, String) {
-    let mut s = std::net::TcpStream::connect(to).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    write!(
-        s,
-        "{method} {path} HTTP/1.1\r\nHost: {to}\r\nConnection: close\r\nContent-Length: {}\r\nContent-Type: application/json\r\n{headers}\r\n{body}",
-        body.len()
-    )
-    .unwrap();
-    let mut out = String::new();
-    s.read_to_string(&mut out).unwrap();
-    let status = out.split(' ').nth(1).unwrap().parse().unwrap();
-    let body = out
-        .split_once("\r\n\r\n")
-        .map(|(_, b)| b.to_string())
-        .unwrap_or_default();
-    (status, body)
-}
-
-/// The monitor's address from its line ("monitor on http://ADDR/").
-fn monitor_addr(d: &mut Served) -> std::net::SocketAddr {
-    let l = d
-        .wait_line(|l| l.contains("monitor on http://"), Duration::from_secs(5))
-        .unwrap_or_else(|| panic!("no monitor line: {}", d.log.join("\n")));
-    l.split("http://")
-        .nth(1)
-        .unwrap()
-        .split('/')
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap()
-}
 
 fn config(a: &StageAssets, monitor: &str) -> String {
     format!(
@@ -249,4 +207,153 @@ fn a_monitor_address_in_use_is_said_and_the_daemon_runs_without_it() {
         "{log}"
     );
     first.stop();
+}
+
+#[test]
+fn the_page_and_its_stream_carry_what_the_daemon_does() {
+    let a = StageAssets::get();
+    let mut d = Served::start_text(&config(a, "listen = \"127.0.0.1:0\""), &[]);
+    let at = monitor_addr(&mut d);
+    // The page: one self-contained file (nothing fetched from elsewhere).
+    let (code, page) = http(at, "GET", "/", "", "");
+    assert_eq!(code, 200);
+    assert!(page.contains("<title>expressd monitor</title>"));
+    for outside in ["src=\"http", "href=\"http", "@import", "url(", "//cdn"] {
+        assert!(
+            !page.contains(outside),
+            "the page refers elsewhere: {outside}"
+        );
+    }
+    let mut ws = common::ws::connect(at, "/ws").expect("/ws upgrades");
+    let layout = ws.recv_type("layout").unwrap();
+    let rig = common::json(&a.rig);
+    let actor = &layout["actors"][0];
+    assert_eq!(actor["name"], "default");
+    assert_eq!(actor["shapes"], rig["shapes"]);
+    assert_eq!(actor["markers"], rig["markers"]);
+    let shapes = actor["shapes"].as_array().unwrap().len();
+    let markers = actor["markers"].as_array().unwrap().len();
+    // A take streams in: frames come at about 30 a second, with the markers and the weights.
+    let input = d.input;
+    let take = a.take.clone();
+    let player = std::thread::spawn(move || {
+        std::process::Command::new(common::bin())
+            .arg("replay")
+            .arg(&take)
+            .args(["--to", &input.to_string()])
+            .output()
+            .unwrap()
+    });
+    let t0 = Instant::now();
+    let live = loop {
+        let f = ws.recv_type("frame").unwrap();
+        if f["actors"][0]["frames_out"].as_u64() > Some(0)
+            && f["actors"][0]["markers"][0].is_array()
+        {
+            break f;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "no live frame: {f}");
+    };
+    let f = &live["actors"][0];
+    assert_eq!(f["weights"].as_array().unwrap().len(), shapes);
+    assert_eq!(f["markers"].as_array().unwrap().len(), markers);
+    assert!(f["markers"][0].as_array().unwrap().len() == 3);
+    let t1 = Instant::now();
+    let mut n = 0;
+    let mut weights = std::collections::HashSet::new();
+    while t1.elapsed() < Duration::from_secs(1) {
+        let f = ws.recv_type("frame").unwrap();
+        weights.insert(f["actors"][0]["weights"].to_string());
+        n += 1;
+    }
+    assert!((20..=34).contains(&n), "{n} frames in a second");
+    assert!(
+        weights.len() > 10,
+        "the weights hardly moved: {}",
+        weights.len()
+    );
+    // Controls over the stream act as OSC control does, one value at a time.
+    for v in ["0.37", "0.81"] {
+        ws.send(&format!("{{\"intensity\": {v}}}"));
+        let r = ws.recv_type("reply").unwrap();
+        assert_eq!(r["reached"], 1, "{r}");
+        d.drain();
+        d.wait_line(
+            |l| l.starts_with("expressd: in ") && l.ends_with(v),
+            Duration::from_secs(3),
+        )
+        .unwrap_or_else(|| panic!("intensity {v} not read back: {}", d.log.join("\n")));
+        let f = ws.recv_type("frame").unwrap();
+        assert_eq!(f["actors"][0]["intensity"].to_string(), v);
+    }
+    ws.send("{\"expression\": \"joyful\"}");
+    let r = ws.recv_type("reply").unwrap();
+    assert!(r["error"].as_str().unwrap().contains("joyful"), "{r}");
+    // A second page at once, and the first one gone: the daemon streams on.
+    let mut second = common::ws::connect(at, "/ws").unwrap();
+    drop(ws);
+    assert!(second.recv_type("layout").is_some());
+    assert!(second.recv_type("frame").is_some());
+    let out = player.join().unwrap();
+    assert!(out.status.success());
+    let log = d.stop();
+    assert!(log.contains(" 0 malformed"), "{log}");
+    assert!(
+        log.contains("ignored control 1"),
+        "the bad control was not counted: {log}"
+    );
+}
+
+#[test]
+fn the_page_and_its_stream_need_the_token_off_loopback() {
+    let a = StageAssets::get();
+    let mut d = Served::start_text(
+        &config(a, "listen = \"0.0.0.0:0\"\ntoken = \"s3cret\""),
+        &[],
+    );
+    let port = monitor_addr(&mut d).port();
+    let at: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+    assert_eq!(http(at, "GET", "/", "", "").0, 401);
+    assert_eq!(http(at, "GET", "/?token=wrong", "", "").0, 401);
+    assert_eq!(http(at, "GET", "/?token=s3cret", "", "").0, 200);
+    assert_eq!(common::ws::connect(at, "/ws").err(), Some(401));
+    assert_eq!(common::ws::connect(at, "/ws?token=wrong").err(), Some(401));
+    let mut ws = common::ws::connect(at, "/ws?token=s3cret").expect("the token opens /ws");
+    ws.recv_type("layout").unwrap();
+    ws.send("{\"intensity\": 0.42}");
+    assert_eq!(ws.recv_type("reply").unwrap()["reached"], 1);
+    d.drain();
+    let l = d
+        .wait_line(
+            |l| l.starts_with("expressd: in ") && l.ends_with("0.42"),
+            Duration::from_secs(3),
+        )
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    assert!(l.contains("monitor-refused 4"), "{l}");
+    d.stop();
+}
+
+/// The page in Debian's headless Chromium, through `expressd demo` (tools/page_check.py: bars
+/// and markers move, the slider sets the intensity and the weights sent over OSC follow, the
+/// emotion buttons and calibrate act, and the page asks for nothing but the daemon's address).
+#[test]
+fn the_page_works_in_a_real_browser() {
+    if !common::tool("chromium") || !common::python_has("websocket, pythonosc") {
+        return;
+    }
+    let _one = common::serial();
+    let dir = tempfile::tempdir().unwrap();
+    let out = common::output_within(
+        std::process::Command::new("python3")
+            .arg(concat!(env!("CARGO_MANIFEST_DIR"), "/tools/page_check.py"))
+            .arg(common::bin())
+            .arg(dir.path()),
+        240.0,
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    let said = String::from_utf8_lossy(&out.stdout);
+    let demo = std::fs::read_to_string(dir.path().join("page_demo.log")).unwrap_or_default();
+    assert!(out.status.success(), "{err}\n{said}\ndemo:\n{demo}");
+    assert!(said.contains("52 bars"), "{said}");
+    println!("{said}");
 }

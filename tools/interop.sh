@@ -5,9 +5,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet pylivelinkface timecode prometheus_client jsonschema 2>&1 \
+python3 -m pip install --quiet --disable-pip-version-check c3d==0.6.0 ezc3d numpy praatio python-osc natnet pylivelinkface timecode prometheus_client jsonschema websocket-client 2>&1 \
   | grep -v "Running pip as the 'root' user" || true
-python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet, pylivelinkface, prometheus_client, jsonschema" || { echo "interop: python readers failed to install" >&2; exit 1; }
+python3 -c "import c3d, ezc3d, praatio, numpy, pythonosc, natnet, pylivelinkface, prometheus_client, jsonschema, websocket" || { echo "interop: python readers failed to install" >&2; exit 1; }
 if ! command -v oscdump >/dev/null; then
   (apt-get install -y -q liblo-tools || { apt-get update -q && apt-get install -y -q liblo-tools; }) >/dev/null 2>&1
 fi
@@ -16,6 +16,11 @@ if ! command -v socat >/dev/null; then
   (apt-get install -y -q socat || { apt-get update -q && apt-get install -y -q socat; }) >/dev/null 2>&1
 fi
 command -v socat >/dev/null || { echo "interop: socat failed to install" >&2; exit 1; }
+# Debian's Chromium, for the monitor page's test in a real browser (tests/monitor.rs).
+if ! command -v chromium >/dev/null; then
+  (apt-get install -y -q chromium || { apt-get update -q && apt-get install -y -q chromium; }) >/dev/null 2>&1
+fi
+command -v chromium >/dev/null || { echo "interop: chromium failed to install" >&2; exit 1; }
 
 cargo build --release --quiet
 bin=target/release/expressd

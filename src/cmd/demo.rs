@@ -13,6 +13,9 @@ pub struct Args {
     /// OSC destination.
     #[arg(long, default_value = "127.0.0.1:39539")]
     pub osc: String,
+    /// The monitor page's address ("" = off).
+    #[arg(long, default_value = "127.0.0.1:39580")]
+    pub monitor: String,
 }
 
 pub fn run(a: Args) -> expressd::Result<Report> {
@@ -20,9 +23,10 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         seconds,
         expression,
         osc,
+        monitor,
     } = a;
     // Ctrl-C or SIGTERM ends it, with its closing line.
-    let s = expressd::live::demo::run(seconds, &expression, &osc, super::terminated())?;
+    let s = expressd::live::demo::run(seconds, &expression, &osc, &monitor, super::terminated())?;
     Ok(Report {
         err: vec![format!(
             "expressd demo: {} marker frames in, {} OSC frames out, {} dropped, {} malformed{}",

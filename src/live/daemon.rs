@@ -32,12 +32,16 @@ const INPUT_RING: usize = 1024;
 const OUTPUT_RING: usize = 256;
 
 /// Where the daemon listens, once it does.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Bound {
     /// Marker input.
     pub input: SocketAddr,
     /// OSC control, if enabled.
     pub control: Option<SocketAddr>,
+    /// The monitor's address, when it is on and its address was free.
+    pub monitor: Option<SocketAddr>,
+    /// The daemon's counters (what the status line and the monitor read).
+    pub stats: Arc<super::stats::Stats>,
 }
 
 /// How the daemon was started.
@@ -281,11 +285,13 @@ pub async fn serve(
                 .map_err(|e| Error::Usage(format!("control.listen {at}: {e}")))?,
         ),
     };
-    let bound = Bound {
+    let mut bound = Bound {
         input: input
             .local_addr()
             .map_err(|e| Error::Other(e.to_string()))?,
         control: control.as_ref().and_then(|c| c.local_addr().ok()),
+        monitor: None,
+        stats: stats.clone(),
     };
 
     // Held until serve returns (the kernel drops the request when the file closes).
@@ -428,13 +434,15 @@ pub async fn serve(
             }
             Ok(l) => {
                 let at = l.local_addr().unwrap_or(addr);
-                tracing::info!("monitor on http://{at}/ (/api/status, /metrics)");
+                tracing::info!("monitor on http://{at}/ (the page; /ws, /api/status, /metrics)");
+                bound.monitor = Some(at);
                 let app = super::monitor::router(super::monitor::Monitor {
                     roster: roster_rx.clone(),
                     stats: stats.clone(),
                     controls: controls.clone(),
                     start,
                     token: cfg.monitor.token.clone(),
+                    stop: stop_rx.clone(),
                 });
                 let mut stop = stop_rx.clone();
                 Some(tokio::spawn(async move {

@@ -1,6 +1,8 @@
 //! `expressd demo`: the main job on built-in defaults. The built-in neutral speech is replayed
 //! over loopback into the real daemon, which adds the expression at a slowly moving intensity
-//! and sends VMC OSC to `--osc` (127.0.0.1:39539 by default), printing its status line.
+//! and sends VMC OSC to `--osc` (127.0.0.1:39539 by default), printing its status line, with
+//! the monitor page on `--monitor` (127.0.0.1:39580). Once anyone else sets a control (the
+//! page's slider, OSC, a fader), the demo stops moving the intensity and says so.
 
 use super::config::Config;
 use super::daemon::{serve, ServeOptions, Summary};
@@ -17,6 +19,7 @@ pub fn run(
     seconds: Option<f64>,
     expression: &str,
     osc: &str,
+    monitor: &str,
     shutdown: impl std::future::Future<Output = ()>,
 ) -> Result<Summary> {
     let (model, rig) = super::builtin::assets(true)?;
@@ -35,6 +38,14 @@ pub fn run(
     cfg.output.targets = vec![osc
         .parse()
         .map_err(|_| Error::Usage(format!("--osc {osc:?} is not an address:port")))?];
+    cfg.monitor.listen = match monitor {
+        "" => None,
+        m => Some(m.parse().map_err(|_| {
+            Error::Usage(format!(
+                "--monitor {m:?} is not an address:port (or \"\" for off)"
+            ))
+        })?),
+    };
     cfg.expression.emotion = expression.to_string();
     cfg.log.status_interval_s = 2.0;
     cfg.validate()
@@ -69,15 +80,25 @@ pub fn run(
         let deadline = seconds.map(|s| t0 + Duration::from_secs_f64(s));
         tokio::pin!(shutdown);
         let mut tick = tokio::time::interval(Duration::from_millis(50));
+        let (mut sent, mut user) = (0u64, false);
         loop {
             tokio::select! {
                 _ = &mut shutdown => break,
                 _ = tick.tick() => {
                     if deadline.is_some_and(|d| Instant::now() >= d) { break; }
+                    if user { continue; }
+                    // A control the demo did not send: someone has the intensity in hand.
+                    if bound.stats.control_ok.load(Ordering::Relaxed) > sent {
+                        user = true;
+                        tracing::info!("demo: a control came from elsewhere (the page, OSC or a fader); the intensity is yours now");
+                        continue;
+                    }
                     let t = t0.elapsed().as_secs_f64();
                     let v = (0.55 - 0.45 * (t * std::f64::consts::TAU / 10.0).cos()) as f32;
                     let m = rosc::OscPacket::Message(rosc::OscMessage { addr: "/expressd/intensity".into(), args: vec![rosc::OscType::Float(v)] });
-                    if let Ok(b) = rosc::encoder::encode(&m) { let _ = ctl.send_to(&b, control).await; }
+                    if let Ok(b) = rosc::encoder::encode(&m) {
+                        if ctl.send_to(&b, control).await.is_ok() { sent += 1; }
+                    }
                 }
             }
         }

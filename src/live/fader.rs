@@ -171,6 +171,9 @@ pub(crate) fn run(
     let mut smoother = Smoother::new(cfg.deadband);
     let mut unknown: Vec<String> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
+        stats
+            .fader_state
+            .store(super::stats::SURFACE_WAITING, Ordering::Relaxed);
         let port = serialport::new(cfg.device.as_str(), cfg.baud)
             .timeout(Duration::from_millis(100))
             .dtr_on_open(false)
@@ -200,6 +203,9 @@ pub(crate) fn run(
             }
         );
         backoff = Duration::from_millis(250);
+        stats
+            .fader_state
+            .store(super::stats::SURFACE_OPEN, Ordering::Relaxed);
         let opened = Instant::now();
         let mut line = Vec::with_capacity(128);
         let mut buf = [0u8; 256];

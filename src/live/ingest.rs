@@ -230,6 +230,12 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
         view.stats
             .markers_seen
             .store(seen as u64, Ordering::Relaxed);
+        // The monitor's view of the markers, about 30 times a second.
+        view.stats.publish_markers(
+            &frame.xyz[..3 * m],
+            (frame.recv_s * 1e9) as u64,
+            SCOPE_EVERY_NS,
+        );
         let n = self.rings.len();
         let ring = &mut self.rings[view.thread % n];
         if ring.try_push(*frame).is_err() {
@@ -238,6 +244,10 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
         }
     }
 }
+
+/// How often the input task publishes an actor's markers for the monitor (the page shows
+/// at most 30 frames a second).
+const SCOPE_EVERY_NS: u64 = 33_000_000;
 
 /// Whether an allowlist (`IP` or `IP:port` entries; empty = everyone) lets `src` in.
 pub(crate) fn allowed(allow: &[String], src: SocketAddr) -> bool {

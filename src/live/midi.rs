@@ -358,6 +358,9 @@ pub(crate) fn run(
     let mut takeover: Vec<Takeover> = vec![Takeover::default(); cfg.map.len()];
     let mut said = super::reject::Once::new();
     while !stop.load(Ordering::Relaxed) {
+        stats
+            .midi_state
+            .store(super::stats::SURFACE_WAITING, Ordering::Relaxed);
         let opened = std::fs::OpenOptions::new()
             .read(true)
             .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
@@ -387,6 +390,9 @@ pub(crate) fn run(
             }
         );
         backoff = Duration::from_millis(250);
+        stats
+            .midi_state
+            .store(super::stats::SURFACE_OPEN, Ordering::Relaxed);
         let mut parser = Parser::new();
         let mut stray_seen = 0;
         let mut buf = [0u8; 256];

@@ -1,23 +1,28 @@
-//! The monitor (SPEC section 13): an HTTP server on the daemon's tokio runtime. `GET
+//! The monitor (SPEC section 13): an HTTP server on the daemon's tokio runtime. `GET /` is
+//! the page (`monitor.html`, embedded: no external scripts, fonts or CDNs), `GET /ws` streams
+//! what the page shows as JSON at up to 30 Hz (and takes its controls), `GET
 //! /api/status` is one JSON object (its schema: `tools/status.schema.json`), `GET /metrics`
 //! is Prometheus text exposition (`expressd_*`), `POST /api/control` takes the same controls
 //! as OSC and sends them down the same bounded channel. It only reads the counters the
 //! threads publish (atomics), so it costs the synthesis thread nothing. On an address other
-//! machines reach, every request needs `Authorization: Bearer <[monitor] token>`.
+//! machines reach, every request needs `Authorization: Bearer <[monitor] token>` (or
+//! `?token=`, which is how a browser's page and its WebSocket carry it).
 
 use super::actors::Roster;
 use super::control::{self, Controls};
 use super::osc::Control;
 use super::reject::Reject;
 use super::stats::{self, Stats, BINS};
-use axum::extract::State;
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
+use std::collections::HashMap;
 use std::fmt::Write;
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 /// What the handlers read.
 #[derive(Clone)]
@@ -28,24 +33,37 @@ pub(crate) struct Monitor {
     pub start: Instant,
     /// The bearer token every request needs (an address other machines reach); none = open.
     pub token: Option<String>,
+    /// Becomes true when the daemon stops (the page's sessions close then).
+    pub stop: tokio::sync::watch::Receiver<bool>,
 }
+
+/// The page (HTML, CSS and JavaScript in one file).
+const PAGE: &str = include_str!("monitor.html");
+
+/// How often `/ws` sends a frame (30 Hz).
+const WS_EVERY: Duration = Duration::from_millis(33);
 
 /// The router.
 pub(crate) fn router(m: Monitor) -> axum::Router {
     axum::Router::new()
+        .route("/", get(page))
+        .route("/ws", get(ws))
         .route("/api/status", get(status))
         .route("/metrics", get(metrics))
         .route("/api/control", post(control_request))
         .with_state(m)
 }
 
-fn authorised(m: &Monitor, h: &HeaderMap) -> bool {
+type Params = Query<HashMap<String, String>>;
+
+fn authorised(m: &Monitor, h: &HeaderMap, q: &Params) -> bool {
     let Some(t) = &m.token else { return true };
-    let ok = h
+    let header = h
         .get(header::AUTHORIZATION)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.strip_prefix("Bearer "))
         .is_some_and(|v| v.trim() == t);
+    let ok = header || q.get("token").is_some_and(|v| v == t);
     if !ok {
         m.stats.monitor_refused.fetch_add(1, Ordering::Relaxed);
     }
@@ -68,6 +86,13 @@ fn json(v: serde_json::Value) -> Response {
 fn latency_ms(counts: &[u64; BINS]) -> serde_json::Value {
     let p = |q| stats::percentile(counts, q).map(|ns| ns / 1e6);
     serde_json::json!({ "p50": p(0.5), "p99": p(0.99) })
+}
+
+/// Whether an actor's solve is offset by a calibration (any offset not zero).
+fn calibrated(st: &stats::ActorStats) -> bool {
+    st.calibration
+        .iter()
+        .any(|c| f64::from_bits(c.load(Ordering::Relaxed)) != 0.0)
 }
 
 /// The status object (`tools/status.schema.json`).
@@ -109,6 +134,7 @@ pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
                 "emotion": v.emotions.get(e),
                 "intensity": mix.get(e).map(|x| *x as f64),
                 "mix": mixes,
+                "calibrated": calibrated(st),
                 "latency_ms": latency_ms(&st.latency.snapshot()),
             })
         })
@@ -130,12 +156,21 @@ pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
         "sent_late": n(&s.sent_late),
         "ticks_skipped": n(&s.overruns),
         "latency_ms": latency_ms(&s.latency.snapshot()),
+        "surfaces": surfaces(s),
         "actors": actors,
     })
 }
 
-async fn status(State(m): State<Monitor>, h: HeaderMap) -> Response {
-    if !authorised(&m, &h) {
+/// The serial fader's and the MIDI device's state: off, unplugged or open.
+fn surfaces(s: &Stats) -> serde_json::Value {
+    serde_json::json!({
+        "fader": stats::surface_name(s.fader_state.load(Ordering::Relaxed)),
+        "midi": stats::surface_name(s.midi_state.load(Ordering::Relaxed)),
+    })
+}
+
+async fn status(State(m): State<Monitor>, h: HeaderMap, q: Params) -> Response {
+    if !authorised(&m, &h, &q) {
         return unauthorised();
     }
     json(status_json(&m))
@@ -309,8 +344,8 @@ pub(crate) fn metrics_text(m: &Monitor) -> String {
     o
 }
 
-async fn metrics(State(m): State<Monitor>, h: HeaderMap) -> Response {
-    if !authorised(&m, &h) {
+async fn metrics(State(m): State<Monitor>, h: HeaderMap, q: Params) -> Response {
+    if !authorised(&m, &h, &q) {
         return unauthorised();
     }
     (
@@ -362,30 +397,246 @@ pub(crate) fn parse_control(body: &[u8]) -> Result<(Option<String>, Control), St
     Ok((actor, c))
 }
 
+/// Parses and applies one control request (POST or `/ws`), counted: how many actors it
+/// reached, or what was wrong.
+fn control_body(m: &Monitor, body: &[u8]) -> Result<usize, String> {
+    let r = m.roster.borrow().clone();
+    let result = parse_control(body)
+        .and_then(|(actor, c)| control::apply(&r, &m.controls, actor.as_deref(), &c));
+    match &result {
+        Ok(_) => m.stats.control_ok.fetch_add(1, Ordering::Relaxed),
+        Err(_) => m.stats.control_bad.fetch_add(1, Ordering::Relaxed),
+    };
+    result
+}
+
 async fn control_request(
     State(m): State<Monitor>,
     h: HeaderMap,
+    q: Params,
     body: axum::body::Bytes,
 ) -> Response {
-    if !authorised(&m, &h) {
+    if !authorised(&m, &h, &q) {
         return unauthorised();
     }
-    let r = m.roster.borrow().clone();
-    let result = parse_control(&body)
-        .and_then(|(actor, c)| control::apply(&r, &m.controls, actor.as_deref(), &c));
-    match result {
-        Ok(reached) => {
-            m.stats.control_ok.fetch_add(1, Ordering::Relaxed);
-            json(serde_json::json!({ "reached": reached }))
-        }
-        Err(e) => {
-            m.stats.control_bad.fetch_add(1, Ordering::Relaxed);
-            (
-                StatusCode::BAD_REQUEST,
-                [(header::CONTENT_TYPE, "application/json")],
-                serde_json::json!({ "error": e }).to_string(),
-            )
-                .into_response()
+    match control_body(&m, &body) {
+        Ok(reached) => json(serde_json::json!({ "reached": reached })),
+        Err(e) => (
+            StatusCode::BAD_REQUEST,
+            [(header::CONTENT_TYPE, "application/json")],
+            serde_json::json!({ "error": e }).to_string(),
+        )
+            .into_response(),
+    }
+}
+
+async fn page(State(m): State<Monitor>, h: HeaderMap, q: Params) -> Response {
+    if !authorised(&m, &h, &q) {
+        return unauthorised();
+    }
+    (
+        [
+            (header::CONTENT_TYPE, "text/html; charset=utf-8"),
+            (header::CACHE_CONTROL, "no-store"),
+        ],
+        PAGE,
+    )
+        .into_response()
+}
+
+async fn ws(State(m): State<Monitor>, h: HeaderMap, q: Params, up: WebSocketUpgrade) -> Response {
+    if !authorised(&m, &h, &q) {
+        return unauthorised();
+    }
+    up.on_upgrade(move |sock| session(m, sock))
+}
+
+/// What the page is told once, and again whenever the actors change: each actor's markers,
+/// shapes and emotions.
+fn layout_json(r: &Roster) -> serde_json::Value {
+    let actors: Vec<serde_json::Value> = r
+        .iter()
+        .map(|v| {
+            serde_json::json!({
+                "name": v.name(),
+                "markers": v.markers,
+                "shapes": v.shapes,
+                "emotions": v.emotions,
+            })
+        })
+        .collect();
+    serde_json::json!({ "type": "layout", "actors": actors })
+}
+
+/// The receive-to-send latency of the last second, per actor: each `/ws` session keeps the
+/// histograms it last read and the window they give.
+struct Window {
+    at: Instant,
+    last: Vec<[u64; BINS]>,
+    p: Vec<serde_json::Value>,
+}
+
+impl Window {
+    fn new() -> Self {
+        Window {
+            at: Instant::now(),
+            last: Vec::new(),
+            p: Vec::new(),
         }
     }
+
+    fn update(&mut self, r: &Roster) {
+        if self.last.len() == r.len() && self.at.elapsed() < Duration::from_secs(1) {
+            return;
+        }
+        let fresh = self.last.len() != r.len();
+        self.at = Instant::now();
+        let now: Vec<[u64; BINS]> = r.iter().map(|v| v.stats.latency.snapshot()).collect();
+        self.p = now
+            .iter()
+            .enumerate()
+            .map(|(k, c)| {
+                let mut d = *c;
+                if !fresh {
+                    for (d, was) in d.iter_mut().zip(&self.last[k]) {
+                        *d = d.saturating_sub(*was);
+                    }
+                }
+                latency_ms(&d)
+            })
+            .collect();
+        self.last = now;
+    }
+}
+
+/// Rounds for the wire (NaN and infinities are null).
+fn round(x: f32, places: i32) -> serde_json::Value {
+    if !x.is_finite() {
+        return serde_json::Value::Null;
+    }
+    let k = 10f64.powi(places);
+    ((x as f64 * k).round() / k).into()
+}
+
+/// One frame of the page's data.
+fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
+    w.update(r);
+    let s = &m.stats;
+    let n = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    let bits = |a: &std::sync::atomic::AtomicU32| f32::from_bits(a.load(Ordering::Relaxed));
+    let actors: Vec<serde_json::Value> = r
+        .iter()
+        .enumerate()
+        .map(|(k, v)| {
+            let st = &v.stats;
+            let (e, mix) = st.mix(v.emotions.len());
+            let markers: Vec<serde_json::Value> = st
+                .scope_markers
+                .chunks_exact(3)
+                .map(|p| {
+                    let (x, y, z) = (bits(&p[0]), bits(&p[1]), bits(&p[2]));
+                    if x.is_finite() && y.is_finite() && z.is_finite() {
+                        serde_json::json!([round(x, 1), round(y, 1), round(z, 1)])
+                    } else {
+                        serde_json::Value::Null
+                    }
+                })
+                .collect();
+            let weights: Vec<serde_json::Value> = st.scope_weights
+                [..v.shapes.len().min(st.scope_weights.len())]
+                .iter()
+                .map(|a| round(bits(a), 3))
+                .collect();
+            serde_json::json!({
+                "name": v.name(),
+                "emotion": v.emotions.get(e),
+                "intensity": mix.get(e).map(|x| round(*x, 3)),
+                "mix": mix.iter().map(|x| round(*x, 3)).collect::<Vec<_>>(),
+                "frames_in": n(&st.frames_in),
+                "frames_out": n(&st.frames_out),
+                "late": n(&st.late),
+                "restarts": n(&st.restarts),
+                "dropped_input_ring": n(&st.drop_input_ring),
+                "markers_seen": n(&st.markers_seen),
+                "calibrated": calibrated(st),
+                "latency_ms": w.p.get(k).cloned().unwrap_or(serde_json::Value::Null),
+                "markers": markers,
+                "weights": weights,
+            })
+        })
+        .collect();
+    let malformed: serde_json::Map<String, serde_json::Value> = Reject::ALL
+        .iter()
+        .zip(&s.bad)
+        .map(|(r, c)| (r.name().to_string(), n(c).into()))
+        .collect();
+    serde_json::json!({
+        "type": "frame",
+        "uptime_s": m.start.elapsed().as_secs_f64(),
+        "frames_in": n(&s.frames_in),
+        "frames_out": n(&s.frames_out),
+        "dropped": {
+            "input-ring": n(&s.drop_input_ring),
+            "output-ring": n(&s.drop_output_ring),
+            "record-ring": n(&s.record_dropped),
+        },
+        "malformed": malformed,
+        "ignored": s.ignored().into_iter().map(|(k, v)| (k.to_string(), v.into())).collect::<serde_json::Map<_, _>>(),
+        "late": n(&s.late),
+        "sent_late": n(&s.sent_late),
+        "send_errors": n(&s.send_errors),
+        "surfaces": surfaces(s),
+        "actors": actors,
+    })
+}
+
+/// One page's WebSocket: the layout, then a frame every [`WS_EVERY`] (a slow page misses
+/// frames, and nothing else waits for it), and the page's controls, each answered.
+async fn session(m: Monitor, mut sock: WebSocket) {
+    let mut stop = m.stop.clone();
+    let mut roster_rx = m.roster.clone();
+    let mut roster = roster_rx.borrow_and_update().clone();
+    let mut window = Window::new();
+    let mut tick = tokio::time::interval(WS_EVERY);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    if sock
+        .send(Message::Text(layout_json(&roster).to_string().into()))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    loop {
+        tokio::select! {
+            _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
+            _ = tick.tick() => {
+                let mut msgs = Vec::with_capacity(2);
+                if roster_rx.has_changed().unwrap_or(false) {
+                    roster = roster_rx.borrow_and_update().clone();
+                    window = Window::new();
+                    msgs.push(layout_json(&roster).to_string());
+                }
+                msgs.push(frame_json(&m, &roster, &mut window).to_string());
+                for t in msgs {
+                    if sock.send(Message::Text(t.into())).await.is_err() {
+                        return;
+                    }
+                }
+            }
+            got = sock.recv() => match got {
+                Some(Ok(Message::Text(t))) => {
+                    let reply = match control_body(&m, t.as_bytes()) {
+                        Ok(reached) => serde_json::json!({ "type": "reply", "reached": reached }),
+                        Err(e) => serde_json::json!({ "type": "reply", "error": e }),
+                    };
+                    if sock.send(Message::Text(reply.to_string().into())).await.is_err() {
+                        return;
+                    }
+                }
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
+                Some(Ok(_)) => {}
+            },
+        }
+    }
+    let _ = sock.send(Message::Close(None)).await;
 }

@@ -190,6 +190,10 @@ pub(crate) fn send_loop(
                         o.map.apply(&o.acc[..n], &mut o.named);
                         &o.named
                     };
+                    // The first output's weights, for the monitor.
+                    if j == 0 {
+                        slot.view.stats.publish_weights(&o.acc[..n]);
+                    }
                     // The first output's frames, as sent, to `[record] weights`.
                     if let (0, Some(r)) = (j, record.as_mut()) {
                         let mut rf = RecFrame {

@@ -5,7 +5,7 @@
 pub const SENT_LATE: std::time::Duration = std::time::Duration::from_millis(2);
 
 use super::reject::Reject;
-use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicU8, AtomicUsize, Ordering};
 
 /// Bins per octave (about 4.4% wide).
 const PER_OCTAVE: f64 = 16.0;
@@ -146,6 +146,27 @@ pub struct Stats {
     pub midi_ignored: AtomicU64,
     /// MIDI data bytes that belonged to no message.
     pub midi_stray: AtomicU64,
+    /// The serial fader: [`SURFACE_OFF`], [`SURFACE_WAITING`] (unplugged or not yet there)
+    /// or [`SURFACE_OPEN`], for the monitor.
+    pub fader_state: AtomicU8,
+    /// The MIDI device, the same way.
+    pub midi_state: AtomicU8,
+}
+
+/// A control surface that is not configured.
+pub const SURFACE_OFF: u8 = 0;
+/// A control surface configured but not open (unplugged, or not there yet).
+pub const SURFACE_WAITING: u8 = 1;
+/// A control surface that is open.
+pub const SURFACE_OPEN: u8 = 2;
+
+/// What the monitor says of a surface state.
+pub fn surface_name(s: u8) -> &'static str {
+    match s {
+        SURFACE_OPEN => "open",
+        SURFACE_WAITING => "unplugged",
+        _ => "off",
+    }
 }
 
 /// What one actor counts and publishes: for its status line, its summary, and its state file.
@@ -176,6 +197,14 @@ pub struct ActorStats {
     /// Bumped (release) after each change to the emotion, the mix or the calibration; the
     /// state writer compares it with what it last wrote.
     pub state_gen: AtomicU64,
+    /// The newest markers, as the input task last published them for the monitor (`f32`
+    /// bits, rig order, 3 per marker, NaN = missing; at most about 30 times a second).
+    pub scope_markers: Box<[AtomicU32]>,
+    /// When `scope_markers` was last written (ns since the daemon started).
+    pub scope_markers_ns: AtomicU64,
+    /// The weights of the newest frame sent (`f32` bits, rig order, as the first output's
+    /// response left them), for the monitor.
+    pub scope_weights: [AtomicU32; super::pipeline::MAX_SHAPES],
 }
 
 impl ActorStats {
@@ -194,6 +223,11 @@ impl ActorStats {
             mix: std::array::from_fn(|_| AtomicU32::new(0)),
             calibration: (0..markers * 3).map(|_| AtomicU64::new(0)).collect(),
             state_gen: AtomicU64::new(0),
+            scope_markers: (0..markers * 3)
+                .map(|_| AtomicU32::new(f32::NAN.to_bits()))
+                .collect(),
+            scope_markers_ns: AtomicU64::new(0),
+            scope_weights: std::array::from_fn(|_| AtomicU32::new(0)),
         };
         for (s, v) in st.mix.iter().zip(mix) {
             s.store(v.to_bits(), Ordering::Relaxed);
@@ -214,6 +248,27 @@ impl ActorStats {
                 .map(|v| f32::from_bits(v.load(Ordering::Relaxed)))
                 .collect(),
         )
+    }
+
+    /// Publishes a frame's markers for the monitor, unless it did so under `every_ns` ago
+    /// (`now_ns` since the daemon started). Stores only: the input task never waits on it.
+    pub fn publish_markers(&self, xyz: &[f32], now_ns: u64, every_ns: u64) {
+        let last = self.scope_markers_ns.load(Ordering::Relaxed);
+        if last != 0 && now_ns.saturating_sub(last) < every_ns {
+            return;
+        }
+        for (s, v) in self.scope_markers.iter().zip(xyz) {
+            s.store(v.to_bits(), Ordering::Relaxed);
+        }
+        self.scope_markers_ns
+            .store(now_ns.max(1), Ordering::Relaxed);
+    }
+
+    /// Publishes the weights of a frame sent (stores only).
+    pub fn publish_weights(&self, w: &[f32]) {
+        for (s, v) in self.scope_weights.iter().zip(w) {
+            s.store(v.to_bits(), Ordering::Relaxed);
+        }
     }
 
     /// The calibration as last published.

@@ -3,6 +3,8 @@
 
 use std::path::PathBuf;
 
+pub mod ws;
+
 /// `../shared/data/<sub>` when it exists; otherwise prints why the test is skipped.
 pub fn shared(sub: &str) -> Option<PathBuf> {
     let p = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
@@ -545,4 +547,51 @@ pub fn stopped_count(log: &str, what: &str) -> u64 {
         .unwrap()
         .parse()
         .unwrap_or_else(|_| panic!("{what:?} in {line}"))
+}
+
+/// One HTTP/1.1 request; (status, body).
+pub fn http(
+    to: std::net::SocketAddr,
+    method: &str,
+    path: &str,
+    headers: &str,
+    body: &str,
+) -> (u16, String) {
+    use std::io::{Read, Write};
+    let mut s = std::net::TcpStream::connect(to).unwrap();
+    s.set_read_timeout(Some(std::time::Duration::from_secs(5)))
+        .unwrap();
+    write!(
+        s,
+        "{method} {path} HTTP/1.1\r\nHost: {to}\r\nConnection: close\r\nContent-Length: {}\r\nContent-Type: application/json\r\n{headers}\r\n{body}",
+        body.len()
+    )
+    .unwrap();
+    let mut out = String::new();
+    s.read_to_string(&mut out).unwrap();
+    let status = out.split(' ').nth(1).unwrap().parse().unwrap();
+    let body = out
+        .split_once("\r\n\r\n")
+        .map(|(_, b)| b.to_string())
+        .unwrap_or_default();
+    (status, body)
+}
+
+/// The monitor's address from its line ("monitor on http://ADDR/"), read already or to come.
+pub fn monitor_addr(d: &mut Served) -> std::net::SocketAddr {
+    let said = |l: &str| l.contains("monitor on http://");
+    let l = match d.log.iter().find(|l| said(l)).cloned() {
+        Some(l) => l,
+        None => d
+            .wait_line(said, std::time::Duration::from_secs(5))
+            .unwrap_or_else(|| panic!("no monitor line: {}", d.log.join("\n"))),
+    };
+    l.split("http://")
+        .nth(1)
+        .unwrap()
+        .split('/')
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap()
 }
