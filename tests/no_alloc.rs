@@ -5,15 +5,44 @@ use expressd::synthesis::{Engine, PatchParams};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+#[path = "common/ws.rs"]
+mod ws;
+
 struct Counting;
 
 thread_local! {
     static COUNT: Cell<usize> = const { Cell::new(0) };
+    /// Whether this thread is a daemon's synthesis thread: 0 not yet known, 1 no, 2 yes.
+    static SYNTH: Cell<u8> = const { Cell::new(0) };
+}
+
+/// Allocations made on any thread named `expressd-synth*` (a daemon run in this process).
+static SYNTH_ALLOCS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
+fn count() {
+    COUNT.with(|c| c.set(c.get() + 1));
+    let known = SYNTH.with(|s| s.get());
+    let synth = match known {
+        0 => {
+            // Provisionally "no", so that an allocation made while finding out is not
+            // counted twice (or recursed on).
+            SYNTH.with(|s| s.set(1));
+            let yes = std::thread::current()
+                .name()
+                .is_some_and(|n| n.starts_with("expressd-synth"));
+            SYNTH.with(|s| s.set(if yes { 2 } else { 1 }));
+            yes
+        }
+        k => k == 2,
+    };
+    if synth {
+        SYNTH_ALLOCS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
 }
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        COUNT.with(|c| c.set(c.get() + 1));
+        count();
         // SAFETY: forwarding the caller's layout to the system allocator unchanged.
         unsafe { System.alloc(l) }
     }
@@ -22,7 +51,7 @@ unsafe impl GlobalAlloc for Counting {
         unsafe { System.dealloc(p, l) }
     }
     unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        COUNT.with(|c| c.set(c.get() + 1));
+        count();
         // SAFETY: `p` came from this allocator with layout `l`; forwarded unchanged.
         unsafe { System.realloc(p, l, n) }
     }
@@ -358,4 +387,134 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
             "{wait:?}: the synthesis thread allocated {allocated} times in {outs:?} ticks"
         );
     }
+}
+
+#[test]
+fn the_whole_daemon_with_the_monitor_page_attached_allocates_nothing_on_its_synthesis_thread() {
+    // The real daemon in this process: a take streaming in, VMC out, the monitor on with two
+    // pages' WebSockets reading 30 frames a second and sending intensity and emotion controls,
+    // /api/status and /metrics read. Every allocation on the synthesis thread is counted
+    // from a second after the frames start until the end.
+    use expressd::live::config::Config;
+    use expressd::live::daemon::{serve, ServeOptions};
+    use expressd::live::replay::{replay, ReplayOptions};
+    use std::net::SocketAddr;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+    let (_dir, model, rig, take) = live_fixture();
+    let out = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    out.set_read_timeout(Some(Duration::from_secs(2))).unwrap();
+    let mut cfg = Config::default();
+    cfg.state.keep = false;
+    cfg.input.bind = SocketAddr::from(([127, 0, 0, 1], 0));
+    cfg.control.listen = None;
+    cfg.monitor.listen = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
+    cfg.output.targets = vec![out.local_addr().unwrap()];
+    cfg.expression.emotion = "happy".into();
+    cfg.log.status_interval_s = 0.0;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    let (ready_tx, ready_rx) = tokio::sync::oneshot::channel();
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let opts = ServeOptions {
+        ready: Some(ready_tx),
+        assets: Some((Some(model), rig)),
+        ..Default::default()
+    };
+    let daemon = rt.spawn(serve(
+        cfg,
+        async {
+            let _ = stop_rx.await;
+        },
+        opts,
+    ));
+    let bound = rt.block_on(ready_rx).unwrap();
+    let mon = bound.monitor.expect("the monitor listens");
+    let stop = Arc::new(AtomicBool::new(false));
+    let player = {
+        let stop = stop.clone();
+        let opts = ReplayOptions {
+            to: bound.input,
+            looping: true,
+            ..Default::default()
+        };
+        std::thread::spawn(move || replay(&take, &opts, &stop))
+    };
+    // The synthesis thread is there, under the name counted.
+    let names: Vec<String> = std::fs::read_dir("/proc/self/task")
+        .unwrap()
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("comm")).ok())
+        .map(|n| n.trim().to_string())
+        .collect();
+    assert!(
+        names.iter().any(|n| n == "expressd-synth"),
+        "no synthesis thread among {names:?}"
+    );
+    // Frames flow out; then a second to settle.
+    let mut buf = [0u8; 65536];
+    out.recv_from(&mut buf).expect("the daemon sends");
+    std::thread::sleep(Duration::from_secs(1));
+    let before = SYNTH_ALLOCS.load(Ordering::Relaxed);
+    // What it allocated while it started (its tables, its first ticks): the counting sees it.
+    assert!(
+        before > 0,
+        "no allocation was ever seen on the synthesis thread"
+    );
+    let mut pages: Vec<ws::Ws> = (0..2).map(|_| ws::connect(mon, "/ws").unwrap()).collect();
+    let t0 = Instant::now();
+    let mut frames = 0;
+    let mut k = 0;
+    while t0.elapsed() < Duration::from_secs(3) {
+        for p in pages.iter_mut() {
+            if p.recv_type("frame").is_some() {
+                frames += 1;
+            }
+        }
+        k += 1;
+        if k % 10 == 0 {
+            pages[0].send(&format!(
+                "{{\"intensity\": {:.2}}}",
+                (k % 100) as f64 / 100.0
+            ));
+            let e = if k % 20 == 0 { "sad" } else { "happy" };
+            pages[1].send(&format!("{{\"expression\": \"{e}\"}}"));
+            for path in ["/api/status", "/metrics"] {
+                use std::io::{Read, Write};
+                let mut s = std::net::TcpStream::connect(mon).unwrap();
+                write!(
+                    s,
+                    "GET {path} HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
+                )
+                .unwrap();
+                let mut body = String::new();
+                s.read_to_string(&mut body).unwrap();
+                assert!(body.starts_with("HTTP/1.1 200"), "{path}: {body}");
+            }
+        }
+        while out.recv_from(&mut buf).is_ok_and(|(n, _)| n > 0) {
+            out.set_nonblocking(true).unwrap();
+        }
+        out.set_nonblocking(false).unwrap();
+    }
+    let during = SYNTH_ALLOCS.load(Ordering::Relaxed) - before;
+    drop(pages);
+    stop.store(true, Ordering::Relaxed);
+    player.join().unwrap().unwrap();
+    let _ = stop_tx.send(());
+    let summary = rt.block_on(daemon).unwrap().unwrap();
+    assert!(frames > 100, "the pages read only {frames} frames");
+    assert!(
+        summary.frames_out > 150,
+        "{} frames out",
+        summary.frames_out
+    );
+    assert_eq!(
+        during, 0,
+        "the synthesis thread allocated {during} times while two pages watched and steered"
+    );
 }
