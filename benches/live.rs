@@ -16,9 +16,13 @@
 //! on the default `[realtime]` settings unless EXPRESSD_LIVE_LATENCY_US (its
 //! `cpu_dma_latency_us`), EXPRESSD_LIVE_SYNTH_CPU (its `synth_cpu`), EXPRESSD_LIVE_WAIT
 //! (its `wait`, "spin" or "sleep") say otherwise;
-//! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured).
+//! EXPRESSD_LIVE_SPEED replays at another speed (1 = as captured); EXPRESSD_LIVE_WS_CLIENTS
+//! attaches that many browser-like monitor clients (each a `/ws` WebSocket read at the 30 Hz the
+//! daemon sends, as the page reads it) for the whole run.
 
 mod common;
+#[path = "../tests/common/ws.rs"]
+mod ws;
 
 use common::{free_port, noise_floor, status_kb};
 use std::net::UdpSocket;
@@ -51,7 +55,8 @@ fn main() {
     take.data.truncate(frames * take.markers() * 3);
     let take_path = dir.path().join("take.c3d");
     expressd::formats::write_c3d_file(&take_path, &take).unwrap();
-    let (inp, outp) = (free_port(), free_port());
+    let (inp, outp, monp) = (free_port(), free_port(), free_port());
+    let ws_clients: usize = common::env_or("EXPRESSD_LIVE_WS_CLIENTS", 0);
     let latency_us: i64 = common::env_or("EXPRESSD_LIVE_LATENCY_US", -1);
     let wait: String = common::env_or("EXPRESSD_LIVE_WAIT", "sleep".to_string());
     // Spinning needs a processor set aside for it: the last one, unless told.
@@ -76,7 +81,7 @@ fn main() {
     };
     let (floor_before, held_before) = floor();
     let cfg = format!(
-        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[state]\nkeep = false\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n",
+        "[input]\nbind = \"127.0.0.1:{inp}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{outp}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 5.0\n[state]\nkeep = false\n[realtime]\ncpu_dma_latency_us = {latency_us}\nsynth_cpu = {synth_cpu}\nwait = {wait:?}\n[monitor]\nlisten = \"127.0.0.1:{monp}\"\n",
         model.to_str().unwrap(),
         corpus.join("rig.json").to_str().unwrap()
     );
@@ -108,6 +113,28 @@ fn main() {
         }
         n
     });
+    // Browser-like pages on the monitor: each reads every frame the daemon sends it.
+    let pages_done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let pages: Vec<_> = (0..ws_clients)
+        .map(|_| {
+            let done = pages_done.clone();
+            let at: std::net::SocketAddr = format!("127.0.0.1:{monp}").parse().unwrap();
+            let mut page = ws::connect(at, "/ws").expect("the monitor's /ws");
+            std::thread::spawn(move || {
+                let (mut n, mut bytes) = (0u64, 0u64);
+                while !done.load(std::sync::atomic::Ordering::Relaxed) {
+                    match page.recv() {
+                        Some(m) => {
+                            n += 1;
+                            bytes += m.len() as u64;
+                        }
+                        None => break,
+                    }
+                }
+                (n, bytes)
+            })
+        })
+        .collect();
     let t0 = Instant::now();
     let cpu0 = common::process_cpu_s(pid);
     let mut replay = Command::new(bin)
@@ -129,6 +156,7 @@ fn main() {
     }
     let wall = t0.elapsed().as_secs_f64();
     let streaming_cpu = common::process_cpu_s(pid) - cpu0;
+    pages_done.store(true, std::sync::atomic::Ordering::Relaxed);
     std::thread::sleep(Duration::from_millis(300));
     peak = peak.max(status_kb(pid, "VmHWM:"));
     let (threads, alive) = (common::thread_cpu_s(pid), born.elapsed().as_secs_f64());
@@ -136,6 +164,7 @@ fn main() {
         .args(["-TERM", &pid.to_string()])
         .status();
     let status = daemon.wait().unwrap();
+    let read: Vec<(u64, u64)> = pages.into_iter().map(|p| p.join().unwrap()).collect();
     let datagrams = counter.join().unwrap();
     let (floor_after, held_after) = floor();
     let text = std::fs::read_to_string(&log).unwrap();
@@ -163,6 +192,15 @@ fn main() {
         take.frames()
     );
     println!("  daemon exit: {status}");
+    if ws_clients > 0 {
+        let msgs: u64 = read.iter().map(|r| r.0).sum();
+        let bytes: u64 = read.iter().map(|r| r.1).sum();
+        println!(
+            "  monitor /ws clients: {ws_clients}, {msgs} messages read ({:.1} per second each, {:.0} bytes each)",
+            msgs as f64 / wall / ws_clients as f64,
+            bytes as f64 / msgs.max(1) as f64
+        );
+    }
     println!("  {last}");
     println!(
         "  OSC datagrams received: {datagrams} (60 Hz output, bundles of 2 datagrams per frame)"

@@ -1,7 +1,7 @@
 //! VMC as receivers want it (SPEC section 7), through the real binary: each frame is T, the
 //! shapes' values, the head and Apply last, in one bundle when `max_datagram` allows it (a
 //! loopback target takes 9,000 bytes), split with Apply in the last datagram when it does not,
-//! and `/VMC/Ext/OK ,i 1` opens one frame a second.
+//! and `/VMC/Ext/OK ,i 1` opens one frame a second; `root_pose` adds the head as the model's root.
 
 mod common;
 
@@ -90,4 +90,62 @@ fn vmc_frames_come_in_order_one_bundle_each_when_it_fits_with_ok_once_a_second()
             assert_eq!(w[1] - w[0], 60, "OK at frames {with_ok:?}");
         }
     }
+}
+
+#[test]
+fn root_pose_sends_the_head_as_the_models_root_too() {
+    // `root_pose = true`: `/VMC/Ext/Root/Pos root` after the head bone, carrying the same pose;
+    // without it (the default, above) no Root/Pos is sent.
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(
+        a,
+        &osc,
+        0.0,
+        &[(
+            "output",
+            "max_datagram = 9000\nrate_hz = 60.0\nroot_pose = true",
+        )],
+    );
+    let _replay = d.replay_loop(&a.take);
+    let t0 = Instant::now();
+    while messages(&osc, Instant::now() + Duration::from_millis(50)).is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "no VMC output");
+    }
+    let dgrams = messages(&osc, Instant::now() + Duration::from_secs(1));
+    d.drain();
+    d.stop();
+    let mut moved = std::collections::HashSet::new();
+    let mut frames = 0;
+    for m in dgrams
+        .iter()
+        .filter(|m| m.iter().any(|x| x.addr == "/VMC/Ext/Blend/Apply"))
+    {
+        let addrs: Vec<&str> = m.iter().map(|x| x.addr.as_str()).collect();
+        let bone = addrs
+            .iter()
+            .position(|a| *a == "/VMC/Ext/Bone/Pos")
+            .unwrap();
+        let root = addrs
+            .iter()
+            .position(|a| *a == "/VMC/Ext/Root/Pos")
+            .unwrap();
+        assert_eq!((root, addrs.len() - 1), (bone + 1, root + 1), "{addrs:?}");
+        assert_eq!(m[root].args[0], rosc::OscType::String("root".into()));
+        assert_eq!(m[bone].args[0], rosc::OscType::String("Head".into()));
+        assert_eq!(
+            m[root].args[1..],
+            m[bone].args[1..],
+            "the root is the head's pose"
+        );
+        assert_eq!(m[root].args.len(), 8);
+        moved.insert(format!("{:?}", m[root].args));
+        frames += 1;
+    }
+    assert!(frames > 40, "{frames} frames");
+    assert!(
+        moved.len() > 10,
+        "the root's pose hardly moved: {}",
+        moved.len()
+    );
 }

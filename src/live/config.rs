@@ -518,6 +518,9 @@ pub struct Output {
     pub max_datagram: usize,
     /// Send the head pose (`/VMC/Ext/Bone/Pos` Head).
     pub head_pose: bool,
+    /// Also send the head pose as the model's root (`/VMC/Ext/Root/Pos root`), for receivers
+    /// that move a head-only model by its root.
+    pub root_pose: bool,
     /// Names sent (SPEC section 14): a preset, or a table that renames, drops and merges;
     /// none = `naming` and `rename`.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -539,6 +542,7 @@ impl Default for Output {
             bundle: true,
             max_datagram: 1472,
             head_pose: true,
+            root_pose: false,
             names: None,
             response: Vec::new(),
             filter: Vec::new(),

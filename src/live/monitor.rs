@@ -95,21 +95,48 @@ fn calibrated(st: &stats::ActorStats) -> bool {
         .any(|c| f64::from_bits(c.load(Ordering::Relaxed)) != 0.0)
 }
 
+/// Malformed datagrams by cause.
+fn malformed(s: &Stats) -> serde_json::Map<String, serde_json::Value> {
+    Reject::ALL
+        .iter()
+        .zip(&s.bad)
+        .map(|(r, c)| (r.name().to_string(), c.load(Ordering::Relaxed).into()))
+        .collect()
+}
+
+/// Traffic counted and ignored, by cause.
+fn ignored(s: &Stats) -> serde_json::Map<String, serde_json::Value> {
+    s.ignored()
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.into()))
+        .collect()
+}
+
+/// An actor's name and counters, as the status and the page's frames both give them.
+fn actor_counters(v: &super::actors::ActorView) -> serde_json::Map<String, serde_json::Value> {
+    let st = &v.stats;
+    let n = |a: &std::sync::atomic::AtomicU64| serde_json::Value::from(a.load(Ordering::Relaxed));
+    [
+        ("name", v.name().into()),
+        ("frames_in", n(&st.frames_in)),
+        ("frames_out", n(&st.frames_out)),
+        ("late", n(&st.late)),
+        ("restarts", n(&st.restarts)),
+        ("dropped_input_ring", n(&st.drop_input_ring)),
+        ("markers_seen", n(&st.markers_seen)),
+        ("calibrated", calibrated(st).into()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect()
+}
+
 /// The status object (`tools/status.schema.json`).
 pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
     let s = &m.stats;
     let r = m.roster.borrow().clone();
     let n = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
-    let malformed: serde_json::Map<String, serde_json::Value> = Reject::ALL
-        .iter()
-        .zip(&s.bad)
-        .map(|(r, c)| (r.name().to_string(), n(c).into()))
-        .collect();
-    let ignored: serde_json::Map<String, serde_json::Value> = s
-        .ignored()
-        .into_iter()
-        .map(|(k, v)| (k.to_string(), v.into()))
-        .collect();
+    let (malformed, ignored) = (malformed(s), ignored(s));
     let actors: Vec<serde_json::Value> = r
         .iter()
         .map(|v| {
@@ -121,22 +148,14 @@ pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
                 .zip(&mix)
                 .map(|(name, x)| (name.clone(), (*x as f64).into()))
                 .collect();
-            serde_json::json!({
-                "name": v.name(),
-                "stream_id": v.cfg.stream_id,
-                "frames_in": n(&st.frames_in),
-                "frames_out": n(&st.frames_out),
-                "late": n(&st.late),
-                "restarts": n(&st.restarts),
-                "dropped_input_ring": n(&st.drop_input_ring),
-                "markers_rig": n(&st.markers_rig),
-                "markers_seen": n(&st.markers_seen),
-                "emotion": v.emotions.get(e),
-                "intensity": mix.get(e).map(|x| *x as f64),
-                "mix": mixes,
-                "calibrated": calibrated(st),
-                "latency_ms": latency_ms(&st.latency.snapshot()),
-            })
+            let mut o = actor_counters(v);
+            o.insert("stream_id".into(), v.cfg.stream_id.into());
+            o.insert("markers_rig".into(), n(&st.markers_rig).into());
+            o.insert("emotion".into(), v.emotions.get(e).cloned().into());
+            o.insert("intensity".into(), mix.get(e).map(|x| *x as f64).into());
+            o.insert("mix".into(), mixes.into());
+            o.insert("latency_ms".into(), latency_ms(&st.latency.snapshot()));
+            serde_json::Value::Object(o)
         })
         .collect();
     serde_json::json!({
@@ -547,28 +566,18 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
                 .iter()
                 .map(|a| round(bits(a), 3))
                 .collect();
-            serde_json::json!({
-                "name": v.name(),
-                "emotion": v.emotions.get(e),
-                "intensity": mix.get(e).map(|x| round(*x, 3)),
-                "mix": mix.iter().map(|x| round(*x, 3)).collect::<Vec<_>>(),
-                "frames_in": n(&st.frames_in),
-                "frames_out": n(&st.frames_out),
-                "late": n(&st.late),
-                "restarts": n(&st.restarts),
-                "dropped_input_ring": n(&st.drop_input_ring),
-                "markers_seen": n(&st.markers_seen),
-                "calibrated": calibrated(st),
-                "latency_ms": w.p.get(k).cloned().unwrap_or(serde_json::Value::Null),
-                "markers": markers,
-                "weights": weights,
-            })
+            let mut o = actor_counters(v);
+            o.insert("emotion".into(), v.emotions.get(e).cloned().into());
+            o.insert("intensity".into(), mix.get(e).map(|x| round(*x, 3)).into());
+            o.insert(
+                "mix".into(),
+                mix.iter().map(|x| round(*x, 3)).collect::<Vec<_>>().into(),
+            );
+            o.insert("latency_ms".into(), w.p.get(k).cloned().unwrap_or_default());
+            o.insert("markers".into(), markers.into());
+            o.insert("weights".into(), weights.into());
+            serde_json::Value::Object(o)
         })
-        .collect();
-    let malformed: serde_json::Map<String, serde_json::Value> = Reject::ALL
-        .iter()
-        .zip(&s.bad)
-        .map(|(r, c)| (r.name().to_string(), n(c).into()))
         .collect();
     serde_json::json!({
         "type": "frame",
@@ -580,8 +589,8 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
             "output-ring": n(&s.drop_output_ring),
             "record-ring": n(&s.record_dropped),
         },
-        "malformed": malformed,
-        "ignored": s.ignored().into_iter().map(|(k, v)| (k.to_string(), v.into())).collect::<serde_json::Map<_, _>>(),
+        "malformed": malformed(s),
+        "ignored": ignored(s),
         "late": n(&s.late),
         "sent_late": n(&s.sent_late),
         "send_errors": n(&s.send_errors),

@@ -14,6 +14,26 @@ pub const VMC_BLEND_APPLY: &str = "/VMC/Ext/Blend/Apply";
 pub const VMC_TIME: &str = "/VMC/Ext/T";
 /// VMC bone position.
 pub const VMC_BONE_POS: &str = "/VMC/Ext/Bone/Pos";
+/// VMC root (the whole model's) position.
+pub const VMC_ROOT_POS: &str = "/VMC/Ext/Root/Pos";
+
+/// Where a VMC frame carries the head's pose: as the `Head` bone (`/VMC/Ext/Bone/Pos`), as
+/// the model's root (`/VMC/Ext/Root/Pos root`, for receivers that move a head-only model by its
+/// root), both, or neither.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct HeadPose {
+    /// As the `Head` bone.
+    pub bone: bool,
+    /// As the model's root.
+    pub root: bool,
+}
+
+impl From<bool> for HeadPose {
+    /// The head bone only (or nothing).
+    fn from(bone: bool) -> Self {
+        HeadPose { bone, root: false }
+    }
+}
 /// VMC "the sender is here" (`,i 1`, once a second).
 pub const VMC_OK: &str = "/VMC/Ext/OK";
 
@@ -42,14 +62,13 @@ pub struct FrameInfo<'a> {
 /// Builds and encodes the datagrams of each output frame.
 ///
 /// VMC frames go out as `/VMC/Ext/OK` (when asked for, once a second), `/VMC/Ext/T`, the
-/// shapes' `/VMC/Ext/Blend/Val`, the head's `/VMC/Ext/Bone/Pos`, and `/VMC/Ext/Blend/Apply`
-/// last: in one bundle when it fits `max_datagram`, else split over several, Apply in the
+/// shapes' `/VMC/Ext/Blend/Val`, the head's `/VMC/Ext/Bone/Pos` and/or `/VMC/Ext/Root/Pos`,
+/// and `/VMC/Ext/Blend/Apply` last: in one bundle when it fits `max_datagram`, else split over several, Apply in the
 /// last.
 #[derive(Debug)]
 pub struct Encoder {
     vmc: bool,
     bundle: bool,
-    head_pose: bool,
     names: Vec<String>,
     /// Datagram groups: each a packet (a bundle, or a single message). For VMC, `/VMC/Ext/OK`
     /// is the first message of the first bundle (unbundled: the first packet), taken out for
@@ -58,7 +77,8 @@ pub struct Encoder {
     /// For each shape, (packet, element) of its message.
     slots: Vec<(usize, usize)>,
     time_slot: (usize, usize),
-    head_slot: Option<(usize, usize)>,
+    /// The messages that carry the head's pose (the bone, the root).
+    head_slots: Vec<(usize, usize)>,
     names_packet: OscPacket,
     bufs: Vec<Vec<u8>>,
 }
@@ -80,9 +100,10 @@ impl Encoder {
         names: &[String],
         vmc: bool,
         bundle: bool,
-        head_pose: bool,
+        head_pose: impl Into<HeadPose>,
         max_datagram: usize,
     ) -> Self {
+        let head_pose = head_pose.into();
         let mut messages: Vec<OscPacket> = Vec::new();
         let mut roles: Vec<u8> = Vec::new(); // 0 shape, 1 apply, 2 time, 3 head, 4 compact, 5 OK
         if vmc {
@@ -97,20 +118,16 @@ impl Encoder {
                 ));
                 roles.push(0);
             }
-            if head_pose {
-                messages.push(msg(
-                    VMC_BONE_POS,
-                    vec![
-                        OscType::String("Head".into()),
-                        OscType::Float(0.0),
-                        OscType::Float(0.0),
-                        OscType::Float(0.0),
-                        OscType::Float(0.0),
-                        OscType::Float(0.0),
-                        OscType::Float(0.0),
-                        OscType::Float(1.0),
-                    ],
-                ));
+            for (on, addr, name) in [
+                (head_pose.bone, VMC_BONE_POS, "Head"),
+                (head_pose.root, VMC_ROOT_POS, "root"),
+            ] {
+                if !on {
+                    continue;
+                }
+                let mut args = vec![OscType::String(name.into())];
+                args.extend([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0].map(OscType::Float));
+                messages.push(msg(addr, args));
                 roles.push(3);
             }
             messages.push(msg(VMC_BLEND_APPLY, vec![]));
@@ -153,12 +170,12 @@ impl Encoder {
         }
         let mut slots = Vec::new();
         let mut time_slot = (0, 0);
-        let mut head_slot = None;
+        let mut head_slots = Vec::new();
         for (r, p) in roles.iter().zip(&positions) {
             match r {
                 0 | 4 => slots.push(*p),
                 2 => time_slot = *p,
-                3 => head_slot = Some(*p),
+                3 => head_slots.push(*p),
                 _ => {}
             }
         }
@@ -171,12 +188,11 @@ impl Encoder {
         Encoder {
             vmc,
             bundle,
-            head_pose,
             names: names.to_vec(),
             packets,
             slots,
             time_slot,
-            head_slot,
+            head_slots,
             names_packet: msg("/expressd/names", names_args),
             bufs,
         }
@@ -227,10 +243,13 @@ impl Encoder {
             if let Some(m) = self.message(ts) {
                 m.args[0] = OscType::Float(f.time_s);
             }
-            if let (true, Some(hs), Some(h)) = (self.head_pose, self.head_slot, f.head) {
-                if let Some(m) = self.message(hs) {
-                    for (i, v) in h.iter().enumerate() {
-                        m.args[1 + i] = OscType::Float(*v);
+            if let Some(h) = f.head {
+                for k in 0..self.head_slots.len() {
+                    let hs = self.head_slots[k];
+                    if let Some(m) = self.message(hs) {
+                        for (i, v) in h.iter().enumerate() {
+                            m.args[1 + i] = OscType::Float(*v);
+                        }
                     }
                 }
             }

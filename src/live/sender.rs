@@ -69,7 +69,10 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
                     &o.names,
                     p == Profile::Vmc,
                     o.cfg.bundle,
-                    o.cfg.head_pose,
+                    super::osc::HeadPose {
+                        bone: o.cfg.head_pose,
+                        root: o.cfg.root_pose,
+                    },
                     o.cfg.max_datagram,
                 )),
             },
