@@ -443,6 +443,7 @@ pub async fn serve(
                     start,
                     token: cfg.monitor.token.clone(),
                     stop: stop_rx.clone(),
+                    feed: Default::default(),
                 });
                 let mut stop = stop_rx.clone();
                 Some(tokio::spawn(async move {

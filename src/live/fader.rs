@@ -166,46 +166,23 @@ pub(crate) fn run(
     stats: Arc<super::stats::Stats>,
     stop: Arc<AtomicBool>,
 ) {
-    let mut backoff = Duration::from_millis(250);
-    let mut said_missing = false;
+    let mut device = super::surface::Device::new(
+        "fader",
+        &cfg.device,
+        "the last value",
+        &stats.fader_state,
+        &stop,
+    );
     let mut smoother = Smoother::new(cfg.deadband);
     let mut unknown: Vec<String> = Vec::new();
-    while !stop.load(Ordering::Relaxed) {
-        stats
-            .fader_state
-            .store(super::stats::SURFACE_WAITING, Ordering::Relaxed);
-        let port = serialport::new(cfg.device.as_str(), cfg.baud)
+    let open = || {
+        serialport::new(cfg.device.as_str(), cfg.baud)
             .timeout(Duration::from_millis(100))
             .dtr_on_open(false)
-            .open();
-        let mut port = match port {
-            Ok(p) => p,
-            Err(e) => {
-                if !said_missing {
-                    tracing::info!(
-                        "fader {}: {e}; holding the last value, retrying (said once)",
-                        cfg.device
-                    );
-                    said_missing = true;
-                }
-                sleep_unless(&stop, backoff);
-                backoff = (backoff * 2).min(Duration::from_secs(5));
-                continue;
-            }
-        };
-        tracing::warn!(
-            "fader {} {} (its lines count from {SETTLE_S} s on)",
-            cfg.device,
-            if said_missing {
-                "is back, open"
-            } else {
-                "open"
-            }
-        );
-        backoff = Duration::from_millis(250);
-        stats
-            .fader_state
-            .store(super::stats::SURFACE_OPEN, Ordering::Relaxed);
+            .open()
+    };
+    let settle = format!(" (its lines count from {SETTLE_S} s on)");
+    while let Some(mut port) = device.open(open, &settle) {
         let opened = Instant::now();
         let mut line = Vec::with_capacity(128);
         let mut buf = [0u8; 256];
@@ -263,11 +240,7 @@ pub(crate) fn run(
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut => {}
                 Err(e) => {
-                    tracing::warn!(
-                        "fader {} unplugged ({e}); holding the last value, reopening",
-                        cfg.device
-                    );
-                    said_missing = true;
+                    device.unplugged(e);
                     break;
                 }
             }
@@ -277,13 +250,6 @@ pub(crate) fn run(
 
 /// Longest a read waits before the thread looks at `stop` again.
 const READ_WAIT: Duration = Duration::from_millis(100);
-
-fn sleep_unless(stop: &AtomicBool, d: Duration) {
-    let end = Instant::now() + d;
-    while Instant::now() < end && !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(20));
-    }
-}
 
 #[cfg(test)]
 mod tests {

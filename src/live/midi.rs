@@ -13,7 +13,6 @@ use super::stats::Stats;
 use crate::error::ParseError;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
 
 /// A channel message that can move something.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -353,46 +352,22 @@ pub(crate) fn run(
     stop: Arc<AtomicBool>,
 ) {
     use std::os::unix::fs::OpenOptionsExt;
-    let mut backoff = Duration::from_millis(250);
-    let mut said_missing = false;
+    let mut device = super::surface::Device::new(
+        "midi",
+        &cfg.device,
+        "the last values",
+        &stats.midi_state,
+        &stop,
+    );
     let mut takeover: Vec<Takeover> = vec![Takeover::default(); cfg.map.len()];
     let mut said = super::reject::Once::new();
-    while !stop.load(Ordering::Relaxed) {
-        stats
-            .midi_state
-            .store(super::stats::SURFACE_WAITING, Ordering::Relaxed);
-        let opened = std::fs::OpenOptions::new()
+    let open = || {
+        std::fs::OpenOptions::new()
             .read(true)
             .custom_flags(libc::O_NONBLOCK | libc::O_NOCTTY)
-            .open(&cfg.device);
-        let mut dev = match opened {
-            Ok(d) => d,
-            Err(e) => {
-                if !said_missing {
-                    tracing::info!(
-                        "midi {}: {e}; holding the last values, retrying (said once)",
-                        cfg.device
-                    );
-                    said_missing = true;
-                }
-                sleep_unless(&stop, backoff);
-                backoff = (backoff * 2).min(Duration::from_secs(5));
-                continue;
-            }
-        };
-        tracing::warn!(
-            "midi {} {}",
-            cfg.device,
-            if said_missing {
-                "is back, open"
-            } else {
-                "open"
-            }
-        );
-        backoff = Duration::from_millis(250);
-        stats
-            .midi_state
-            .store(super::stats::SURFACE_OPEN, Ordering::Relaxed);
+            .open(&cfg.device)
+    };
+    while let Some(mut dev) = device.open(open, "") {
         let mut parser = Parser::new();
         let mut stray_seen = 0;
         let mut buf = [0u8; 256];
@@ -416,11 +391,7 @@ pub(crate) fn run(
             let got = std::io::Read::read(&mut dev, &mut buf);
             let n = match got {
                 Ok(0) => {
-                    tracing::warn!(
-                        "midi {} unplugged (end of stream); holding the last values, reopening",
-                        cfg.device
-                    );
-                    said_missing = true;
+                    device.unplugged("end of stream");
                     break;
                 }
                 Ok(n) => n,
@@ -431,11 +402,7 @@ pub(crate) fn run(
                     continue
                 }
                 Err(e) => {
-                    tracing::warn!(
-                        "midi {} unplugged ({e}); holding the last values, reopening",
-                        cfg.device
-                    );
-                    said_missing = true;
+                    device.unplugged(e);
                     break;
                 }
             };
@@ -496,13 +463,6 @@ pub(crate) fn run(
                 stray_seen = parser.stray;
             }
         }
-    }
-}
-
-fn sleep_unless(stop: &AtomicBool, d: Duration) {
-    let end = Instant::now() + d;
-    while Instant::now() < end && !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(20));
     }
 }
 

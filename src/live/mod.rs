@@ -37,6 +37,7 @@ mod sender;
 mod sequence;
 pub mod stats;
 mod status;
+mod surface;
 pub mod vicon;
 pub mod vicon_server;
 pub mod weights_record;

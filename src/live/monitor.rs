@@ -13,7 +13,7 @@ use super::control::{self, Controls};
 use super::osc::Control;
 use super::reject::Reject;
 use super::stats::{self, Stats, BINS};
-use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -35,6 +35,20 @@ pub(crate) struct Monitor {
     pub token: Option<String>,
     /// Becomes true when the daemon stops (the page's sessions close then).
     pub stop: tokio::sync::watch::Receiver<bool>,
+    /// The page's frames, built once for every page that watches ([`feed_loop`]).
+    pub feed: Feed,
+}
+
+/// The newest frame of the page's data, shared by every `/ws` session.
+#[derive(Clone)]
+pub(crate) struct Feed(Arc<tokio::sync::watch::Sender<Utf8Bytes>>);
+
+impl Default for Feed {
+    fn default() -> Self {
+        Feed(Arc::new(tokio::sync::watch::Sender::new(
+            Utf8Bytes::from_static(""),
+        )))
+    }
 }
 
 /// The page (HTML, CSS and JavaScript in one file).
@@ -43,8 +57,9 @@ const PAGE: &str = include_str!("monitor.html");
 /// How often `/ws` sends a frame (30 Hz).
 const WS_EVERY: Duration = Duration::from_millis(33);
 
-/// The router.
+/// The router (and the task that builds the page's frames while a page watches).
 pub(crate) fn router(m: Monitor) -> axum::Router {
+    tokio::spawn(feed_loop(m.clone()));
     axum::Router::new()
         .route("/", get(page))
         .route("/ws", get(ws))
@@ -599,15 +614,42 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
     })
 }
 
-/// One page's WebSocket: the layout, then a frame every [`WS_EVERY`] (a slow page misses
-/// frames, and nothing else waits for it), and the page's controls, each answered.
-async fn session(m: Monitor, mut sock: WebSocket) {
+/// Builds a frame of the page's data every [`WS_EVERY`] while any page watches (once for
+/// all of them), until the daemon stops.
+async fn feed_loop(m: Monitor) {
     let mut stop = m.stop.clone();
     let mut roster_rx = m.roster.clone();
-    let mut roster = roster_rx.borrow_and_update().clone();
     let mut window = Window::new();
     let mut tick = tokio::time::interval(WS_EVERY);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        tokio::select! {
+            _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
+            _ = tick.tick() => {
+                if m.feed.0.receiver_count() == 0 {
+                    continue;
+                }
+                if roster_rx.has_changed().unwrap_or(false) {
+                    roster_rx.borrow_and_update();
+                    window = Window::new();
+                }
+                let roster = roster_rx.borrow().clone();
+                let f = frame_json(&m, &roster, &mut window).to_string();
+                m.feed.0.send_replace(f.into());
+            }
+        }
+    }
+}
+
+/// One page's WebSocket: the layout (again whenever the actors change), then each frame the
+/// feed builds (a slow page misses frames, and nothing else waits for it), and the page's
+/// controls, each answered.
+async fn session(m: Monitor, mut sock: WebSocket) {
+    let mut stop = m.stop.clone();
+    let mut roster_rx = m.roster.clone();
+    let roster = roster_rx.borrow_and_update().clone();
+    let mut feed = m.feed.0.subscribe();
+    feed.mark_unchanged();
     if sock
         .send(Message::Text(layout_json(&roster).to_string().into()))
         .await
@@ -618,18 +660,20 @@ async fn session(m: Monitor, mut sock: WebSocket) {
     loop {
         tokio::select! {
             _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
-            _ = tick.tick() => {
-                let mut msgs = Vec::with_capacity(2);
-                if roster_rx.has_changed().unwrap_or(false) {
-                    roster = roster_rx.borrow_and_update().clone();
-                    window = Window::new();
-                    msgs.push(layout_json(&roster).to_string());
+            changed = feed.changed() => {
+                if changed.is_err() {
+                    break;
                 }
-                msgs.push(frame_json(&m, &roster, &mut window).to_string());
-                for t in msgs {
-                    if sock.send(Message::Text(t.into())).await.is_err() {
+                if roster_rx.has_changed().unwrap_or(false) {
+                    let roster = roster_rx.borrow_and_update().clone();
+                    let layout = layout_json(&roster).to_string();
+                    if sock.send(Message::Text(layout.into())).await.is_err() {
                         return;
                     }
+                }
+                let f = feed.borrow_and_update().clone();
+                if sock.send(Message::Text(f)).await.is_err() {
+                    return;
                 }
             }
             got = sock.recv() => match got {
