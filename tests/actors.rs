@@ -664,3 +664,84 @@ fn a_named_fader_line_moves_its_actor_only() {
     .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
     d.stop();
 }
+
+#[test]
+fn an_actor_removed_on_sighup_keeps_its_last_state() {
+    // Bob's intensity is set, and bob is removed by a reload well inside the second the state
+    // writer waits between writes: his file holds the value he had when he left. Twice: the
+    // second time he comes back (restored from that file), is set again and removed again.
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    let both = [
+        actor("ana", 1, "happy", 0.5, 9),
+        actor("bob", 2, "angry", 0.2, 9),
+    ];
+    let text = |actors: &[String]| {
+        format!(
+            "{}[monitor]\nlisten = \"127.0.0.1:0\"\n[state]\ndir = {:?}\n",
+            config(a, 1, actors),
+            state.to_str().unwrap()
+        )
+    };
+    let mut d = Served::start_text(&text(&both), &[]);
+    let ctl = control_addr(&d);
+    let mon = common::monitor_addr(&mut d);
+    let bob_file = state.join("bob.json");
+    for (round, value) in [(1, 0.77f32), (2, 0.31)] {
+        if round == 2 {
+            // Bob comes back, restored from what he had when he left.
+            std::fs::write(&d.config, text(&both)).unwrap();
+            d.drain();
+            d.signal("HUP");
+            let l = d
+                .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+                .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+            assert!(l.contains("actor bob added"), "{l}");
+            d.wait_line(
+                |l| l.starts_with("expressd: actor bob ") && l.ends_with("angry 0.77"),
+                Duration::from_secs(5),
+            )
+            .unwrap_or_else(|| panic!("bob was not restored: {}", d.log.join("\n")));
+        }
+        send_control(
+            ctl,
+            "/expressd/bob/intensity",
+            vec![rosc::OscType::Float(value)],
+        );
+        // The moment the daemon shows it (the synthesis thread has it), bob goes.
+        let t0 = Instant::now();
+        loop {
+            let (_, body) = common::http(mon, "GET", "/api/status", "", "");
+            let v: serde_json::Value = serde_json::from_str(&body).unwrap();
+            let bob = v["actors"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|x| x["name"] == "bob");
+            if bob.and_then(|b| b["intensity"].as_f64()) == Some(value as f64) {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(3),
+                "bob never read {value}: {v}"
+            );
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::fs::write(&d.config, text(&both[..1])).unwrap();
+        d.drain();
+        d.signal("HUP");
+        let l = d
+            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+            .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+        assert!(l.contains("actor bob removed"), "{l}");
+        let saved: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&bob_file).unwrap()).unwrap();
+        assert_eq!(
+            saved["mix"]["angry"].as_f64().map(|x| x as f32),
+            Some(value),
+            "round {round}: bob's file: {saved}"
+        );
+    }
+    d.stop();
+}

@@ -223,7 +223,10 @@ impl Stage {
         }
     }
 
-    fn remove(&mut self, v: &ActorView) {
+    /// Removes an actor, writing its state first if it changed since the last write (the
+    /// writer waits a second between writes; what changed in it is not lost).
+    fn remove(&mut self, v: &Arc<ActorView>) {
+        self.writer.write_changed(std::slice::from_ref(v));
         self.controls.change(v.thread, Change::Remove(v.slot));
     }
 
