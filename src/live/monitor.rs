@@ -553,34 +553,48 @@ fn round(x: f32, places: i32) -> serde_json::Value {
 }
 
 /// One frame of the page's data.
-fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
+fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> String {
     w.update(r);
     let s = &m.stats;
     let n = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
     let bits = |a: &std::sync::atomic::AtomicU32| f32::from_bits(a.load(Ordering::Relaxed));
-    let actors: Vec<serde_json::Value> = r
+    let actors: Vec<String> = r
         .iter()
         .enumerate()
         .map(|(k, v)| {
             let st = &v.stats;
             let (e, mix) = st.mix(v.emotions.len());
-            let markers: Vec<serde_json::Value> = st
-                .scope_markers
-                .chunks_exact(3)
-                .map(|p| {
-                    let (x, y, z) = (bits(&p[0]), bits(&p[1]), bits(&p[2]));
-                    if x.is_finite() && y.is_finite() && z.is_finite() {
-                        serde_json::json!([round(x, 1), round(y, 1), round(z, 1)])
-                    } else {
-                        serde_json::Value::Null
+            // The two long arrays are written as text (most of a frame; a tree of values for
+            // them cost several times as much).
+            let mut markers = String::with_capacity(st.scope_markers.len() * 8 + 2);
+            markers.push('[');
+            for (k, p) in st.scope_markers.chunks_exact(3).enumerate() {
+                if k > 0 {
+                    markers.push(',');
+                }
+                let (x, y, z) = (bits(&p[0]), bits(&p[1]), bits(&p[2]));
+                if x.is_finite() && y.is_finite() && z.is_finite() {
+                    let _ = write!(markers, "[{x:.1},{y:.1},{z:.1}]");
+                } else {
+                    markers.push_str("null");
+                }
+            }
+            markers.push(']');
+            let mut weights = String::with_capacity(v.shapes.len() * 6 + 2);
+            weights.push('[');
+            let n_shapes = v.shapes.len().min(st.scope_weights.len());
+            for (k, a) in st.scope_weights[..n_shapes].iter().enumerate() {
+                if k > 0 {
+                    weights.push(',');
+                }
+                match bits(a) {
+                    w if w.is_finite() => {
+                        let _ = write!(weights, "{w:.3}");
                     }
-                })
-                .collect();
-            let weights: Vec<serde_json::Value> = st.scope_weights
-                [..v.shapes.len().min(st.scope_weights.len())]
-                .iter()
-                .map(|a| round(bits(a), 3))
-                .collect();
+                    _ => weights.push_str("null"),
+                }
+            }
+            weights.push(']');
             let mut o = actor_counters(v);
             o.insert("emotion".into(), v.emotions.get(e).cloned().into());
             o.insert("intensity".into(), mix.get(e).map(|x| round(*x, 3)).into());
@@ -589,12 +603,14 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
                 mix.iter().map(|x| round(*x, 3)).collect::<Vec<_>>().into(),
             );
             o.insert("latency_ms".into(), w.p.get(k).cloned().unwrap_or_default());
-            o.insert("markers".into(), markers.into());
-            o.insert("weights".into(), weights.into());
-            serde_json::Value::Object(o)
+            // The object as text, then the arrays as written, before its closing brace.
+            let mut t = serde_json::Value::Object(o).to_string();
+            t.pop();
+            let _ = write!(t, ",\"markers\":{markers},\"weights\":{weights}}}");
+            t
         })
         .collect();
-    serde_json::json!({
+    let mut f = serde_json::json!({
         "type": "frame",
         "uptime_s": m.start.elapsed().as_secs_f64(),
         "frames_in": n(&s.frames_in),
@@ -610,8 +626,11 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> serde_json::Value {
         "sent_late": n(&s.sent_late),
         "send_errors": n(&s.send_errors),
         "surfaces": surfaces(s),
-        "actors": actors,
     })
+    .to_string();
+    f.pop();
+    let _ = write!(f, ",\"actors\":[{}]}}", actors.join(","));
+    f
 }
 
 /// Builds a frame of the page's data every [`WS_EVERY`] while any page watches (once for
@@ -634,7 +653,7 @@ async fn feed_loop(m: Monitor) {
                     window = Window::new();
                 }
                 let roster = roster_rx.borrow().clone();
-                let f = frame_json(&m, &roster, &mut window).to_string();
+                let f = frame_json(&m, &roster, &mut window);
                 m.feed.0.send_replace(f.into());
             }
         }
