@@ -302,3 +302,62 @@ fn malformed_tables_are_refused_at_check_naming_the_line() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn the_shared_output_response_changes_on_every_sighup() {
+    // `[[output.response]]` pins jawOpen to 0.5; a reload pins it to 0.25; another takes the
+    // table away and jawOpen moves with the speech again. Each reload is said (not as needing a
+    // restart), and the frames after it carry the new response.
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let port = osc.local_addr().unwrap().port();
+    let text = |pin: Option<f64>| {
+        let mut t = common::stage_config(a, port, 0.0, &[]);
+        if let Some(v) = pin {
+            t +=
+                &format!("\n[[output.response]]\nshapes = \"jawOpen\"\nmin = {v:?}\nmax = {v:?}\n");
+        }
+        t
+    };
+    let jaw = a.shape("jawOpen");
+    let shapes = a.shapes.len();
+    let mut d = Served::start_text(&text(Some(0.5)), &[]);
+    let _replay = d.replay_loop(&a.take);
+    let frames = |osc: &UdpSocket| {
+        // Past the frames already on their way, then a second of them.
+        let _ = common::collect_vmc(osc, Instant::now() + Duration::from_millis(150), shapes);
+        let f = common::collect_vmc(osc, Instant::now() + Duration::from_secs(1), shapes);
+        assert!(f.len() > 40, "{} frames", f.len());
+        f.iter().map(|w| w[jaw]).collect::<Vec<f32>>()
+    };
+    let t0 = Instant::now();
+    while common::collect_vmc(&osc, Instant::now() + Duration::from_millis(50), shapes).is_empty() {
+        assert!(t0.elapsed() < Duration::from_secs(10), "no VMC output");
+    }
+    assert!(frames(&osc).iter().all(|&v| v == 0.5));
+    for (k, pin) in [Some(0.25), None, Some(0.5)].into_iter().enumerate() {
+        std::fs::write(&d.config, text(pin)).unwrap();
+        d.drain();
+        d.signal("HUP");
+        let l = d
+            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(5))
+            .unwrap_or_else(|| panic!("SIGHUP {} not said: {}", k + 1, d.log.join("\n")));
+        assert!(l.contains("outputs"), "SIGHUP {}: {l}", k + 1);
+        let jaws = frames(&osc);
+        match pin {
+            Some(v) => assert!(
+                jaws.iter().all(|&j| j == v as f32),
+                "SIGHUP {}: jawOpen not {v}: {jaws:?}",
+                k + 1
+            ),
+            None => {
+                let (lo, hi) = jaws
+                    .iter()
+                    .fold((f32::MAX, f32::MIN), |(l, h), &j| (l.min(j), h.max(j)));
+                assert!(hi - lo > 0.05, "jawOpen does not move: {lo}..{hi}");
+            }
+        }
+    }
+    let log = d.stop();
+    assert!(!log.contains("needs a restart"), "{log}");
+}

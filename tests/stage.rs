@@ -270,7 +270,7 @@ fn every_sighup_reloads_and_systemd_hears_each_state() {
             0.1,
             &[
                 ("expression", &format!("emotion = \"{emotion}\"")),
-                ("output", &format!("rate_hz = {rate:?}")),
+                ("resample", &format!("hold_ms = {rate:?}")),
             ],
         )
     };
@@ -309,7 +309,7 @@ fn every_sighup_reloads_and_systemd_hears_each_state() {
             let restart = d
                 .wait_line(|l| l.contains("needs a restart"), Duration::from_secs(1))
                 .expect("the key that needs a restart is named");
-            assert!(restart.contains("output.rate_hz"), "{restart}");
+            assert!(restart.contains("resample.hold_ms"), "{restart}");
         }
         // The status line shows the new emotion.
         let seen = d

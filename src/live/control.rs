@@ -231,7 +231,8 @@ impl Stage {
     }
 
     /// SIGHUP: re-read the configuration and apply what can change live (each actor's
-    /// expression and intensity, outputs and targets; actors added, removed, or replaced when
+    /// expression and intensity, its outputs and the shared `[output]`: targets, profile,
+    /// rate, names, response and filters; actors added, removed, or replaced when
     /// their stream, rig, model or calibration file changed); every other key that changed is
     /// named in one line as needing a restart (and is named again on the next reload while it
     /// differs). A bad file keeps the running configuration. Every SIGHUP does this, and says
@@ -261,7 +262,9 @@ impl Stage {
         let mut next = self.running.clone();
         next.expression.emotion = c.expression.emotion.clone();
         next.expression.intensity = c.expression.intensity;
-        next.output.targets = c.output.targets.clone();
+        // The shared output (targets, profile, rate, names, response, filters, ...): each
+        // actor's outputs are made again from it below, and the sender takes them.
+        next.output = c.output.clone();
         next.rig = c.rig.clone();
         next.model = c.model.clone();
         next.actors = c.actors.clone();
@@ -328,7 +331,16 @@ impl Stage {
                     .iter()
                     .flat_map(|o| o.cfg.targets.iter().map(|t| t.to_string()))
                     .collect();
-                applied.push(format!("{who}targets {}", targets.join(", ")));
+                let same_targets = outputs.len() == v.outputs.len()
+                    && outputs
+                        .iter()
+                        .zip(&v.outputs)
+                        .all(|(a, b)| a.cfg.targets == b.cfg.targets);
+                applied.push(if same_targets {
+                    format!("{who}outputs (targets {})", targets.join(", "))
+                } else {
+                    format!("{who}targets {}", targets.join(", "))
+                });
             }
             let mut cfg = a.clone();
             if !v.emotions.contains(&cfg.expression) {
