@@ -19,6 +19,8 @@ fn config(a: &StageAssets, monitor: &str) -> String {
 
 #[test]
 fn metrics_parse_with_prometheus_and_status_fits_its_schema() {
+    // One at a time: the browser test beside them takes most of the machine.
+    let _one = common::serial();
     let a = StageAssets::get();
     let mut d = Served::start_text(&config(a, "listen = \"127.0.0.1:0\""), &[]);
     let at = monitor_addr(&mut d);
@@ -126,6 +128,8 @@ print(int(frames[0]), status["actors"][0]["frames_in"])
 
 #[test]
 fn a_monitor_other_machines_reach_needs_a_token() {
+    // One at a time: the browser test beside them takes most of the machine.
+    let _one = common::serial();
     let a = StageAssets::get();
     // Without a token: refused at --check and at start.
     let dir = tempfile::tempdir().unwrap();
@@ -182,6 +186,8 @@ fn a_monitor_other_machines_reach_needs_a_token() {
 
 #[test]
 fn a_monitor_address_in_use_is_said_and_the_daemon_runs_without_it() {
+    // One at a time: the browser test beside them takes most of the machine.
+    let _one = common::serial();
     let a = StageAssets::get();
     let mut first = Served::start_text(&config(a, "listen = \"127.0.0.1:0\""), &[]);
     let taken = monitor_addr(&mut first);
@@ -211,6 +217,8 @@ fn a_monitor_address_in_use_is_said_and_the_daemon_runs_without_it() {
 
 #[test]
 fn the_page_and_its_stream_carry_what_the_daemon_does() {
+    // One at a time: the browser test beside them takes most of the machine.
+    let _one = common::serial();
     let a = StageAssets::get();
     let mut d = Served::start_text(&config(a, "listen = \"127.0.0.1:0\""), &[]);
     let at = monitor_addr(&mut d);
@@ -306,6 +314,8 @@ fn the_page_and_its_stream_carry_what_the_daemon_does() {
 
 #[test]
 fn the_page_and_its_stream_need_the_token_off_loopback() {
+    // One at a time: the browser test beside them takes most of the machine.
+    let _one = common::serial();
     let a = StageAssets::get();
     let mut d = Served::start_text(
         &config(a, "listen = \"0.0.0.0:0\"\ntoken = \"s3cret\""),

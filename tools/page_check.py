@@ -8,6 +8,8 @@ in Debian's headless Chromium (driven over the DevTools protocol), and checks th
 - moving the intensity slider (a mouse click on it, one value at a time) sets the daemon's
   intensity (read back from /api/status) and changes the weights it sends over OSC,
 - the emotion buttons and calibrate act as OSC control does,
+- off loopback the page is refused without the token and, opened with `?token=`, passes it on
+  to its WebSocket,
 - the page asks for nothing but the daemon's own address (a request log of every request
   and WebSocket the page makes), with name resolution cut off.
 
@@ -220,13 +222,17 @@ def main():
         # Until a control is moved, the slider follows the demo's own moving intensity.
         follow = []
         for _ in range(3):
-            want = status(mon)["actors"][0]["intensity"]
-            time.sleep(0.2)
+            # The slider shows a frame at most a few tens of ms old: between the daemon's
+            # intensity just before and just after it is read (the sweep moves up to 0.3/s).
+            before = status(mon)["actors"][0]["intensity"]
+            time.sleep(0.1)
             got = float(cdp.js("document.querySelector('input[data-control=intensity]').value"))
-            follow.append((want, got))
+            after = status(mon)["actors"][0]["intensity"]
+            follow.append((before, got, after))
             time.sleep(0.8)
-        if len({g for _, g in follow}) < 2 or any(abs(w - g) > 0.05 for w, g in follow):
-            fail(f"the slider does not follow the daemon's intensity (daemon, slider): {follow}")
+        if len({g for _, g, _ in follow}) < 2 or any(
+                not min(b, a) - 0.03 <= g <= max(b, a) + 0.03 for b, g, a in follow):
+            fail(f"the slider does not follow the daemon's intensity (daemon before, slider, daemon after): {follow}")
         readings = []
         for frac in (0.0, 0.9, 0.3, 1.0, 0.0):
             v = click(frac)
@@ -271,9 +277,38 @@ def main():
         wait_for("the page to say calibrated", lambda: "· calibrated" in cdp.js("document.querySelector('section.actor h2').textContent"), 5)
 
 
-        # Nothing but the daemon's own address.
+        # A monitor other machines reach: the page needs the token, and passes it on to /ws.
+        tok_port = free_port(socket.SOCK_STREAM)
+        cfg = os.path.join(work, "token.toml")
+        with open(cfg, "w") as f:
+            f.write('[input]\nbind = "127.0.0.1:0"\n[control]\nlisten = ""\n'
+                    f'[output]\ntargets = ["127.0.0.1:{osc_port}"]\n[log]\nstatus_interval_s = 0.0\n'
+                    f'[state]\nkeep = false\n[monitor]\nlisten = "0.0.0.0:{tok_port}"\ntoken = "s3cret"\n')
+        tok_log = open(os.path.join(work, "token_daemon.log"), "w+")
+        tokened = subprocess.Popen([binary, "serve", "--config", cfg], stderr=tok_log, stdout=subprocess.DEVNULL)
+        try:
+            def tok_said(s):
+                tok_log.flush()
+                with open(tok_log.name) as f:
+                    return s in f.read()
+            wait_for("the tokened daemon's monitor", lambda: tok_said(f":{tok_port}/"), 60)
+            tok = f"127.0.0.1:{tok_port}"
+            cdp.call("Page.navigate", url=f"http://{tok}/")
+            wait_for("the refusal without the token",
+                     lambda: "bearer token" in (cdp.js("document.body ? document.body.innerText : ''") or ""))
+            cdp.call("Page.navigate", url=f"http://{tok}/?token=s3cret")
+            wait_for("the tokened page to go live over /ws",
+                     lambda: cdp.js("document.getElementById('conn') && document.getElementById('conn').textContent") == "live"
+                     and cdp.js("document.querySelectorAll('.bar').length") == 52)
+        finally:
+            tokened.terminate()
+            tokened.wait(20)
+        if not any(u.startswith(f"ws://{tok}/ws?token=s3cret") for u in cdp.requests()):
+            fail("the tokened page did not open /ws with its token")
+
+        # Nothing but the daemon's own address (the two daemons').
         reqs = cdp.requests()
-        own = (f"http://{mon}/", f"ws://{mon}/")
+        own = (f"http://{mon}/", f"ws://{mon}/", f"http://{tok}/", f"ws://{tok}/")
         other = [u for u in reqs if not u.startswith(own) and not u.startswith("data:")]
         if other:
             fail(f"the page asked for addresses other than the daemon's: {other}")
@@ -281,7 +316,7 @@ def main():
             fail(f"no WebSocket to the daemon in the request log: {reqs}")
         print(f"page_check: {len(names)} bars named as the VMC output; bars and markers moved in a second "
               f"({seen}; a missing marker drawn in {hollow[0]} red pixels: {hollow[1]}); slider {', '.join(f'{v:.2f} -> smile {s:.3f}' for v, s in readings)}; emotion buttons and "
-              f"calibrate acted; {len(reqs)} requests, all to {mon}")
+              f"calibrate acted; off loopback the page needs ?token= and passes it to /ws; {len(reqs)} requests, all to {mon} or {tok}")
     finally:
         if browser:
             browser.terminate()
