@@ -126,6 +126,13 @@ def wait_for(what, f, seconds=15):
     fail(f"timed out waiting for {what}")
 
 
+def log_has(log, s):
+    """Whether a daemon's log file (open for writing) holds `s` yet."""
+    log.flush()
+    with open(log.name) as f:
+        return s in f.read()
+
+
 def status(mon):
     with urllib.request.urlopen(f"http://{mon}/api/status", timeout=5) as r:
         return json.load(r)
@@ -152,10 +159,7 @@ def main():
     profile = os.path.join(work, "chromium-profile")
     browser = None
     try:
-        def said(s):
-            log.flush()
-            with open(log.name) as f:
-                return s in f.read()
+        said = lambda s: log_has(log, s)
         wait_for("the demo's monitor line", lambda: said(f"monitor on http://{mon}/"), 60)
         wait_for("OSC frames from the demo", lambda: len(osc.frames) > 30, 30)
         browser = subprocess.Popen([
@@ -287,11 +291,7 @@ def main():
         tok_log = open(os.path.join(work, "token_daemon.log"), "w+")
         tokened = subprocess.Popen([binary, "serve", "--config", cfg], stderr=tok_log, stdout=subprocess.DEVNULL)
         try:
-            def tok_said(s):
-                tok_log.flush()
-                with open(tok_log.name) as f:
-                    return s in f.read()
-            wait_for("the tokened daemon's monitor", lambda: tok_said(f":{tok_port}/"), 60)
+            wait_for("the tokened daemon's monitor", lambda: log_has(tok_log, f":{tok_port}/"), 60)
             tok = f"127.0.0.1:{tok_port}"
             cdp.call("Page.navigate", url=f"http://{tok}/")
             wait_for("the refusal without the token",

@@ -71,17 +71,7 @@ pub fn livelinkface_header() -> String {
             crate::rig::naming::Preset::Unreal,
         ));
     }
-    for a in [
-        "HeadYaw",
-        "HeadPitch",
-        "HeadRoll",
-        "LeftEyeYaw",
-        "LeftEyePitch",
-        "LeftEyeRoll",
-        "RightEyeYaw",
-        "RightEyePitch",
-        "RightEyeRoll",
-    ] {
+    for a in ANGLES {
         h.push(',');
         h.push_str(a);
     }
