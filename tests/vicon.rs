@@ -337,6 +337,7 @@ mod passive {
                 take.frame(f),
                 statics,
                 None,
+                None,
             );
             s.send_to(&p, &dest).unwrap();
             std::thread::sleep(Duration::from_micros(2500));

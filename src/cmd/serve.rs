@@ -62,9 +62,18 @@ pub fn run(a: Args) -> expressd::Result<Report> {
     } else {
         "- (no input frame reached the output)".to_string()
     };
+    let age = if s.capture_ms.0.is_finite() {
+        format!("p50 {:.2} p99 {:.2} ms", s.capture_ms.0, s.capture_ms.1)
+    } else {
+        "- (receive-based only)".to_string()
+    };
+    let delay = match s.actors.as_slice() {
+        [one] => format!("; delay {:.2} ms", one.delay_ms),
+        _ => String::new(),
+    };
     report.err.push(format!(
-        "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed{}, {} late, {}, {} restarts, {} send errors, {} ticks skipped, {} sent over 2 ms late; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us); latency beyond delay {latency}",
-        s.frames_in, s.frames_out, s.ring_drops, s.bad, s.bad_causes, s.late, s.ignored, s.restarts, s.send_errors, s.skipped_ticks, s.sent_late, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
+        "expressd: stopped: {} frames in, {} out, {} dropped, {} malformed{}, {} late, {} reordered, {} duplicates, {} held, {}, {} restarts, {} clock steps, {} reconnects, {} send errors, {} ticks skipped, {} sent over 2 ms late; synth per tick CPU p50 {:.1} p99 {:.1} us (wall p50 {:.1} p99 {:.1} us); latency beyond delay {latency}; capture to send {age}{delay}",
+        s.frames_in, s.frames_out, s.ring_drops, s.bad, s.bad_causes, s.late, s.reordered, s.duplicates, s.held, s.ignored, s.restarts, s.clock_steps, s.reconnects, s.send_errors, s.skipped_ticks, s.sent_late, s.synth_cpu_us.0, s.synth_cpu_us.1, s.synth_us.0, s.synth_us.1,
     ));
     if let Some((n, dropped, errors)) = s.recorded {
         report.err.push(format!(
@@ -74,8 +83,8 @@ pub fn run(a: Args) -> expressd::Result<Report> {
     if s.actors.len() > 1 {
         for a in &s.actors {
             report.err.push(format!(
-                "expressd: actor {}: {} frames in, {} out, {} dropped, {} late; latency beyond delay p50 {:.2} p99 {:.2} ms; expression {}",
-                a.name, a.frames_in, a.frames_out, a.drops, a.late, a.latency_ms.0, a.latency_ms.1, a.expression
+                "expressd: actor {}: {} frames in, {} out, {} dropped, {} late, {} held; latency beyond delay p50 {:.2} p99 {:.2} ms; delay {:.2} ms; expression {}",
+                a.name, a.frames_in, a.frames_out, a.drops, a.late, a.held, a.latency_ms.0, a.latency_ms.1, a.delay_ms, a.expression
             ));
         }
     }

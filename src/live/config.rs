@@ -345,14 +345,31 @@ impl Default for Input {
     }
 }
 
+/// How the resampler's delay is chosen (`resample.delay`).
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum DelayMode {
+    /// Always `delay_ms`.
+    Fixed,
+    /// The lateness of arrivals measured, plus one input period and a margin.
+    Auto,
+}
+
 /// `[resample]`
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct Resample {
     /// Synthesis rate, Hz (the paper's 120).
     pub rate_hz: f64,
-    /// Delay behind capture time, ms (absorbs network jitter).
+    /// `fixed`: resample `delay_ms` behind capture time; `auto`: follow the measured
+    /// lateness of arrivals within `[delay_min_ms, delay_max_ms]`.
+    pub delay: DelayMode,
+    /// Delay behind capture time, ms (absorbs network jitter), when `delay = "fixed"`.
     pub delay_ms: f64,
+    /// The smallest delay `auto` settles on, ms.
+    pub delay_min_ms: f64,
+    /// The largest delay `auto` grows to, ms (and where it starts).
+    pub delay_max_ms: f64,
     /// Longest marker gap bridged or held, ms.
     pub max_gap_ms: f64,
     /// A stalled stream is held this long, ms ...
@@ -365,7 +382,10 @@ impl Default for Resample {
     fn default() -> Self {
         Resample {
             rate_hz: 120.0,
+            delay: DelayMode::Fixed,
             delay_ms: 10.0,
+            delay_min_ms: 2.0,
+            delay_max_ms: 50.0,
             max_gap_ms: 100.0,
             hold_ms: 250.0,
             ease_ms: 500.0,
@@ -751,6 +771,8 @@ impl Config {
         }
         for (k, v) in [
             ("resample.delay_ms", r.delay_ms),
+            ("resample.delay_min_ms", r.delay_min_ms),
+            ("resample.delay_max_ms", r.delay_max_ms),
             ("resample.max_gap_ms", r.max_gap_ms),
             ("resample.hold_ms", r.hold_ms),
             ("resample.ease_ms", r.ease_ms),
@@ -758,6 +780,15 @@ impl Config {
             if !(v.is_finite() && v >= 0.0) {
                 return err(k, format!("{v} must be zero or more"));
             }
+        }
+        if r.delay_min_ms > r.delay_max_ms || r.delay_max_ms > 150.0 {
+            return err(
+                "resample.delay_max_ms",
+                format!(
+                    "{} must be at least delay_min_ms ({}) and at most 150",
+                    r.delay_max_ms, r.delay_min_ms
+                ),
+            );
         }
         if !(0.0..=1.0).contains(&self.expression.intensity) {
             return err(

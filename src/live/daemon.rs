@@ -72,8 +72,21 @@ pub struct Summary {
     /// The malformed datagrams' causes, as printed after their count (" (truncated 2,
     /// length 1)", or "" for none).
     pub bad_causes: String,
-    /// Late or duplicate frames.
+    /// Frames that came too late to be used.
     pub late: u64,
+    /// Frames that came out of order (and were used in their place when in time).
+    pub reordered: u64,
+    /// Frames that came twice.
+    pub duplicates: u64,
+    /// Output ticks sent from the newest frame held (the next had not come in time).
+    pub held: u64,
+    /// Steps of a sender's capture clock, followed.
+    pub clock_steps: u64,
+    /// Connections to a silent Vicon server closed and made again.
+    pub reconnects: u64,
+    /// Capture-to-send age, p50 and p99, milliseconds (NaN when the input's capture clock
+    /// cannot be compared with ours).
+    pub capture_ms: (f64, f64),
     /// Traffic counted and ignored, by cause (see [`Stats::ignored`]), as printed.
     pub ignored: String,
     /// New input sequences (a sender that started again).
@@ -200,8 +213,12 @@ pub struct ActorSummary {
     pub frames_in: u64,
     /// Frames sent for it.
     pub frames_out: u64,
-    /// Its late or duplicate frames.
+    /// Its frames that came too late to be used.
     pub late: u64,
+    /// Its output ticks sent from the newest frame held.
+    pub held: u64,
+    /// Its resampling delay at the end, milliseconds.
+    pub delay_ms: f64,
     /// Its frames dropped at the input ring.
     pub drops: u64,
     /// Its latency beyond the delay, p50 and p99, milliseconds.
@@ -369,14 +386,11 @@ pub async fn serve(
     // The OSC sender thread.
     let sender = {
         let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
-        let delay = cfg.resample.delay_ms * 1e-3;
         std::thread::Builder::new()
             .name("expressd-osc".into())
             .spawn(move || {
                 super::realtime::tight_timer_slack();
-                super::sender::send_loop(
-                    out_conss, rate_hz, delay, roster, stats, start, stop, rec_prod,
-                )
+                super::sender::send_loop(out_conss, rate_hz, roster, stats, start, stop, rec_prod)
             })
             .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
     };
@@ -566,10 +580,11 @@ pub async fn serve(
     }
     let roster = roster_rx.borrow().clone();
     stage.writer.write_changed(&roster);
-    let (syn, lat, cpu) = (
+    let (syn, lat, cpu, age) = (
         stats.synth.snapshot(),
         stats.latency.snapshot(),
         stats.synth_cpu.snapshot(),
+        stats.capture_age.snapshot(),
     );
     let p = |c: &[u64; super::stats::BINS], q: f64, scale: f64| {
         percentile(c, q).map_or(f64::NAN, |v| v / scale)
@@ -583,6 +598,8 @@ pub async fn serve(
                 frames_in: v.stats.frames_in.load(Ordering::Relaxed),
                 frames_out: v.stats.frames_out.load(Ordering::Relaxed),
                 late: v.stats.late.load(Ordering::Relaxed),
+                held: v.stats.held.load(Ordering::Relaxed),
+                delay_ms: v.stats.delay_us.load(Ordering::Relaxed) as f64 * 1e-3,
                 drops: v.stats.drop_input_ring.load(Ordering::Relaxed),
                 latency_ms: (p(&l, 0.5, 1e6), p(&l, 0.99, 1e6)),
                 expression: super::status::expression_text(v),
@@ -608,6 +625,12 @@ pub async fn serve(
         bad: stats.bad_total(),
         bad_causes: stats.bad_causes(),
         late: stats.late.load(Ordering::Relaxed),
+        reordered: stats.reordered.load(Ordering::Relaxed),
+        duplicates: stats.duplicates.load(Ordering::Relaxed),
+        held: stats.held.load(Ordering::Relaxed),
+        clock_steps: stats.clock_steps.load(Ordering::Relaxed),
+        reconnects: stats.reconnects.load(Ordering::Relaxed),
+        capture_ms: (p(&age, 0.5, 1e6), p(&age, 0.99, 1e6)),
         ignored: stats.ignored_text(),
         restarts: stats.restarts.load(Ordering::Relaxed),
         ring_drops: stats.drop_input_ring.load(Ordering::Relaxed)

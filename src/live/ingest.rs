@@ -30,12 +30,15 @@ pub(crate) enum Note {
     BeforeLabels,
     PartialRig,
     Restart(Restart),
+    ClockStep,
+    NoCaptureClock,
     NotInMap,
     NoRigMarker,
     NoSubjects,
     Unreachable,
     Gone,
     Silent,
+    Stalled,
     NotVicon,
     MissingTypes,
     Unclaimed,
@@ -196,6 +199,16 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
                 });
                 true
             }
+            Verdict::Reordered => {
+                self.stats.reordered.fetch_add(1, Ordering::Relaxed);
+                view.stats.reordered.fetch_add(1, Ordering::Relaxed);
+                false
+            }
+            Verdict::Duplicate => {
+                self.stats.duplicates.fetch_add(1, Ordering::Relaxed);
+                view.stats.duplicates.fetch_add(1, Ordering::Relaxed);
+                return;
+            }
             Verdict::Late => {
                 self.stats.late.fetch_add(1, Ordering::Relaxed);
                 view.stats.late.fetch_add(1, Ordering::Relaxed);
@@ -207,6 +220,30 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
             }
         };
         let f = self.frames.frame(slot);
+        let mut restart = restart;
+        if f.capture_us != 0 {
+            if let Some(step) = seq.clock(f.capture_us as f64 * 1e-6, now, restart) {
+                // The sender's clock stepped: the frame starts a new clock, as a restart does.
+                restart = true;
+                self.stats.clock_steps.fetch_add(1, Ordering::Relaxed);
+                let many = self.roster.len() > 1;
+                self.once.say(Note::ClockStep, || {
+                    format!(
+                        "the sender's capture clock stepped by {step:+.3} s at frame {n}{}; following it (counted as clock steps)",
+                        if many {
+                            format!(" for actor {}", view.name())
+                        } else {
+                            String::new()
+                        }
+                    )
+                });
+            }
+        }
+        if f.transit_s.is_nan() {
+            self.once.say(Note::NoCaptureClock, || {
+                "the input's capture times cannot be compared with this machine's clock (none, another clock, or more than 10 s apart): capture-to-send age is receive-based only".to_string()
+            });
+        }
         f.restart = restart;
         f.recv_s = now;
         f.frame_number = n;
@@ -242,6 +279,25 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
             stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
             view.stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
         }
+    }
+}
+
+/// Capture to now, seconds, for a capture time in microseconds since the Unix epoch (MKF1's
+/// `capture_time_us`, which `expressd replay` and most senders fill from the wall clock): NaN
+/// when it is unknown (0) or not comparable with this machine's clock (more than 2 ms in the
+/// future, or over 10 s old: another clock, or a clock not kept in step).
+fn wall_transit(capture_us: u64) -> f64 {
+    if capture_us == 0 {
+        return f64::NAN;
+    }
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64());
+    let d = now - capture_us as f64 * 1e-6;
+    if (-0.002..=10.0).contains(&d) {
+        d.max(0.0)
+    } else {
+        f64::NAN
     }
 }
 
@@ -642,6 +698,7 @@ impl Decode for Mkf1Input {
             }
         }
         frame.capture_us = h.capture_time_us;
+        frame.transit_s = wall_transit(h.capture_time_us);
         out.done(slot, h.frame_number);
         Ok(())
     }
@@ -724,6 +781,9 @@ impl Decode for NatNetInput {
         }
         // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
         frame.capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
+        // Motive's clocks count in a frequency only its server description gives: the age
+        // is receive-based.
+        frame.transit_s = f64::NAN;
         out.done(*slot, f.frame as u32);
         Ok(())
     }
@@ -842,6 +902,12 @@ impl Decode for ViconInput {
                 once.say(Note::NoRigMarker, || unmatched(&f, &a.rig));
             }
             frame.capture_us = capture_us;
+            // The server's own figure, capture to its send (the network hop after it is not
+            // in it: well under a millisecond on a stage's switch).
+            frame.transit_s = f
+                .latency_s
+                .filter(|l| (0.0..10.0).contains(l))
+                .unwrap_or(f64::NAN);
             out.done(a.slot, f.frame_id);
         }
         Ok(())
@@ -874,8 +940,14 @@ fn unmatched(f: &vicon::Frame, rig: &[String]) -> String {
     )
 }
 
+/// How long a Vicon server that has been streaming may send nothing before the client
+/// takes the connection for dead (a server stalled, or a half-open connection whose far end
+/// is gone), closes it and connects again: 1 s is 30 frames at the slowest capture rate.
+const VICON_SILENCE: Duration = Duration::from_secs(1);
+
 /// The Vicon DataStream client: connects to `server` (again, with backoff, when it refuses,
-/// goes away or sends nothing for 3 s), asks for the object types expressd needs, and hands
+/// goes away, sends nothing for 3 s after connecting, or stops for [`VICON_SILENCE`] once
+/// streaming), asks for the object types expressd needs, and hands
 /// each packet to the shared path; each connection is a new origin, since a restarted server
 /// numbers its frames anew.
 async fn vicon_tcp<R: Producer<Item = InFrame>>(
@@ -922,14 +994,25 @@ async fn vicon_tcp<R: Producer<Item = InFrame>>(
         let mut buf: Vec<u8> = Vec::with_capacity(1 << 16);
         let mut tmp = vec![0u8; 1 << 16];
         let mut requested = false;
+        let mut streaming = false;
         loop {
+            let quiet = if streaming {
+                VICON_SILENCE
+            } else {
+                Duration::from_secs(3)
+            };
             let n = tokio::select! {
-                r = tokio::time::timeout(Duration::from_secs(3), sock.read(&mut tmp)) => match r {
+                r = tokio::time::timeout(quiet, sock.read(&mut tmp)) => match r {
                     Ok(Ok(0)) | Ok(Err(_)) => {
                         ingest.once.say(Note::Gone, || format!("Vicon server {server} went away; reconnecting"));
                         continue 'connect;
                     }
                     Ok(Ok(n)) => n,
+                    Err(_) if streaming => {
+                        ingest.stats.reconnects.fetch_add(1, Ordering::Relaxed);
+                        ingest.once.say(Note::Stalled, || format!("Vicon server {server} stopped sending for {} s with its connection open; closing it and connecting again (counted as reconnects)", VICON_SILENCE.as_secs_f64()));
+                        continue 'connect;
+                    }
                     Err(_) => {
                         ingest.once.say(Note::Silent, || format!("Vicon server {server} sends nothing (is it a DataStream server, and streaming?)"));
                         continue 'connect;
@@ -958,6 +1041,7 @@ async fn vicon_tcp<R: Producer<Item = InFrame>>(
                 };
                 let p: Vec<u8> = buf.drain(..len).collect();
                 ingest.packet(&mut dec, &p, peer, session);
+                streaming |= requested;
                 if !requested {
                     if let Some(offered) = dec.dec.offered.clone() {
                         let missing: Vec<u32> = vicon::REQUIRED

@@ -136,6 +136,13 @@ fn actor_counters(v: &super::actors::ActorView) -> serde_json::Map<String, serde
         ("frames_in", n(&st.frames_in)),
         ("frames_out", n(&st.frames_out)),
         ("late", n(&st.late)),
+        ("reordered", n(&st.reordered)),
+        ("duplicates", n(&st.duplicates)),
+        ("held", n(&st.held)),
+        (
+            "delay_ms",
+            (st.delay_us.load(Ordering::Relaxed) as f64 * 1e-3).into(),
+        ),
         ("restarts", n(&st.restarts)),
         ("dropped_input_ring", n(&st.drop_input_ring)),
         ("markers_seen", n(&st.markers_seen)),
@@ -170,6 +177,10 @@ pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
             o.insert("intensity".into(), mix.get(e).map(|x| *x as f64).into());
             o.insert("mix".into(), mixes.into());
             o.insert("latency_ms".into(), latency_ms(&st.latency.snapshot()));
+            o.insert(
+                "capture_to_send_ms".into(),
+                latency_ms(&st.capture_age.snapshot()),
+            );
             serde_json::Value::Object(o)
         })
         .collect();
@@ -185,11 +196,17 @@ pub(crate) fn status_json(m: &Monitor) -> serde_json::Value {
         "malformed": malformed,
         "ignored": ignored,
         "late": n(&s.late),
+        "reordered": n(&s.reordered),
+        "duplicates": n(&s.duplicates),
+        "held": n(&s.held),
         "restarts": n(&s.restarts),
+        "clock_steps": n(&s.clock_steps),
+        "reconnects": n(&s.reconnects),
         "send_errors": n(&s.send_errors),
         "sent_late": n(&s.sent_late),
         "ticks_skipped": n(&s.overruns),
         "latency_ms": latency_ms(&s.latency.snapshot()),
+        "capture_to_send_ms": latency_ms(&s.capture_age.snapshot()),
         "surfaces": surfaces(s),
         "actors": actors,
     })
@@ -303,19 +320,56 @@ pub(crate) fn metrics_text(m: &Monitor) -> String {
     for (k, v) in s.ignored() {
         let _ = writeln!(o, "expressd_ignored_total{{cause=\"{k}\"}} {v}");
     }
+    type Per = fn(&stats::ActorStats) -> &std::sync::atomic::AtomicU64;
+    let per: [(&str, &str, Per); 4] = [
+        ("expressd_late_total", "Frames that came too late to be used, per actor.", |s| &s.late),
+        ("expressd_reordered_total", "Frames that came out of order, per actor.", |s| &s.reordered),
+        ("expressd_duplicates_total", "Frames that came twice, per actor.", |s| &s.duplicates),
+        (
+            "expressd_held_ticks_total",
+            "Output ticks sent from the newest frame held (the next had not come in time), per actor.",
+            |s| &s.held,
+        ),
+    ];
+    for (name, help, get) in per {
+        family(&mut o, name, "counter", help);
+        for v in r.iter() {
+            let _ = writeln!(
+                o,
+                "{name}{{actor=\"{}\"}} {}",
+                label(v.name()),
+                n(get(&v.stats))
+            );
+        }
+    }
     family(
         &mut o,
-        "expressd_late_total",
-        "counter",
-        "Late or duplicate frames, per actor.",
+        "expressd_delay_seconds",
+        "gauge",
+        "The resampler's delay behind capture time, per actor.",
     );
     for v in r.iter() {
         let _ = writeln!(
             o,
-            "expressd_late_total{{actor=\"{}\"}} {}",
+            "expressd_delay_seconds{{actor=\"{}\"}} {}",
             label(v.name()),
-            n(&v.stats.late)
+            v.stats.delay_us.load(Ordering::Relaxed) as f64 * 1e-6
         );
+    }
+    for (name, help, c) in [
+        (
+            "expressd_clock_steps_total",
+            "Steps of a sender's capture clock, followed.",
+            &s.clock_steps,
+        ),
+        (
+            "expressd_reconnects_total",
+            "Connections to a silent Vicon server closed and made again.",
+            &s.reconnects,
+        ),
+    ] {
+        family(&mut o, name, "counter", help);
+        let _ = writeln!(o, "{name} {}", n(c));
     }
     family(
         &mut o,

@@ -15,7 +15,7 @@
 //! and solve blend-shape weights with the rig's bounded solver. A stalled stream holds, then
 //! eases to neutral; when frames return the face eases back in.
 
-use super::resample::{ResampleParams, Resampler, Sample};
+use super::resample::{AutoDelay, Pushed, ResampleParams, Resampler, Sample};
 use super::stats::{ActorStats, Stats};
 use crate::model::Model;
 use crate::rig::solve::{Solver, SolverParams};
@@ -42,6 +42,9 @@ pub struct InFrame {
     pub recv_s: f64,
     /// Sender capture time, microseconds (0 = unknown).
     pub capture_us: u64,
+    /// Capture to receive, seconds, when the sender's clock can be compared with ours (NaN
+    /// when it cannot).
+    pub transit_s: f64,
     /// Sender frame number.
     pub frame_number: u32,
     /// The first frame of a new sequence (the sender started again): its capture clock is
@@ -58,6 +61,7 @@ impl InFrame {
             actor: 0,
             recv_s: 0.0,
             capture_us: 0,
+            transit_s: f64::NAN,
             frame_number: 0,
             restart: false,
             xyz: [f32::NAN; MAX_MARKERS * 3],
@@ -81,6 +85,12 @@ pub struct OutFrame {
     /// Receive time of the input frame that completed this output (seconds since start; NaN
     /// when stalled or empty).
     pub recv_s: f64,
+    /// Capture to receive of the stream's earliest-arriving frames, seconds (NaN when the
+    /// sender's clock cannot be compared with ours): the capture time of the instant shown is
+    /// `t_s - delay_s - transit_s` on our clock.
+    pub transit_s: f64,
+    /// The resampler's delay for this frame, seconds.
+    pub delay_s: f64,
     /// Shapes in `weights`.
     pub n: usize,
     /// Weights, rig order.
@@ -105,6 +115,8 @@ impl OutFrame {
             frame_number: 0,
             capture_us: 0,
             recv_s: f64::NAN,
+            transit_s: f64::NAN,
+            delay_s: 0.0,
             n: 0,
             weights: [0.0; MAX_SHAPES],
             head: None,
@@ -152,6 +164,8 @@ pub struct Timing {
     pub ease_s: f64,
     /// Marker gaps bridged up to this, seconds.
     pub max_gap_s: f64,
+    /// `delay = "auto"`: the range the delay keeps to, seconds (`delay_s` unused).
+    pub auto: Option<(f64, f64)>,
 }
 
 impl From<&super::config::Resample> for Timing {
@@ -162,6 +176,8 @@ impl From<&super::config::Resample> for Timing {
             hold_s: r.hold_ms * 1e-3,
             ease_s: r.ease_ms * 1e-3,
             max_gap_s: r.max_gap_ms * 1e-3,
+            auto: (r.delay == super::config::DelayMode::Auto)
+                .then_some((r.delay_min_ms * 1e-3, r.delay_max_ms * 1e-3)),
         }
     }
 }
@@ -190,8 +206,8 @@ pub struct Core {
     newest: (u32, u64, f64),
     ease_in: f64,
     last_weights: Vec<f32>,
-    /// (mapped capture time, receive time) of recent frames, newest last, fixed size.
-    arrivals: [(f64, f64); super::resample::HISTORY],
+    /// (mapped capture time, receive time, transit) of recent frames, newest last, fixed size.
+    arrivals: [(f64, f64, f64); super::resample::HISTORY],
     n_arrivals: usize,
     /// Index of the oldest of `arrivals` (a ring: no shifting per frame).
     arrivals_head: usize,
@@ -200,6 +216,9 @@ pub struct Core {
     calibrated: bool,
     rig_neutral: Vec<f64>,
     n_shapes: usize,
+    /// The delay now, seconds, and what moves it when it is automatic.
+    delay_s: f64,
+    auto: Option<AutoDelay>,
 }
 
 impl Core {
@@ -265,13 +284,15 @@ impl Core {
             newest: (0, 0, f64::NAN),
             ease_in: 1.0,
             last_weights: vec![0.0; rig.shapes.len()],
-            arrivals: [(0.0, 0.0); super::resample::HISTORY],
+            arrivals: [(0.0, 0.0, f64::NAN); super::resample::HISTORY],
             n_arrivals: 0,
             arrivals_head: 0,
             calibrate: false,
             calibrated: false,
             rig_neutral: rig.neutral.clone(),
             n_shapes: rig.shapes.len(),
+            delay_s: timing.auto.map_or(timing.delay_s, |(_, max)| max),
+            auto: timing.auto.map(|(min, max)| AutoDelay::new(min, max)),
         })
     }
 
@@ -321,8 +342,14 @@ impl Core {
         self.engine.is_some()
     }
 
-    /// Takes an input frame (markers already in rig order).
-    pub fn push(&mut self, f: &InFrame) {
+    /// The resampler's delay now, seconds.
+    pub fn delay(&self) -> f64 {
+        self.delay_s
+    }
+
+    /// Takes an input frame (markers already in rig order); false when it came too late
+    /// to be used (its instant has been sampled already, or it repeats one held).
+    pub fn push(&mut self, f: &InFrame) -> bool {
         // Sender clock -> ours: the smallest observed latency, following slow drift upwards.
         let cap = if f.capture_us == 0 {
             f.recv_s
@@ -333,6 +360,9 @@ impl Core {
         if f.restart {
             // A sender that started again has a clock of its own.
             self.clock_offset = None;
+            if let Some(a) = self.auto.as_mut() {
+                a.restart();
+            }
         }
         let off = match self.clock_offset {
             None => d,
@@ -341,16 +371,25 @@ impl Core {
         };
         self.clock_offset = Some(off);
         let m3 = self.frame.len();
-        if self.resampler.push(cap + off, &f.xyz[..m3]) {
-            self.newest = (f.frame_number, f.capture_us, f.recv_s);
-            let h = self.arrivals.len();
-            if self.n_arrivals == h {
-                self.arrivals_head = (self.arrivals_head + 1) % h;
-                self.n_arrivals -= 1;
-            }
-            self.arrivals[(self.arrivals_head + self.n_arrivals) % h] = (cap + off, f.recv_s);
-            self.n_arrivals += 1;
+        let pushed = self.resampler.push(cap + off, &f.xyz[..m3]);
+        if pushed == Pushed::TooLate {
+            return false;
         }
+        if pushed == Pushed::Newest {
+            self.newest = (f.frame_number, f.capture_us, f.recv_s);
+        }
+        if let Some(a) = self.auto.as_mut() {
+            a.arrival(cap + off, f.recv_s, pushed == Pushed::Newest);
+        }
+        let h = self.arrivals.len();
+        if self.n_arrivals == h {
+            self.arrivals_head = (self.arrivals_head + 1) % h;
+            self.n_arrivals -= 1;
+        }
+        self.arrivals[(self.arrivals_head + self.n_arrivals) % h] =
+            (cap + off, f.recv_s, f.transit_s);
+        self.n_arrivals += 1;
+        true
     }
 
     /// Applies a control message.
@@ -379,9 +418,10 @@ impl Core {
 
     /// One output frame at time `t` (seconds since start). Allocates nothing.
     pub fn tick(&mut self, tick: u64, t: f64, out: &mut OutFrame) {
-        let state = self
-            .resampler
-            .sample(t - self.timing.delay_s, &mut self.frame);
+        if let Some(a) = self.auto.as_mut() {
+            self.delay_s = a.step(t, 1.0 / self.timing.rate_hz);
+        }
+        let state = self.resampler.sample(t - self.delay_s, &mut self.frame);
         let mut fade = 1.0f64;
         let mut st = State::Live;
         match state {
@@ -488,15 +528,23 @@ impl Core {
         out.capture_us = self.newest.1;
         // Latency is measured from the arrival of the frame that completed this output (the
         // first one at or after the sampled instant); stalled frames have none.
-        let ts = t - self.timing.delay_s;
+        let ts = t - self.delay_s;
         out.recv_s = f64::NAN;
+        out.transit_s = f64::NAN;
+        out.delay_s = self.delay_s;
         if st == State::Live {
+            // The earliest frame at or after the sampled instant (frames out of order make
+            // the arrivals' order differ from their instants').
             let h = self.arrivals.len();
+            let mut best = f64::INFINITY;
             for k in 0..self.n_arrivals {
-                let (m, r) = self.arrivals[(self.arrivals_head + k) % h];
-                if m >= ts - 1e-9 {
+                let (m, r, tr) = self.arrivals[(self.arrivals_head + k) % h];
+                if m >= ts - 1e-9 && m < best {
+                    best = m;
                     out.recv_s = r;
-                    break;
+                    // The network's share of the instant shown: that frame's transit less its
+                    // lateness (how much later than the stream's earliest frames it came).
+                    out.transit_s = tr - (r - m);
                 }
             }
         }
@@ -738,7 +786,13 @@ pub fn run(
         let mut n_in = 0;
         for f in links.input.iter() {
             match table.get_mut(f.actor as usize).and_then(Option::as_mut) {
-                Some(a) => a.core.push(f),
+                Some(a) => {
+                    if !a.core.push(f) {
+                        // Its instant was sampled before it came (or it repeats one held).
+                        stats.late.fetch_add(1, Ordering::Relaxed);
+                        a.stats.late.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
                 // An actor removed while its frames were on their way.
                 None => {
                     stats.unclaimed.fetch_add(1, Ordering::Relaxed);
@@ -755,6 +809,14 @@ pub fn run(
                 continue;
             };
             a.core.tick(tick, t, &mut out);
+            if out.state == State::Stalled {
+                // Sent from the newest frame held: the next one had not come in time.
+                stats.held.fetch_add(1, Ordering::Relaxed);
+                a.stats.held.fetch_add(1, Ordering::Relaxed);
+            }
+            a.stats
+                .delay_us
+                .store((out.delay_s * 1e6) as u64, Ordering::Relaxed);
             if a.core.take_calibrated() {
                 a.publish_calibration();
             }

@@ -6,6 +6,10 @@
 //! `max_gap_s`; beyond that it is missing. When the stream stalls the last frame is held;
 //! the caller eases to neutral (see [`Sample::Stalled`]).
 //!
+//! A frame that arrives out of order is put in its place while its instant is still ahead of
+//! what has been sampled; after that it is too late. [`AutoDelay`] chooses the delay from the
+//! arrivals when `[resample] delay = "auto"`.
+//!
 //! Fixed memory: [`Resampler::new`] allocates the history; `push` and `sample` allocate nothing.
 
 /// Frames of history kept (enough for 240 Hz input behind 100 ms of delay and jitter).
@@ -45,6 +49,19 @@ pub struct Resampler {
     /// Index of the oldest frame and the number held.
     head: usize,
     len: usize,
+    /// The latest instant sampled: a frame at or before it comes too late.
+    floor: f64,
+}
+
+/// What [`Resampler::push`] did with a frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pushed {
+    /// Newer than every frame held.
+    Newest,
+    /// Older than the newest, put in its place: its instant had not been sampled yet.
+    InPlace,
+    /// Refused: its instant has been sampled already, or a frame of the same instant is held.
+    TooLate,
 }
 
 impl Resampler {
@@ -57,6 +74,7 @@ impl Resampler {
             data: vec![f32::NAN; HISTORY * markers * 3],
             head: 0,
             len: 0,
+            floor: f64::NEG_INFINITY,
         }
     }
 
@@ -69,13 +87,22 @@ impl Resampler {
         (self.head + k) % HISTORY
     }
 
-    /// Adds a frame captured at `t` seconds. Frames not newer than the newest are ignored
-    /// (returns false): duplicates and late arrivals.
-    pub fn push(&mut self, t: f64, xyz: &[f32]) -> bool {
-        if !t.is_finite() || self.newest().is_some_and(|n| t <= n) {
-            return false;
+    /// Adds a frame captured at `t` seconds: the newest, or an older one put in its place
+    /// while its instant is still ahead of the latest one sampled. A frame of an instant
+    /// already held (a duplicate) or already sampled is refused.
+    pub fn push(&mut self, t: f64, xyz: &[f32]) -> Pushed {
+        if !t.is_finite() || t <= self.floor {
+            return Pushed::TooLate;
+        }
+        let newest = self.newest();
+        if newest.is_some_and(|n| t <= n) && (0..self.len).any(|k| self.times[self.slot(k)] == t) {
+            return Pushed::TooLate;
         }
         if self.len == HISTORY {
+            if self.times[self.slot(0)] > t {
+                // Older than all the history: nothing to put it beside.
+                return Pushed::TooLate;
+            }
             self.head = (self.head + 1) % HISTORY;
             self.len -= 1;
         }
@@ -86,14 +113,33 @@ impl Resampler {
         self.data[s * m3..s * m3 + n].copy_from_slice(&xyz[..n]);
         self.data[s * m3 + n..(s + 1) * m3].fill(f32::NAN);
         self.len += 1;
-        true
+        // Into its place: swap back past the newer frames (out of order arrivals are a few
+        // frames off at most).
+        let mut k = self.len - 1;
+        while k > 0 && self.times[self.slot(k - 1)] > t {
+            let (a, b) = (self.slot(k - 1), self.slot(k));
+            self.times.swap(a, b);
+            for i in 0..m3 {
+                self.data.swap(a * m3 + i, b * m3 + i);
+            }
+            k -= 1;
+        }
+        if k == self.len - 1 {
+            Pushed::Newest
+        } else {
+            Pushed::InPlace
+        }
     }
 
-    /// The frame at time `t` into `out` (`markers * 3`).
-    pub fn sample(&self, t: f64, out: &mut [f32]) -> Sample {
+    /// The frame at time `t` into `out` (`markers * 3`). Frames at or before the latest
+    /// instant sampled are too late from then on.
+    pub fn sample(&mut self, t: f64, out: &mut [f32]) -> Sample {
         if self.len == 0 {
             out[..self.m3].fill(f32::NAN);
             return Sample::Empty;
+        }
+        if t > self.floor {
+            self.floor = t;
         }
         let newest = self.times[self.slot(self.len - 1)];
         let state = if t > newest {
@@ -164,6 +210,144 @@ impl Resampler {
     }
 }
 
+/// How far back [`AutoDelay`] looks at arrivals, seconds.
+pub const AUTO_WINDOW_S: f64 = 5.0;
+/// What [`AutoDelay`] adds to the period and the lateness, seconds.
+pub const AUTO_MARGIN_S: f64 = 0.00025;
+/// How fast the delay grows (5%: the output grid runs at 95% of real time while it grows).
+pub const AUTO_GROW: f64 = 0.05;
+/// How fast it shrinks (1%: the grid runs at 101%).
+pub const AUTO_SHRINK: f64 = 0.01;
+/// Lateness is binned in steps of this, seconds.
+const BIN_S: f64 = 1e-4;
+const BINS: usize = 1501;
+/// Arrivals the window holds at most (5 s of 400 Hz).
+const WINDOW_FRAMES: usize = 2048;
+/// Input periods the period estimate takes the median of.
+const GAPS: usize = 15;
+
+/// `[resample] delay = "auto"`: the delay is one input period, plus the largest lateness of
+/// the last [`AUTO_WINDOW_S`] (arrival minus mapped capture time: how much later than the
+/// stream's earliest-arriving frames a frame came), plus [`AUTO_MARGIN_S`], kept within
+/// `[min, max]`. It starts at `max`; it grows as soon as a frame comes later than the delay
+/// covers, and shrinks only once a whole window has been seen; in both directions it moves
+/// by at most [`AUTO_GROW`] or [`AUTO_SHRINK`] of the time passing, so the instant sampled
+/// always moves forward, at 95% to 101% of real time. Fixed memory; nothing allocates after
+/// [`AutoDelay::new`].
+#[derive(Debug, Clone)]
+pub struct AutoDelay {
+    min_s: f64,
+    max_s: f64,
+    delay_s: f64,
+    bins: Vec<u32>,
+    /// (receive time, bin) of the arrivals in the window, oldest first (a ring).
+    ring: Vec<(f64, u16)>,
+    head: usize,
+    len: usize,
+    first_s: f64,
+    last_mapped: f64,
+    gaps: [f64; GAPS],
+    n_gaps: usize,
+    period_s: f64,
+}
+
+impl AutoDelay {
+    /// A delay within `[min_s, max_s]`, starting at `max_s`.
+    pub fn new(min_s: f64, max_s: f64) -> Self {
+        AutoDelay {
+            min_s,
+            max_s,
+            delay_s: max_s,
+            bins: vec![0; BINS],
+            ring: vec![(0.0, 0); WINDOW_FRAMES],
+            head: 0,
+            len: 0,
+            first_s: f64::NAN,
+            last_mapped: f64::NAN,
+            gaps: [0.0; GAPS],
+            n_gaps: 0,
+            period_s: f64::NAN,
+        }
+    }
+
+    /// The current delay, seconds.
+    #[cfg(test)]
+    fn delay(&self) -> f64 {
+        self.delay_s
+    }
+
+    /// A frame arrived at `recv_s` whose capture time maps to `mapped_s`; `newest` when it
+    /// is newer than every frame before it (only those measure the input period).
+    pub fn arrival(&mut self, mapped_s: f64, recv_s: f64, newest: bool) {
+        if self.first_s.is_nan() {
+            self.first_s = recv_s;
+        }
+        if newest {
+            if self.last_mapped.is_finite() {
+                let gap = mapped_s - self.last_mapped;
+                if gap > 0.0 {
+                    self.gaps[self.n_gaps % GAPS] = gap;
+                    self.n_gaps += 1;
+                    let n = self.n_gaps.min(GAPS);
+                    let mut g = self.gaps;
+                    g[..n].sort_unstable_by(f64::total_cmp);
+                    self.period_s = g[n / 2];
+                }
+            }
+            self.last_mapped = mapped_s;
+        }
+        let late = (recv_s - mapped_s).clamp(0.0, self.max_s);
+        let bin = ((late / BIN_S).round() as usize).min(BINS - 1);
+        if self.len == WINDOW_FRAMES {
+            let (_, b) = self.ring[self.head];
+            self.bins[b as usize] -= 1;
+            self.head = (self.head + 1) % WINDOW_FRAMES;
+            self.len -= 1;
+        }
+        self.ring[(self.head + self.len) % WINDOW_FRAMES] = (recv_s, bin as u16);
+        self.len += 1;
+        self.bins[bin] += 1;
+    }
+
+    /// A stream that starts again (a new sender, a stepped clock): its lateness is measured
+    /// anew, its period too; the delay moves from where it is.
+    pub fn restart(&mut self) {
+        self.bins.iter_mut().for_each(|b| *b = 0);
+        self.head = 0;
+        self.len = 0;
+        self.last_mapped = f64::NAN;
+        self.n_gaps = 0;
+        self.first_s = f64::NAN;
+    }
+
+    /// What the delay is moving to: period + largest lateness in the window + margin (the
+    /// current delay while no period is known).
+    pub fn target(&self) -> f64 {
+        if !self.period_s.is_finite() || self.len == 0 {
+            return self.delay_s;
+        }
+        let top = (0..BINS).rev().find(|&b| self.bins[b] > 0).unwrap_or(0);
+        (self.period_s + top as f64 * BIN_S + AUTO_MARGIN_S).clamp(self.min_s, self.max_s)
+    }
+
+    /// Moves the delay on by one tick of `dt_s` at `now_s` (receive clock); returns it.
+    pub fn step(&mut self, now_s: f64, dt_s: f64) -> f64 {
+        while self.len > 0 && self.ring[self.head].0 < now_s - AUTO_WINDOW_S {
+            let (_, b) = self.ring[self.head];
+            self.bins[b as usize] -= 1;
+            self.head = (self.head + 1) % WINDOW_FRAMES;
+            self.len -= 1;
+        }
+        let target = self.target();
+        if target > self.delay_s {
+            self.delay_s = target.min(self.delay_s + AUTO_GROW * dt_s);
+        } else if now_s - self.first_s >= AUTO_WINDOW_S {
+            self.delay_s = target.max(self.delay_s - AUTO_SHRINK * dt_s);
+        }
+        self.delay_s
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -177,8 +361,9 @@ mod tests {
         r.push(1.0 / 60.0, &[6.0, 0.0, 0.0]);
         assert_eq!(r.sample(1.0 / 120.0, &mut out), Sample::Live);
         assert!((out[0] - 3.0).abs() < 1e-5);
-        assert!(
-            !r.push(1.0 / 60.0, &[9.0, 0.0, 0.0]),
+        assert_eq!(
+            r.push(1.0 / 60.0, &[9.0, 0.0, 0.0]),
+            Pushed::TooLate,
             "duplicates are ignored"
         );
         r.push(2.0 / 60.0, &[f32::NAN; 3]);
@@ -191,5 +376,64 @@ mod tests {
         );
         assert!(matches!(r.sample(1.0, &mut out), Sample::Stalled(_)));
         assert_eq!(out[0], 18.0);
+    }
+    #[test]
+    fn a_frame_out_of_order_is_put_in_its_place_until_its_instant_is_sampled() {
+        let mut r = Resampler::new(1, ResampleParams::default());
+        let mut out = [0f32; 3];
+        let p = 1.0 / 120.0;
+        assert_eq!(r.push(0.0, &[0.0; 3]), Pushed::Newest);
+        assert_eq!(r.push(2.0 * p, &[20.0, 0.0, 0.0]), Pushed::Newest);
+        assert_eq!(r.push(p, &[5.0, 0.0, 0.0]), Pushed::InPlace);
+        r.sample(p, &mut out);
+        assert_eq!(out[0], 5.0, "the frame that came late is used");
+        assert_eq!(r.push(p, &[6.0, 0.0, 0.0]), Pushed::TooLate, "a duplicate");
+        assert_eq!(r.push(3.0 * p, &[30.0, 0.0, 0.0]), Pushed::Newest);
+        r.sample(2.5 * p, &mut out);
+        assert_eq!(
+            r.push(2.2 * p, &[1.0, 0.0, 0.0]),
+            Pushed::TooLate,
+            "its instant was sampled"
+        );
+        r.sample(2.5 * p, &mut out);
+        assert!((out[0] - 25.0).abs() < 1e-4, "{}", out[0]);
+    }
+
+    #[test]
+    fn the_auto_delay_settles_on_period_and_lateness_and_never_jumps() {
+        let p = 1.0 / 120.0;
+        let dt = 1.0 / 120.0;
+        let mut a = AutoDelay::new(0.002, 0.05);
+        let mut last_ts = f64::NEG_INFINITY;
+        let mut run = |a: &mut AutoDelay, from: usize, to: usize, late: &dyn Fn(usize) -> f64| {
+            for k in from..to {
+                let t = k as f64 * dt;
+                a.arrival(k as f64 * p, k as f64 * p + 0.0002 + late(k), true);
+                let d = a.step(t, dt);
+                let ts = t - d;
+                assert!(ts > last_ts, "the sampled instant goes back at {t}");
+                if last_ts.is_finite() {
+                    let rate = (ts - last_ts) / dt;
+                    assert!((0.949..=1.011).contains(&rate), "grid rate {rate} at {t}");
+                }
+                last_ts = ts;
+            }
+        };
+        // Clean: from 50 ms down to a period + 0.2 ms + the margin.
+        run(&mut a, 0, 120 * 20, &|_| 0.0);
+        let want = p + 0.0002 + AUTO_MARGIN_S;
+        assert!((a.delay() - want).abs() < 1.5e-4, "{} vs {want}", a.delay());
+        // Every 100th frame 20 ms late: it grows to cover them, at 5%.
+        run(&mut a, 120 * 20, 120 * 30, &|k| {
+            if k % 100 == 0 {
+                0.02
+            } else {
+                0.0
+            }
+        });
+        assert!((a.delay() - (want + 0.02)).abs() < 2e-4, "{}", a.delay());
+        // They stop: it shrinks back once they are out of the window.
+        run(&mut a, 120 * 30, 120 * 40, &|_| 0.0);
+        assert!((a.delay() - want).abs() < 2e-4, "{}", a.delay());
     }
 }

@@ -99,7 +99,6 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
 pub(crate) fn send_loop(
     mut rings: Vec<impl Consumer<Item = OutFrame>>,
     rate_hz: f64,
-    delay: f64,
     mut roster_rx: tokio::sync::watch::Receiver<Roster>,
     stats: Arc<Stats>,
     start: Instant,
@@ -279,10 +278,18 @@ pub(crate) fn send_loop(
                 let sent_s = start.elapsed().as_secs_f64();
                 let st = &slot.view.stats;
                 if f.recv_s.is_finite() {
-                    // Receive-to-send time beyond the configured resampling delay.
-                    let lat = ((sent_s - f.recv_s - delay).max(0.0) * 1e9) as u64;
+                    // Receive-to-send time beyond the frame's resampling delay.
+                    let lat = ((sent_s - f.recv_s - f.delay_s).max(0.0) * 1e9) as u64;
                     stats.latency.record(lat);
                     st.latency.record(lat);
+                    if f.transit_s.is_finite() {
+                        // Capture to send of the instant shown: the network's share, then
+                        // ours (the delay included).
+                        let shown = f.t_s - f.delay_s;
+                        let age = ((sent_s - shown + f.transit_s).max(0.0) * 1e9) as u64;
+                        stats.capture_age.record(age);
+                        st.capture_age.record(age);
+                    }
                 }
                 stats.frames_out.fetch_add(1, Ordering::Relaxed);
                 st.frames_out.fetch_add(1, Ordering::Relaxed);

@@ -1,12 +1,20 @@
 //! Frame-number order of one input stream, and when a sender has started again.
 //!
-//! A frame newer than the last one taken is taken; an older or repeated one is late. But a
+//! A frame newer than the last one taken is taken. One older than it but among the last 64
+//! numbers, and not seen yet, came out of order: it is taken too (the resampler puts it in
+//! its place if its instant is still ahead); one seen already is a duplicate, and one older
+//! still is late. But a
 //! sender that restarts (a Vicon server restarted, a second `expressd replay`) numbers its
 //! frames from the start again, and holding it to the old numbers would refuse a whole take.
 //! So a new sequence starts when the frames come from another origin (a new source port, a
 //! new TCP session), when the numbers jump back by more than a second's worth of frames, or
 //! after a pause longer than the stall hold. A lone far-ahead number (a corrupt or stray
 //! frame) is dropped rather than followed; two in a row that agree are a real jump.
+//!
+//! The sender's capture clock is watched too: when it moves by more than [`CLOCK_STEP_S`]
+//! more (or less) than the receive clock between two frames (NTP stepped it, an operator set
+//! it), the frame starts a new clock, so the resampler follows it instead of waiting for the
+//! old clock to come back.
 
 use std::net::SocketAddr;
 
@@ -35,6 +43,13 @@ impl Restart {
     }
 }
 
+/// A capture clock that moves this much more or less than the receive clock between two
+/// frames has stepped, seconds.
+pub const CLOCK_STEP_S: f64 = 1.0;
+
+/// How far back (in frame numbers) a frame out of order is still taken.
+pub const REORDER: u32 = 64;
+
 /// What to do with a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Verdict {
@@ -42,7 +57,11 @@ pub enum Verdict {
     Take,
     /// The first frame of a new sequence: take it.
     Restart(Restart),
-    /// Older than the last, or the same: refuse it.
+    /// Older than the last, among the last [`REORDER`] numbers and not seen yet: take it.
+    Reordered,
+    /// A number seen already: refuse it.
+    Duplicate,
+    /// Older than the last [`REORDER`] numbers: refuse it.
     Late,
     /// Far ahead of the stream, alone: refuse it (the next frame tells whether it was a jump).
     FarAhead,
@@ -53,11 +72,15 @@ pub enum Verdict {
 pub struct Sequence {
     hold_s: f64,
     last: Option<(u32, f64)>,
+    /// Which of the [`REORDER`] numbers up to the last have been seen (bit k: last - k).
+    seen: u64,
     origin: Option<u64>,
     ahead: Option<u32>,
     // The stream's frame rate, measured from an anchor frame (number, time).
     anchor: Option<(u32, f64)>,
     rate: f64,
+    /// The last frame's (capture time, receive time), seconds, when it carried a capture time.
+    clock: Option<(f64, f64)>,
 }
 
 /// A stable key for a UDP sender's address.
@@ -74,16 +97,32 @@ impl Sequence {
         Sequence {
             hold_s,
             last: None,
+            seen: 0,
             origin: None,
             ahead: None,
             anchor: None,
             rate: 120.0,
+            clock: None,
         }
     }
 
     /// A second's worth of frames at the stream's rate.
     fn window(&self) -> u32 {
         self.rate.round().clamp(30.0, 2000.0) as u32
+    }
+
+    /// The capture time of a frame just taken (`capture_s`, received at `now_s`): the step
+    /// of the sender's clock, in seconds, when it stepped since the last frame. A new
+    /// sequence (`restart`) starts a new clock without a step.
+    pub fn clock(&mut self, capture_s: f64, now_s: f64, restart: bool) -> Option<f64> {
+        let last = self.clock.replace((capture_s, now_s));
+        match last {
+            Some((c, r)) if !restart => {
+                let step = (capture_s - c) - (now_s - r);
+                (step.abs() > CLOCK_STEP_S).then_some(step)
+            }
+            _ => None,
+        }
     }
 
     /// Frame `n` from `origin`, received at `now_s` seconds.
@@ -111,6 +150,13 @@ impl Sequence {
                     Verdict::Take
                 } else if d < -w {
                     Verdict::Restart(Restart::Back)
+                } else if ((-d) as u32) < REORDER {
+                    let bit = 1u64 << ((-d) as u32);
+                    if self.seen & bit != 0 {
+                        return Verdict::Duplicate;
+                    }
+                    self.seen |= bit;
+                    return Verdict::Reordered;
                 } else {
                     Verdict::Late
                 }
@@ -132,6 +178,12 @@ impl Sequence {
                 self.anchor = Some((n, now_s));
             }
         }
+        let d = self.last.map_or(0, |(l, _)| n.wrapping_sub(l));
+        self.seen = if matches!(verdict, Verdict::Restart(_)) || self.last.is_none() || d >= 64 {
+            1
+        } else {
+            (self.seen << d) | 1
+        };
         self.origin = Some(origin);
         self.last = Some((n, now_s));
         verdict
@@ -158,9 +210,22 @@ mod tests {
     #[test]
     fn newer_frames_are_taken_and_older_or_repeated_ones_are_late() {
         let mut s = Sequence::new(0.25);
-        let v = run(&mut s, 1, [5, 6, 8, 7, 8, 9], 0.0);
+        let v = run(&mut s, 1, [5, 6, 8, 7, 8, 9, 7, 10], 0.0);
         use Verdict::*;
-        assert_eq!(v, [Take, Take, Take, Late, Late, Take]);
+        assert_eq!(
+            v,
+            [Take, Take, Take, Reordered, Duplicate, Take, Duplicate, Take]
+        );
+        let v = run(
+            &mut s,
+            1,
+            (11..100).filter(|&n| n != 35 && n != 36),
+            8.0 / 120.0,
+        );
+        assert!(v.iter().all(|v| *v == Take), "{v:?}");
+        let t = 100.0 / 120.0;
+        assert_eq!(s.accept(1, 99 - 63, t), Reordered, "63 back: in time");
+        assert_eq!(s.accept(1, 99 - 64, t), Late, "64 back: too old");
     }
 
     #[test]
@@ -204,6 +269,22 @@ mod tests {
     }
 
     #[test]
+    fn a_capture_clock_that_steps_is_seen_once_each_way() {
+        let mut s = Sequence::new(0.25);
+        let p = 1.0 / 120.0;
+        assert_eq!(s.clock(100.0, 0.0, false), None);
+        // Jitter of arrivals is not a step.
+        assert_eq!(s.clock(100.0 + p, p + 0.02, false), None);
+        let back = s.clock(90.0 + 2.0 * p, 2.0 * p, false).unwrap();
+        assert!((back + 10.0).abs() < 0.03, "{back}");
+        assert_eq!(s.clock(90.0 + 3.0 * p, 3.0 * p, false), None);
+        let ahead = s.clock(100.0 + 4.0 * p, 4.0 * p, false).unwrap();
+        assert!((ahead - 10.0).abs() < 1e-9, "{ahead}");
+        // A new sequence brings its own clock.
+        assert_eq!(s.clock(5.0, 5.0 * p, true), None);
+    }
+
+    #[test]
     fn the_window_follows_the_stream_rate() {
         use Verdict::*;
         // At 30 Hz a second is 30 frames: a jump back of 40 is a restart, of 20 is late.
@@ -212,7 +293,7 @@ mod tests {
             s.accept(1, k, k as f64 / 30.0);
         }
         assert_eq!(s.window(), 30);
-        assert_eq!(s.accept(1, 80, 100.0 / 30.0), Late);
+        assert_eq!(s.accept(1, 80, 100.0 / 30.0), Duplicate);
         assert_eq!(s.accept(1, 59, 100.0 / 30.0), Restart(super::Restart::Back));
     }
 }

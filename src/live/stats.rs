@@ -81,12 +81,24 @@ pub struct Stats {
     pub frames_in: AtomicU64,
     /// Datagrams rejected as malformed, by cause (indexed by [`Reject`] as `usize`).
     pub bad: [AtomicU64; Reject::ALL.len()],
-    /// Frames older than the last one (late or duplicate).
+    /// Frames that came too late to be used: older than the stream's last 64 frames, or
+    /// after their instant was sampled.
     pub late: AtomicU64,
     /// New sequences: a sender that started again (new origin, numbers back, a pause).
     pub restarts: AtomicU64,
+    /// Frames that came out of order (used when their instant had not been sampled yet).
+    pub reordered: AtomicU64,
+    /// Frames that came twice (the second refused).
+    pub duplicates: AtomicU64,
+    /// Output ticks (at the synthesis rate) sent from the newest frame held, because the
+    /// next had not come in time: stalls, lost frames, a delay too short for the arrivals.
+    pub held: AtomicU64,
     /// Lone frames far ahead of the stream, refused.
     pub far_ahead: AtomicU64,
+    /// Steps of a sender's capture clock (followed).
+    pub clock_steps: AtomicU64,
+    /// Connections to a Vicon server closed because it went silent, and made again.
+    pub reconnects: AtomicU64,
     /// Datagrams from sources not allowed.
     pub not_allowed: AtomicU64,
     /// Frames of a stream no actor claims (and frames for an actor just removed).
@@ -123,6 +135,8 @@ pub struct Stats {
     pub synth_cpu: Histogram,
     /// Receive-to-send latency.
     pub latency: Histogram,
+    /// Capture-to-send age, where the input's capture times can be compared with ours.
+    pub capture_age: Histogram,
     /// The current emotion (index into the engine's emotions), for the status line.
     pub emotion: AtomicUsize,
     /// The current emotion's intensity (`f32` bits), for the status line.
@@ -176,14 +190,24 @@ pub struct ActorStats {
     pub frames_in: AtomicU64,
     /// Frames sent for this actor (to all its targets).
     pub frames_out: AtomicU64,
-    /// Late or duplicate frames.
+    /// Frames that came too late to be used.
     pub late: AtomicU64,
+    /// Frames that came out of order, and twice.
+    pub reordered: AtomicU64,
+    /// See `reordered`.
+    pub duplicates: AtomicU64,
+    /// Output ticks sent from the newest frame held (see [`Stats::held`]).
+    pub held: AtomicU64,
+    /// The resampler's delay now, microseconds.
+    pub delay_us: AtomicU64,
     /// New input sequences.
     pub restarts: AtomicU64,
     /// Frames dropped because the input ring was full.
     pub drop_input_ring: AtomicU64,
     /// Receive-to-send latency beyond the delay.
     pub latency: Histogram,
+    /// Capture-to-send age (see [`Stats::capture_age`]).
+    pub capture_age: Histogram,
     /// The rig's markers, and how many the newest frame carried.
     pub markers_rig: AtomicU64,
     /// See `markers_rig`.
@@ -214,9 +238,14 @@ impl ActorStats {
             frames_in: AtomicU64::new(0),
             frames_out: AtomicU64::new(0),
             late: AtomicU64::new(0),
+            reordered: AtomicU64::new(0),
+            duplicates: AtomicU64::new(0),
+            held: AtomicU64::new(0),
+            delay_us: AtomicU64::new(0),
             restarts: AtomicU64::new(0),
             drop_input_ring: AtomicU64::new(0),
             latency: Histogram::default(),
+            capture_age: Histogram::default(),
             markers_rig: AtomicU64::new(markers as u64),
             markers_seen: AtomicU64::new(0),
             emotion: AtomicUsize::new(emotion),

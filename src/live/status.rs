@@ -43,6 +43,7 @@ pub(crate) async fn status_loop(
     let period = Duration::from_secs_f64(every);
     let (mut fin, mut fout) = (0u64, 0u64);
     let (mut lat0, mut syn0) = (stats.latency.snapshot(), stats.synth.snapshot());
+    let mut age0 = stats.capture_age.snapshot();
     // Each actor's counters at the last line, by slot.
     let mut before: std::collections::HashMap<usize, (u64, u64, [u64; BINS])> = Default::default();
     loop {
@@ -55,8 +56,13 @@ pub(crate) async fn status_loop(
             stats.frames_in.load(Ordering::Relaxed),
             stats.frames_out.load(Ordering::Relaxed),
         );
-        let (lat, syn) = (stats.latency.snapshot(), stats.synth.snapshot());
+        let (lat, syn, age) = (
+            stats.latency.snapshot(),
+            stats.synth.snapshot(),
+            stats.capture_age.snapshot(),
+        );
         let dl: [u64; BINS] = std::array::from_fn(|i| lat[i] - lat0[i]);
+        let dg: [u64; BINS] = std::array::from_fn(|i| age[i] - age0[i]);
         let ds: [u64; BINS] = std::array::from_fn(|i| syn[i] - syn0[i]);
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
@@ -71,6 +77,16 @@ pub(crate) async fn status_loop(
                 "- (no input)".to_string()
             }
         };
+        let delay_text = |v: &ActorView| {
+            format!(
+                "delay {:.2} ms",
+                v.stats.delay_us.load(Ordering::Relaxed) as f64 * 1e-3
+            )
+        };
+        let delay = match roster.as_slice() {
+            [one] => format!(" | {}", delay_text(one)),
+            _ => String::new(),
+        };
         let (markers, expression) = match roster.as_slice() {
             [one] => (
                 format!("rig markers seen {}", seen(one, a > fin)),
@@ -82,17 +98,24 @@ pub(crate) async fn status_loop(
             ),
         };
         tracing::info!(
-            "in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} bad {} | {markers} | {} | restarts {} | latency beyond delay p50 {} p99 {} ms | synth p99 {} us | send errors {} | ticks skipped {} | sent over 2 ms late {} | {expression}",
+            "in {:.0}/s out {:.0}/s | drops in-ring {} out-ring {} late {} reordered {} duplicates {} held {} bad {} | {markers} | {} | restarts {} clock steps {} reconnects {} | latency beyond delay p50 {} p99 {} ms | capture to send p50 {} p99 {} ms{delay} | synth p99 {} us | send errors {} | ticks skipped {} | sent over 2 ms late {} | {expression}",
             (a - fin) as f64 / every,
             (b - fout) as f64 / every,
             stats.drop_input_ring.load(Ordering::Relaxed),
             stats.drop_output_ring.load(Ordering::Relaxed),
             stats.late.load(Ordering::Relaxed),
+            stats.reordered.load(Ordering::Relaxed),
+            stats.duplicates.load(Ordering::Relaxed),
+            stats.held.load(Ordering::Relaxed),
             format!("{}{}", stats.bad_total(), stats.bad_causes()),
             stats.ignored_text(),
             stats.restarts.load(Ordering::Relaxed),
+            stats.clock_steps.load(Ordering::Relaxed),
+            stats.reconnects.load(Ordering::Relaxed),
             ms(percentile(&dl, 0.5)),
             ms(percentile(&dl, 0.99)),
+            ms(percentile(&dg, 0.5)),
+            ms(percentile(&dg, 0.99)),
             us(percentile(&ds, 0.99)),
             stats.send_errors.load(Ordering::Relaxed),
             stats.overruns.load(Ordering::Relaxed),
@@ -109,16 +132,18 @@ pub(crate) async fn status_loop(
                 let (i0, o0, l0) = before.get(&v.slot).cloned().unwrap_or((0, 0, [0; BINS]));
                 let d: [u64; BINS] = std::array::from_fn(|k| l[k].saturating_sub(l0[k]));
                 tracing::info!(
-                    "actor {} ({}): in {:.0}/s out {:.0}/s | late {} restarts {} drops {} | rig markers seen {} | latency beyond delay p99 {} ms | expression {}",
+                    "actor {} ({}): in {:.0}/s out {:.0}/s | late {} held {} restarts {} drops {} | rig markers seen {} | latency beyond delay p99 {} ms | {} | expression {}",
                     v.name(),
                     stream_text(v),
                     i.saturating_sub(i0) as f64 / every,
                     o.saturating_sub(o0) as f64 / every,
                     st.late.load(Ordering::Relaxed),
+                    st.held.load(Ordering::Relaxed),
                     st.restarts.load(Ordering::Relaxed),
                     st.drop_input_ring.load(Ordering::Relaxed),
                     seen(v, i > i0),
                     ms(percentile(&d, 0.99)),
+                    delay_text(v),
                     expression_text(v),
                 );
                 before.insert(v.slot, (i, o, l));
@@ -128,6 +153,7 @@ pub(crate) async fn status_loop(
         fin = a;
         fout = b;
         lat0 = lat;
+        age0 = age;
         syn0 = syn;
     }
 }

@@ -260,6 +260,8 @@ pub struct Frame {
     pub y_up: bool,
     /// Subjects.
     pub subjects: Vec<SubjectFrame>,
+    /// LatencyInfo's total: capture to the server's send, seconds (when the server sends it).
+    pub latency_s: Option<f64>,
 }
 
 /// Decoder state across packets (statics and dynamics carried forward by the frame rules).
@@ -358,6 +360,23 @@ impl Decoder {
             .and_then(|v| v.first())
             .and_then(|p| Rd { b: p, at: 0 }.u8("ApplicationInfo").ok())
             == Some(1);
+        let latency_s = match self
+            .dynamics
+            .get(&ids::LATENCY_INFO)
+            .and_then(|v| v.first())
+        {
+            Some(p) => {
+                let mut r = Rd { b: p, at: 0 };
+                let n = r.count(12, "LatencyInfo")?;
+                let mut total = 0.0;
+                for _ in 0..n {
+                    r.string("a latency stage's name")?;
+                    total += r.f64("a latency stage's seconds")?;
+                }
+                total.is_finite().then_some(total)
+            }
+            None => None,
+        };
         let mut recons: BTreeMap<(u32, u32), [f64; 3]> = BTreeMap::new();
         for p in self
             .dynamics
@@ -398,6 +417,7 @@ impl Decoder {
             rate_hz,
             y_up,
             subjects,
+            latency_s,
         }))
     }
 }

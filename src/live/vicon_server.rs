@@ -140,6 +140,7 @@ pub fn frame_packet(
     xyz: &[f32],
     statics: bool,
     ping: Option<u64>,
+    latency_s: Option<f64>,
 ) -> Vec<u8> {
     let mut body = Vec::new();
     let mut contents: Vec<(u32, u32)> = Vec::new();
@@ -195,6 +196,14 @@ pub fn frame_packet(
         tc.extend_from_slice(&0u32.to_le_bytes());
         tc.push(0);
         obj(&mut body, ids::TIMECODE, &tc);
+    }
+    if let Some(l) = latency_s.filter(|_| want(ids::LATENCY_INFO)) {
+        // One stage: how late the frame leaves after its instant on the take's schedule.
+        contents.push((ids::LATENCY_INFO, 1));
+        let mut v = 1u32.to_le_bytes().to_vec();
+        string(&mut v, "Replay");
+        v.extend_from_slice(&l.to_le_bytes());
+        obj(&mut body, ids::LATENCY_INFO, &v);
     }
     if want(ids::LABELED_RECONS) {
         contents.push((ids::LABELED_RECONS, 1));
@@ -351,6 +360,7 @@ pub fn serve_client(
             take.frame(f),
             statics,
             pings.pop(),
+            Some(start.elapsed().saturating_sub(due).as_secs_f64()),
         );
         if stream.write_all(&p).is_err() {
             break;

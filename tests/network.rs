@@ -1,0 +1,433 @@
+//! Faults of a real network between `expressd replay` and `expressd serve`, made by the
+//! impairment relay (benches/common/relay.rs): loss alone and in bursts, reordering and
+//! duplicates, jitter with a long tail under `delay = "auto"`, a sender that restarts, a
+//! capture clock that steps, and a Vicon server that goes silent with its connection open.
+
+mod common;
+#[path = "../benches/common/relay.rs"]
+mod relay;
+
+use common::{bin, Kill, Served, StageAssets};
+use relay::{collect, missing, offline_solve, rms_vs_take, Impair, Out, Proxy, Relay, Report};
+use std::net::{SocketAddr, UdpSocket};
+use std::time::{Duration, Instant};
+
+/// `expressd replay TAKE --loop` to `to` (a relay).
+fn replay(take: &std::path::Path, to: SocketAddr, extra: &[&str]) -> Kill {
+    Kill(
+        std::process::Command::new(bin())
+            .arg("replay")
+            .arg(take)
+            .args(["--to", &to.to_string(), "--loop"])
+            .args(extra)
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// A number after `what` on the daemon's stop line ("12 held" -> 12).
+fn stopped(log: &str, what: &str) -> u64 {
+    common::stopped_count(log, what)
+}
+
+/// The daemon, the relay between a looping replay and it, for `secs`: the output frames,
+/// the relay's report and the daemon's log.
+fn impaired(imp: Impair, extra: &[(&str, &str)], secs: f64) -> (Vec<Out>, Report, String) {
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // Intensity 0: the output is the neutral solve of what arrived.
+    let mut with: Vec<(&str, &str)> = vec![("expression", "intensity = 0.0")];
+    with.extend_from_slice(extra);
+    let d = Served::start(a, &osc, 60.0, &with);
+    let relay = Relay::start(d.input, imp);
+    let sender = replay(&a.take, relay.addr, &[]);
+    let out = collect(
+        &osc,
+        Instant::now() + Duration::from_secs_f64(secs),
+        &a.shapes,
+    );
+    drop(sender);
+    let rep = relay.finish();
+    let log = d.stop();
+    eprintln!("{rep}");
+    (out, rep, log)
+}
+
+#[test]
+fn lost_datagrams_alone_and_in_bursts_never_cost_an_output_frame() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let solve = offline_solve(&a.rig, &a.neutral);
+    let cases = [
+        (
+            "1% alone",
+            Impair {
+                seed: 1,
+                loss: 0.01,
+                ..Default::default()
+            },
+        ),
+        (
+            "5% alone",
+            Impair {
+                seed: 2,
+                loss: 0.05,
+                ..Default::default()
+            },
+        ),
+        (
+            "10% alone",
+            Impair {
+                seed: 3,
+                loss: 0.10,
+                ..Default::default()
+            },
+        ),
+        (
+            "5% in bursts of up to 5",
+            Impair {
+                seed: 4,
+                burst: Some((0.02, 0.35)),
+                max_burst: 5,
+                ..Default::default()
+            },
+        ),
+    ];
+    for (name, imp) in cases {
+        let (out, rep, log) = impaired(imp, &[], 4.0);
+        let lost = rep.lost + rep.burst_lost;
+        let frac = lost as f64 / rep.received as f64;
+        let rms = rms_vs_take(&out[30..], &solve, a.neutral.rate_hz);
+        let held = stopped(&log, "held");
+        eprintln!(
+            "{name}: {:.1}% lost, {} output frames, {} missing, {held} ticks held, RMS {rms:.4} against the offline solve",
+            100.0 * frac,
+            out.len(),
+            missing(&out, 60.0)
+        );
+        assert!(out.len() > 200, "{name}: {} frames", out.len());
+        assert_eq!(missing(&out, 60.0), 0, "{name}: output frames missing");
+        assert_eq!(stopped(&log, "dropped"), 0, "{name}: {log}");
+        if rep.bursts > 0 {
+            assert!(rep.longest_burst <= 5 && rep.longest_burst >= 2, "{rep}");
+        }
+        // A lost frame is held (or bridged) for a tick or two, and the face goes on.
+        assert!(held < 2 * lost + 10, "{name}: {held} held for {lost} lost");
+        assert!(rms < 0.03, "{name}: RMS {rms}");
+        // The output never fell to neutral: every frame carries the face.
+        let quiet = out[30..]
+            .iter()
+            .filter(|o| o.w.iter().all(|&w| w == 0.0))
+            .count();
+        assert_eq!(quiet, 0, "{name}");
+        // MKF1 from `replay` carries wall-clock capture times: the age is measured.
+        let age = capture_to_send(&log).unwrap_or_else(|| panic!("{log}"));
+        assert!(
+            age.0 > 5.0 && age.1 < 100.0,
+            "{name}: capture to send {age:?}"
+        );
+    }
+}
+
+/// The stop line's capture-to-send age, (p50, p99) ms, when the input allowed one.
+fn capture_to_send(log: &str) -> Option<(f64, f64)> {
+    let l = log.lines().find(|l| l.contains("expressd: stopped:"))?;
+    let t = l.split("capture to send ").nth(1)?;
+    let mut w = t.split_whitespace();
+    (w.next()? == "p50").then_some(())?;
+    let p50 = w.next()?.parse().ok()?;
+    (w.next()? == "p99").then_some(())?;
+    Some((p50, w.next()?.parse().ok()?))
+}
+
+#[test]
+fn a_bandwidth_cap_drops_what_it_cannot_carry_and_the_output_goes_on() {
+    let _one = common::serial();
+    // About 1 Mbit/s of frames through a 600 kbit/s link: roughly every other frame is lost.
+    let (out, rep, log) = impaired(
+        Impair {
+            bandwidth_bps: 600_000.0,
+            ..Default::default()
+        },
+        &[],
+        3.0,
+    );
+    assert!(rep.capped > 50, "{rep}");
+    assert_eq!(missing(&out, 60.0), 0);
+    assert!(stopped(&log, "held") > 0, "{log}");
+}
+
+#[test]
+fn reordered_and_duplicated_frames_are_each_used_once_in_their_place() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let solve = offline_solve(&a.rig, &a.neutral);
+    let imp = Impair {
+        seed: 5,
+        reorder: 0.05,
+        duplicate: 0.05,
+        ..Default::default()
+    };
+    let (out, rep, log) = impaired(imp, &[], 4.0);
+    let (reordered, duplicates, late) = (
+        stopped(&log, "reordered"),
+        stopped(&log, "duplicates"),
+        stopped(&log, "late"),
+    );
+    let rms = rms_vs_take(&out[30..], &solve, a.neutral.rate_hz);
+    eprintln!("daemon: {reordered} reordered, {duplicates} duplicates, {late} late; RMS {rms:.4}");
+    // The relay also reorders and repeats the marker descriptions (once a second), which are
+    // not frames: the daemon's counts are the frames' share.
+    assert!(rep.reordered > 10 && rep.duplicated > 10, "{rep}");
+    assert!(
+        reordered <= rep.reordered && reordered + 10 >= rep.reordered,
+        "{reordered} vs {rep}"
+    );
+    assert!(
+        duplicates <= rep.duplicated && duplicates + 10 >= rep.duplicated,
+        "{duplicates} vs {rep}"
+    );
+    // Each came well within the delay: every one was used in its place.
+    assert_eq!(late, 0, "{log}");
+    assert_eq!(missing(&out, 60.0), 0);
+    assert!(rms < 0.02, "RMS {rms}");
+    assert!(
+        log.contains("reordered") && log.contains(&format!("{duplicates} duplicates")),
+        "counts shown: {log}"
+    );
+}
+
+/// A status value after `key` on the last status line that has it ("delay 9.12 ms" -> 9.12).
+fn status_value(log: &[String], key: &str) -> f64 {
+    let l = log
+        .iter()
+        .rev()
+        .find(|l| l.contains("expressd: in ") && l.contains(key))
+        .unwrap_or_else(|| panic!("no status line with {key:?}"));
+    let at = l.find(key).unwrap() + key.len();
+    l[at..]
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .trim_end_matches(',')
+        .parse()
+        .unwrap_or_else(|_| panic!("{key:?} in {l}"))
+}
+
+#[test]
+fn the_auto_delay_covers_jitter_and_late_datagrams_and_settles_low_on_a_clean_stream() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    // Jitter 2 ms (normal) and 1% of datagrams 20 ms late.
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(a, &osc, 0.5, &[("resample", "delay = \"auto\"")]);
+    let relay = Relay::start(
+        d.input,
+        Impair {
+            seed: 6,
+            delay_ms: 3.0,
+            jitter_ms: 2.0,
+            late: Some((0.01, 20.0)),
+            ..Default::default()
+        },
+    );
+    let sender = replay(&a.take, relay.addr, &[]);
+    let sink = std::thread::spawn({
+        let osc = osc.try_clone().unwrap();
+        move || collect(&osc, Instant::now() + Duration::from_secs(10), &a.shapes)
+    });
+    // After the first second: no frame late and no tick held from then on.
+    d.wait_line(|l| l.starts_with("expressd: in "), Duration::from_secs(5))
+        .unwrap();
+    d.wait_line(|l| l.starts_with("expressd: in "), Duration::from_secs(5))
+        .unwrap();
+    let (late0, held0) = (
+        status_value(&d.log, " late "),
+        status_value(&d.log, " held "),
+    );
+    let out = sink.join().unwrap();
+    drop(sender);
+    let rep = relay.finish();
+    d.drain();
+    let (late, held) = (
+        status_value(&d.log, " late "),
+        status_value(&d.log, " held "),
+    );
+    let settled = status_value(&d.log, "| delay ");
+    eprintln!(
+        "{rep}; delay settled at {settled} ms; late {late0} -> {late}, held {held0} -> {held}"
+    );
+    assert!(rep.tail > 5, "{rep}");
+    assert_eq!(late, late0, "frames came too late after the first second");
+    assert_eq!(held, held0, "ticks held after the first second");
+    // One input period, the 20 ms tail (plus the jitter), the margin.
+    assert!(settled > 8.33 + 20.0 && settled < 50.0, "{settled}");
+    assert_eq!(missing(&out, 60.0), 0);
+    d.stop();
+
+    // Clean streams at 120 and 240 Hz, both at once: the delay comes down to one input period
+    // plus at most 1 ms.
+    let mut clean = Vec::new();
+    for speed in ["1", "2"] {
+        let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let d = Served::start(
+            a,
+            &osc,
+            0.5,
+            &[("resample", "delay = \"auto\"\ndelay_max_ms = 15.0")],
+        );
+        let s = replay(&a.take, d.input, &["--speed", speed]);
+        clean.push((d, s, osc));
+    }
+    for ((mut d, s, _osc), limit) in clean.into_iter().zip([9.3, 5.2]) {
+        // It starts at delay_max_ms and shrinks once it has seen 5 s of arrivals.
+        let line = d.wait_line(
+            |l| {
+                l.starts_with("expressd: in ")
+                    && status_value(&[l.to_string()], "| delay ") <= limit
+            },
+            Duration::from_secs(20),
+        );
+        drop(s);
+        let settled = status_value(&d.log, "| delay ");
+        eprintln!("clean stream: delay settled at {settled} ms (limit {limit})");
+        assert!(line.is_some(), "{settled} > {limit}");
+        d.stop();
+    }
+}
+
+#[test]
+fn a_sender_that_restarts_and_a_clock_that_steps_are_followed_within_the_hold() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    // The capture clock steps back 10 s after 1.5 s, and forward 10 s after 3 s.
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(a, &osc, 60.0, &[]);
+    let relay = Relay::start(
+        d.input,
+        Impair {
+            clock_steps: vec![(1.5, -10_000_000), (3.0, 10_000_000)],
+            ..Default::default()
+        },
+    );
+    let first = replay(&a.take, relay.addr, &[]);
+    let sink = std::thread::spawn({
+        let osc = osc.try_clone().unwrap();
+        move || collect(&osc, Instant::now() + Duration::from_secs(6), &a.shapes)
+    });
+    std::thread::sleep(Duration::from_millis(4500));
+    // The sender restarts (numbering from 0 again, through the same relay port).
+    drop(first);
+    let second = replay(&a.take, relay.addr, &[]);
+    let out = sink.join().unwrap();
+    drop(second);
+    let rep = relay.finish();
+    d.drain();
+    let log = d.stop();
+    eprintln!("{rep}");
+    assert!(rep.restamped > 100, "{rep}");
+    assert_eq!(stopped(&log, "clock steps"), 2, "{log}");
+    assert_eq!(
+        log.matches("capture clock stepped by").count(),
+        1,
+        "named once: {log}"
+    );
+    assert!(log.contains("capture clock stepped by -"), "{log}");
+    assert!(stopped(&log, "restarts") >= 1, "{log}");
+    assert_eq!(log.matches("new input sequence").count(), 1, "{log}");
+    // Output went on throughout; each event held the face for less than the stall hold
+    // (250 ms = 30 ticks at 120 Hz).
+    assert_eq!(missing(&out, 60.0), 0);
+    let held = stopped(&log, "held");
+    assert!(held < 3 * 30, "{held} ticks held: {log}");
+    let quiet = out[30..]
+        .iter()
+        .filter(|o| o.w.iter().all(|&w| w == 0.0))
+        .count();
+    assert_eq!(quiet, 0, "the face eased to neutral");
+}
+
+#[test]
+fn a_vicon_server_that_goes_silent_with_its_connection_open_is_reconnected_to() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let (_server, at) = common::vicon_server(&a.take, &["--loop"]);
+    let proxy = Proxy::start(at);
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(
+        a,
+        &osc,
+        0.5,
+        &[(
+            "input",
+            &format!("format = \"vicon\"\nserver = \"{}\"", proxy.addr),
+        )],
+    );
+    proxy
+        .accepted
+        .recv_timeout(Duration::from_secs(10))
+        .unwrap();
+    d.wait_line(
+        |l| l.starts_with("expressd: in ") && !l.contains("in 0/s"),
+        Duration::from_secs(10),
+    )
+    .expect("frames flow");
+    let silent = Instant::now();
+    proxy.mute.store(1, std::sync::atomic::Ordering::SeqCst);
+    let again = proxy
+        .accepted
+        .recv_timeout(Duration::from_secs(5))
+        .expect("no new connection within 5 s of the silence");
+    let took = again - silent;
+    eprintln!(
+        "reconnected {:.0} ms after the server went silent",
+        took.as_secs_f64() * 1e3
+    );
+    assert!(took < Duration::from_secs(2), "{took:?}");
+    // Frames flow again on the new connection.
+    d.drain();
+    d.wait_line(
+        |l| l.starts_with("expressd: in ") && !l.contains("in 0/s"),
+        Duration::from_secs(5),
+    )
+    .expect("frames flow again");
+    let log = d.stop();
+    assert!(stopped(&log, "reconnects") >= 1, "{log}");
+    // The server's LatencyInfo (capture to its send) plus the daemon's own share.
+    let age = capture_to_send(&log).unwrap_or_else(|| panic!("{log}"));
+    assert!(age.0 > 5.0 && age.1 < 100.0, "capture to send {age:?}");
+    assert_eq!(
+        log.matches("stopped sending for").count(),
+        1,
+        "named once: {log}"
+    );
+}
+
+#[test]
+fn natnet_capture_times_are_motives_own_clock_so_the_age_is_receive_based_and_said_once() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let mut d = Served::start(a, &osc, 60.0, &[("input", "format = \"natnet\"")]);
+    let sender = replay(&a.take, d.input, &["--format", "natnet"]);
+    d.wait_line(
+        |l| l.contains("capture-to-send age is receive-based only"),
+        Duration::from_secs(10),
+    )
+    .expect("said");
+    let _ = collect(&osc, Instant::now() + Duration::from_secs(1), &a.shapes);
+    drop(sender);
+    let log = d.stop();
+    assert!(stopped(&log, "frames in") > 60, "{log}");
+    assert!(
+        log.contains("capture to send - (receive-based only)"),
+        "{log}"
+    );
+    assert_eq!(
+        log.matches("capture-to-send age is receive-based only")
+            .count(),
+        1,
+        "{log}"
+    );
+}
