@@ -7,7 +7,7 @@
 //! the delay, capture-to-send age; for the jitter cases the late frames and held ticks after
 //! the first second too.
 //!
-//! Run: `cargo bench --bench network` (EXPRESSD_NET_SECS per case, 20 by default).
+//! Run: `cargo bench --bench network` (EXPRESSD_NET_SECS per case, 30 by default).
 
 mod common;
 #[path = "common/relay.rs"]
@@ -164,9 +164,12 @@ fn run(
 ) -> Run {
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut d = Daemon::start(&config(a, osc.local_addr().unwrap().port(), resample));
+    // A clean case goes straight in: the relay's own thread adds wake-up jitter of its own.
+    let direct = imp.seed == 0 && imp.clock_steps.is_empty() && imp.loss == 0.0;
     let relay = Relay::start(d.input, imp);
+    let to = if direct { d.input } else { relay.addr };
     let started = Instant::now();
-    let mut sender = replay(take, relay.addr, &["--speed", speed]);
+    let mut sender = replay(take, to, &["--speed", speed]);
     let sink = {
         let osc = osc.try_clone().unwrap();
         let shapes = shapes.to_vec();
@@ -181,7 +184,7 @@ fn run(
     if let Some(at) = restart_at {
         std::thread::sleep(Duration::from_secs_f64(at));
         drop(sender);
-        sender = replay(take, relay.addr, &["--speed", speed]);
+        sender = replay(take, to, &["--speed", speed]);
     }
     let out = sink.join().unwrap();
     drop(sender);
@@ -223,7 +226,7 @@ fn main() {
     if common::listing("network_faults") {
         return;
     }
-    let secs: f64 = common::env_or("EXPRESSD_NET_SECS", 20.0);
+    let secs: f64 = common::env_or("EXPRESSD_NET_SECS", 30.0);
     let a = common::assets(12);
     let take = common::neutral_takes(&a.corpus).remove(2);
     let take_path = a.dir.path().join("take.c3d");
@@ -239,8 +242,24 @@ fn main() {
         (name.to_string(), r)
     };
     let (_, clean) = case("clean", Impair::default(), fixed, "1");
-    let line = |name: &str, r: &Run, extra: String| {
-        let rms = rms_between(&clean.out[60..], &r.out[60..], &solve, take.rate_hz);
+    // RMS against the clean run from `from` s on (an automatic delay moves the instants shown
+    // while it settles, and a restarted take starts again: neither is aligned with one lag).
+    let line = |name: &str, r: &Run, extra: String, from: Option<f64>| {
+        let rms = match from {
+            Some(s) => {
+                let k = ((s * 60.0) as usize).min(r.out.len().saturating_sub(60));
+                format!(
+                    "{:.4}{}",
+                    rms_between(&clean.out[60..], &r.out[k..], &solve, take.rate_hz),
+                    if s > 1.0 {
+                        format!(" (from {s:.0} s on)")
+                    } else {
+                        String::new()
+                    }
+                )
+            }
+            None => "n/a (the take starts again)".to_string(),
+        };
         let age = r
             .stop
             .split("capture to send ")
@@ -249,7 +268,7 @@ fn main() {
                 s.split(';').next().unwrap_or("-").to_string()
             });
         println!(
-            "network: {name}: {} output frames, {} missing, {} ticks held, {} late, {} reordered, {} duplicates, RMS weight error against the clean run {rms:.4}; capture to send {age}{extra}",
+            "network: {name}: {} output frames, {} missing, {} ticks held, {} late, {} reordered, {} duplicates, RMS weight error against the clean run {rms}; capture to send {age}{extra}",
             r.out.len(),
             missing(&r.out, 60.0),
             count(&r.stop, "held"),
@@ -258,7 +277,7 @@ fn main() {
             count(&r.stop, "duplicates"),
         );
     };
-    line("clean, delay fixed 10 ms", &clean, String::new());
+    line("clean, delay fixed 10 ms", &clean, String::new(), Some(1.0));
     for (name, imp) in [
         (
             "loss 1% alone",
@@ -305,7 +324,12 @@ fn main() {
     ] {
         let (n, r) = case(name, imp, fixed, "1");
         let rep = r.relay.clone();
-        line(&n, &r, format!(" ({})", rep.trim_start_matches("relay: ")));
+        line(
+            &n,
+            &r,
+            format!(" ({})", rep.trim_start_matches("relay: ")),
+            Some(1.0),
+        );
     }
     let jitter = || Impair {
         seed: 16,
@@ -326,7 +350,12 @@ fn main() {
             held - r.first_s.1,
             r.last_delay.map_or("-".into(), |d| format!("{d:.2}"))
         );
-        line(&n, &r, extra);
+        line(
+            &n,
+            &r,
+            extra,
+            Some(if resample == auto { secs * 0.7 } else { 1.0 }),
+        );
     }
     for (name, speed) in [
         ("clean 120 Hz, delay auto", "1"),
@@ -335,7 +364,12 @@ fn main() {
         let (n, r) = case(name, Impair::default(), auto, speed);
         let d = r.last_delay.map_or("-".into(), |d| format!("{d:.2}"));
         if speed == "1" {
-            line(&n, &r, format!("; delay at the end {d} ms"));
+            line(
+                &n,
+                &r,
+                format!("; delay at the end {d} ms"),
+                Some(secs * 0.7),
+            );
         } else {
             println!(
                 "network: {n}: delay at the end {d} ms, {} ticks held, {} late; capture to send {}",
@@ -374,6 +408,7 @@ fn main() {
             count(&r.stop, "restarts"),
             count(&r.stop, "clock steps")
         ),
+        None,
     );
     // A Vicon server that goes silent with its connection open.
     let server = {

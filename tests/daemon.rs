@@ -466,6 +466,7 @@ fn the_facial_capture_flows_through_the_daemon_at_120_hz() {
     c.control.listen = None;
     c.output.rate_hz = 120.0;
     // One input period plus jitter, so 120 Hz instants between 60 Hz frames interpolate.
+    c.resample.delay = expressd::live::config::DelayMode::Fixed;
     c.resample.delay_ms = 25.0;
     // No expression model has these markers: expression is off, the face is solved as captured.
     let d = common::Daemon::start(c, Some((None, rig))).unwrap();

@@ -169,7 +169,9 @@ fn reordered_and_duplicated_frames_are_each_used_once_in_their_place() {
         duplicate: 0.05,
         ..Default::default()
     };
-    let (out, rep, log) = impaired(imp, &[], 4.0);
+    // A fixed 10 ms: each frame the relay holds back must still come in time for its instant.
+    let (out, rep, log) = impaired(imp, &[("resample", "delay = \"fixed\"")], 4.0);
+    assert!(log.contains("; delay 10.00 ms"), "{log}");
     let (reordered, duplicates, late) = (
         stopped(&log, "reordered"),
         stopped(&log, "duplicates"),
@@ -216,7 +218,7 @@ fn status_value(log: &[String], key: &str) -> f64 {
 }
 
 #[test]
-fn the_auto_delay_covers_jitter_and_late_datagrams_and_settles_low_on_a_clean_stream() {
+fn the_auto_delay_covers_jitter_and_late_datagrams() {
     let _one = common::serial();
     let a = StageAssets::get();
     // Jitter 2 ms (normal) and 1% of datagrams 20 ms late.
@@ -235,7 +237,7 @@ fn the_auto_delay_covers_jitter_and_late_datagrams_and_settles_low_on_a_clean_st
     let sender = replay(&a.take, relay.addr, &[]);
     let sink = std::thread::spawn({
         let osc = osc.try_clone().unwrap();
-        move || collect(&osc, Instant::now() + Duration::from_secs(10), &a.shapes)
+        move || collect(&osc, Instant::now() + Duration::from_secs(14), &a.shapes)
     });
     // After the first second: no frame late and no tick held from then on.
     d.wait_line(|l| l.starts_with("expressd: in "), Duration::from_secs(5))
@@ -265,23 +267,24 @@ fn the_auto_delay_covers_jitter_and_late_datagrams_and_settles_low_on_a_clean_st
     assert!(settled > 8.33 + 20.0 && settled < 50.0, "{settled}");
     assert_eq!(missing(&out, 60.0), 0);
     d.stop();
+}
 
-    // Clean streams at 120 and 240 Hz, both at once: the delay comes down to one input period
-    // plus at most 1 ms.
-    let mut clean = Vec::new();
-    for speed in ["1", "2"] {
+#[test]
+fn on_a_clean_stream_the_auto_delay_comes_down_to_one_period_and_a_little() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    // At 120 and 240 Hz, one after the other: one input period plus at most 1 ms.
+    for (speed, limit) in [("1", 9.3), ("2", 5.2)] {
         let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
-        let d = Served::start(
+        let mut d = Served::start(
             a,
             &osc,
             0.5,
-            &[("resample", "delay = \"auto\"\ndelay_max_ms = 15.0")],
+            // The default delay ("auto"), from 12 ms down.
+            &[("resample", "delay_max_ms = 12.0")],
         );
         let s = replay(&a.take, d.input, &["--speed", speed]);
-        clean.push((d, s, osc));
-    }
-    for ((mut d, s, _osc), limit) in clean.into_iter().zip([9.3, 5.2]) {
-        // It starts at delay_max_ms and shrinks once it has seen 5 s of arrivals.
+        // It starts at delay_max_ms and shrinks once it has seen 10 s of arrivals.
         let line = d.wait_line(
             |l| {
                 l.starts_with("expressd: in ")
@@ -289,10 +292,22 @@ fn the_auto_delay_covers_jitter_and_late_datagrams_and_settles_low_on_a_clean_st
             },
             Duration::from_secs(20),
         );
+        let reached = status_value(&d.log, "| delay ");
+        // Where it stays for the next 2 s.
+        let end = Instant::now() + Duration::from_secs(2);
+        let mut after = Vec::new();
+        while let Some(l) = d.wait_line(
+            |l| l.starts_with("expressd: in "),
+            end.saturating_duration_since(Instant::now()),
+        ) {
+            after.push(status_value(&[l], "| delay "));
+        }
         drop(s);
-        let settled = status_value(&d.log, "| delay ");
-        eprintln!("clean stream: delay settled at {settled} ms (limit {limit})");
-        assert!(line.is_some(), "{settled} > {limit}");
+        eprintln!(
+            "clean {} Hz stream: delay came down to {reached} ms (limit {limit}), then {after:?}",
+            if speed == "1" { 120 } else { 240 }
+        );
+        assert!(line.is_some(), "{reached} > {limit}");
         d.stop();
     }
 }

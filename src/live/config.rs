@@ -382,7 +382,7 @@ impl Default for Resample {
     fn default() -> Self {
         Resample {
             rate_hz: 120.0,
-            delay: DelayMode::Fixed,
+            delay: DelayMode::Auto,
             delay_ms: 10.0,
             delay_min_ms: 2.0,
             delay_max_ms: 50.0,

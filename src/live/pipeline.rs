@@ -902,6 +902,7 @@ mod tests {
         // No delay: the tests drive the core on the capture grid itself.
         Timing {
             delay_s: 0.0,
+            auto: None,
             ..Timing::default()
         }
     }

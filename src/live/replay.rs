@@ -57,6 +57,8 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
     if take.frames() == 0 {
         return Err(Error::Usage("the take has no frames".into()));
     }
+    // Frames leave on their instants: the wake-ups of this thread are not coarsened.
+    super::realtime::tight_timer_slack();
     let sock = UdpSocket::bind(if opts.to.is_ipv4() {
         "0.0.0.0:0"
     } else {

@@ -211,9 +211,12 @@ impl Resampler {
 }
 
 /// How far back [`AutoDelay`] looks at arrivals, seconds.
-pub const AUTO_WINDOW_S: f64 = 5.0;
-/// What [`AutoDelay`] adds to the period and the lateness, seconds.
-pub const AUTO_MARGIN_S: f64 = 0.00025;
+pub const AUTO_WINDOW_S: f64 = 10.0;
+/// What [`AutoDelay`] adds to the period and the lateness, seconds ...
+pub const AUTO_MARGIN_S: f64 = 0.0001;
+/// ... and this share of the lateness: the largest of a window is a sample of the tail, and
+/// the next late frame may come a little later still.
+pub const AUTO_SPREAD: f64 = 0.1;
 /// How fast the delay grows (5%: the output grid runs at 95% of real time while it grows).
 pub const AUTO_GROW: f64 = 0.05;
 /// How fast it shrinks (1%: the grid runs at 101%).
@@ -221,15 +224,15 @@ pub const AUTO_SHRINK: f64 = 0.01;
 /// Lateness is binned in steps of this, seconds.
 const BIN_S: f64 = 1e-4;
 const BINS: usize = 1501;
-/// Arrivals the window holds at most (5 s of 400 Hz).
-const WINDOW_FRAMES: usize = 2048;
+/// Arrivals the window holds at most (10 s of 400 Hz).
+const WINDOW_FRAMES: usize = 4096;
 /// Input periods the period estimate takes the median of.
 const GAPS: usize = 15;
 
 /// `[resample] delay = "auto"`: the delay is one input period, plus the largest lateness of
-/// the last [`AUTO_WINDOW_S`] (arrival minus mapped capture time: how much later than the
-/// stream's earliest-arriving frames a frame came), plus [`AUTO_MARGIN_S`], kept within
-/// `[min, max]`. It starts at `max`; it grows as soon as a frame comes later than the delay
+/// the last [`AUTO_WINDOW_S`] but for the latest 0.1% of frames (lateness: arrival minus
+/// mapped capture time, how much later than the stream's earliest-arriving frames a frame
+/// came) and [`AUTO_SPREAD`] of it, plus [`AUTO_MARGIN_S`], kept within `[min, max]`. It starts at `max`; it grows as soon as a frame comes later than the delay
 /// covers, and shrinks only once a whole window has been seen; in both directions it moves
 /// by at most [`AUTO_GROW`] or [`AUTO_SHRINK`] of the time passing, so the instant sampled
 /// always moves forward, at 95% to 101% of real time. Fixed memory; nothing allocates after
@@ -240,6 +243,8 @@ pub struct AutoDelay {
     max_s: f64,
     delay_s: f64,
     bins: Vec<u32>,
+    /// The highest bin in use (0 when none).
+    top: usize,
     /// (receive time, bin) of the arrivals in the window, oldest first (a ring).
     ring: Vec<(f64, u16)>,
     head: usize,
@@ -259,6 +264,7 @@ impl AutoDelay {
             max_s,
             delay_s: max_s,
             bins: vec![0; BINS],
+            top: 0,
             ring: vec![(0.0, 0); WINDOW_FRAMES],
             head: 0,
             len: 0,
@@ -299,20 +305,30 @@ impl AutoDelay {
         let late = (recv_s - mapped_s).clamp(0.0, self.max_s);
         let bin = ((late / BIN_S).round() as usize).min(BINS - 1);
         if self.len == WINDOW_FRAMES {
-            let (_, b) = self.ring[self.head];
-            self.bins[b as usize] -= 1;
-            self.head = (self.head + 1) % WINDOW_FRAMES;
-            self.len -= 1;
+            self.drop_oldest();
         }
         self.ring[(self.head + self.len) % WINDOW_FRAMES] = (recv_s, bin as u16);
         self.len += 1;
         self.bins[bin] += 1;
+        self.top = self.top.max(bin);
+    }
+
+    /// The oldest arrival leaves the window.
+    fn drop_oldest(&mut self) {
+        let (_, b) = self.ring[self.head];
+        self.bins[b as usize] -= 1;
+        self.head = (self.head + 1) % WINDOW_FRAMES;
+        self.len -= 1;
+        while self.top > 0 && self.bins[self.top] == 0 {
+            self.top -= 1;
+        }
     }
 
     /// A stream that starts again (a new sender, a stepped clock): its lateness is measured
     /// anew, its period too; the delay moves from where it is.
     pub fn restart(&mut self) {
         self.bins.iter_mut().for_each(|b| *b = 0);
+        self.top = 0;
         self.head = 0;
         self.len = 0;
         self.last_mapped = f64::NAN;
@@ -326,17 +342,25 @@ impl AutoDelay {
         if !self.period_s.is_finite() || self.len == 0 {
             return self.delay_s;
         }
-        let top = (0..BINS).rev().find(|&b| self.bins[b] > 0).unwrap_or(0);
-        (self.period_s + top as f64 * BIN_S + AUTO_MARGIN_S).clamp(self.min_s, self.max_s)
+        // The largest lateness, leaving out the latest 0.1% (one frame in 10 s at 120 Hz: a
+        // hiccup of either machine, not the network's tail).
+        let skip = self.len / 1000;
+        let (mut b, mut seen) = (self.top, 0usize);
+        loop {
+            seen += self.bins[b] as usize;
+            if seen > skip || b == 0 {
+                break;
+            }
+            b -= 1;
+        }
+        let late = b as f64 * BIN_S;
+        (self.period_s + late * (1.0 + AUTO_SPREAD) + AUTO_MARGIN_S).clamp(self.min_s, self.max_s)
     }
 
     /// Moves the delay on by one tick of `dt_s` at `now_s` (receive clock); returns it.
     pub fn step(&mut self, now_s: f64, dt_s: f64) -> f64 {
         while self.len > 0 && self.ring[self.head].0 < now_s - AUTO_WINDOW_S {
-            let (_, b) = self.ring[self.head];
-            self.bins[b as usize] -= 1;
-            self.head = (self.head + 1) % WINDOW_FRAMES;
-            self.len -= 1;
+            self.drop_oldest();
         }
         let target = self.target();
         if target > self.delay_s {
@@ -421,7 +445,7 @@ mod tests {
         };
         // Clean: from 50 ms down to a period + 0.2 ms + the margin.
         run(&mut a, 0, 120 * 20, &|_| 0.0);
-        let want = p + 0.0002 + AUTO_MARGIN_S;
+        let want = p + 0.0002 * (1.0 + AUTO_SPREAD) + AUTO_MARGIN_S;
         assert!((a.delay() - want).abs() < 1.5e-4, "{} vs {want}", a.delay());
         // Every 100th frame 20 ms late: it grows to cover them, at 5%.
         run(&mut a, 120 * 20, 120 * 30, &|k| {
@@ -431,9 +455,13 @@ mod tests {
                 0.0
             }
         });
-        assert!((a.delay() - (want + 0.02)).abs() < 2e-4, "{}", a.delay());
+        assert!(
+            (a.delay() - (want + 0.02 * (1.0 + AUTO_SPREAD))).abs() < 2e-4,
+            "{}",
+            a.delay()
+        );
         // They stop: it shrinks back once they are out of the window.
-        run(&mut a, 120 * 30, 120 * 40, &|_| 0.0);
+        run(&mut a, 120 * 30, 120 * 45, &|_| 0.0);
         assert!((a.delay() - want).abs() < 2e-4, "{}", a.delay());
     }
 }
