@@ -7,6 +7,10 @@
 //! the delay, capture-to-send age; for the jitter cases the late frames and held ticks after
 //! the first second too.
 //!
+//! The loss, reorder and restart cases run with `delay = "fixed"` at 10 ms (the stricter
+//! case: nothing but the delay absorbs them); the clean cases go straight from replay to the
+//! daemon (the relay's own thread would add wake-up jitter of its own).
+//!
 //! Run: `cargo bench --bench network` (EXPRESSD_NET_SECS per case, 30 by default).
 
 mod common;
@@ -139,7 +143,8 @@ struct Run {
     stop: String,
     /// (late, held) on the first status line after the first second, and at the end.
     first_s: (f64, f64),
-    last_delay: Option<f64>,
+    /// The delay on the status lines of the last third of the run: (median, min, max), ms.
+    last_delay: Option<(f64, f64, f64)>,
 }
 
 fn config(a: &common::Assets, osc: u16, resample: &str) -> String {
@@ -204,7 +209,20 @@ fn run(
                 after(l, " held ").unwrap_or(f64::NAN),
             )
         });
-    let last_delay = status.last().and_then(|(_, l)| after(l, "| delay "));
+    let late_part = started + Duration::from_secs_f64(secs * 2.0 / 3.0);
+    let mut delays: Vec<f64> = status
+        .iter()
+        .filter(|(at, _)| *at >= late_part)
+        .filter_map(|(_, l)| after(l, "| delay "))
+        .collect();
+    delays.sort_by(f64::total_cmp);
+    let last_delay = (!delays.is_empty()).then(|| {
+        (
+            delays[delays.len() / 2],
+            delays[0],
+            delays[delays.len() - 1],
+        )
+    });
     let stop = log
         .iter()
         .rfind(|(_, l)| l.contains("stopped:"))
@@ -345,10 +363,10 @@ fn main() {
         let (n, r) = case(name, jitter(), resample, "1");
         let (late, held) = (count(&r.stop, "late") as f64, count(&r.stop, "held") as f64);
         let extra = format!(
-            "; after the first second {} late and {} ticks held; delay at the end {} ms",
+            "; after the first second {} late and {} ticks held; delay over the last third of the run, median {} ms",
             late - r.first_s.0,
             held - r.first_s.1,
-            r.last_delay.map_or("-".into(), |d| format!("{d:.2}"))
+            r.last_delay.map_or("-".into(), |d| format!("{:.2} (from {:.2} to {:.2})", d.0, d.1, d.2))
         );
         line(
             &n,
@@ -362,17 +380,19 @@ fn main() {
         ("clean 240 Hz, delay auto", "2"),
     ] {
         let (n, r) = case(name, Impair::default(), auto, speed);
-        let d = r.last_delay.map_or("-".into(), |d| format!("{d:.2}"));
+        let d = r.last_delay.map_or("-".into(), |d| {
+            format!("{:.2} (from {:.2} to {:.2})", d.0, d.1, d.2)
+        });
         if speed == "1" {
             line(
                 &n,
                 &r,
-                format!("; delay at the end {d} ms"),
+                format!("; delay over the last third of the run, median {d} ms"),
                 Some(secs * 0.7),
             );
         } else {
             println!(
-                "network: {n}: delay at the end {d} ms, {} ticks held, {} late; capture to send {}",
+                "network: {n}: delay over the last third of the run, median {d} ms, {} ticks held, {} late; capture to send {}",
                 count(&r.stop, "held"),
                 count(&r.stop, "late"),
                 r.stop

@@ -6,7 +6,7 @@
 
 mod common;
 
-use common::{http, monitor_addr, Served, StageAssets};
+use common::{http, monitor_addr, Kill, Served, StageAssets};
 use std::time::{Duration, Instant};
 
 fn config(a: &StageAssets, monitor: &str) -> String {
@@ -366,4 +366,106 @@ fn the_page_works_in_a_real_browser() {
     assert!(out.status.success(), "{err}\n{said}\ndemo:\n{demo}");
     assert!(said.contains("52 bars"), "{said}");
     println!("{said}");
+}
+
+/// The actors a layout message names.
+fn layout_names(l: &serde_json::Value) -> Vec<String> {
+    l["actors"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["name"].as_str().unwrap().to_string())
+        .collect()
+}
+
+#[test]
+fn the_stream_follows_the_stage_on_sighup_and_a_slow_page_only_misses_frames() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let base = config(a, "listen = \"127.0.0.1:0\"");
+    let actor = |name: &str, id: u32| format!("[[actor]]\nname = \"{name}\"\nstream_id = {id}\n");
+    let mut d = Served::start_text(&format!("{base}{}", actor("ana", 1)), &[]);
+    let at = monitor_addr(&mut d);
+    let mut ws = common::ws::connect(at, "/ws").unwrap();
+    assert_eq!(layout_names(&ws.recv_type("layout").unwrap()), ["ana"]);
+    // A page that reads its layout and then nothing, on a small receive buffer.
+    let mut slow = common::ws::connect_small(at, "/ws", 4096).unwrap();
+    assert_eq!(layout_names(&slow.recv_type("layout").unwrap()), ["ana"]);
+    let _player = Kill(
+        std::process::Command::new(common::bin())
+            .arg("replay")
+            .arg(&a.take)
+            .args(["--to", &d.input.to_string(), "--loop", "--stream-id", "1"])
+            .stdout(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    // bob joins on SIGHUP, then leaves on the next: the page hears each, and the frames after
+    // each layout carry its actors.
+    for (text, want) in [
+        (
+            format!("{base}{}{}", actor("ana", 1), actor("bob", 2)),
+            vec!["ana", "bob"],
+        ),
+        (format!("{base}{}", actor("ana", 1)), vec!["ana"]),
+    ] {
+        std::fs::write(&d.config, text).unwrap();
+        d.signal("HUP");
+        let t0 = Instant::now();
+        let layout = loop {
+            let m: serde_json::Value = serde_json::from_str(&ws.recv().unwrap()).unwrap();
+            if m["type"] == "layout" {
+                break m;
+            }
+            assert!(t0.elapsed() < Duration::from_secs(10), "no new layout");
+        };
+        assert_eq!(layout_names(&layout), want);
+        let f = ws.recv_type("frame").unwrap();
+        assert_eq!(f["actors"].as_array().unwrap().len(), want.len(), "{f}");
+    }
+    // Meanwhile the slow page read nothing; the other one kept its 30 frames a second.
+    std::thread::sleep(Duration::from_millis(1500));
+    // (What the daemon sent it in its last second, by the frames' own times: the page's
+    // socket holds what came while the test slept.)
+    let t1 = Instant::now();
+    let mut times = Vec::new();
+    while t1.elapsed() < Duration::from_millis(1500) {
+        times.push(ws.recv_type("frame").unwrap()["uptime_s"].as_f64().unwrap());
+    }
+    let newest = *times.last().unwrap();
+    let n = times.iter().filter(|&&t| t > newest - 1.0).count();
+    assert!(
+        (20..=34).contains(&n),
+        "{n} frames in a second beside a stalled page"
+    );
+    // The slow page reads again: what it gets is whole, it missed frames on the way (gaps in
+    // their times), its layout is the stage's as it is now, and it catches up to the present.
+    let (mut last, mut gaps, mut layouts) = (f64::NAN, 0, Vec::new());
+    let t2 = Instant::now();
+    loop {
+        let m: serde_json::Value = serde_json::from_str(&slow.recv().unwrap()).unwrap();
+        if m["type"] == "layout" {
+            layouts.push(layout_names(&m));
+            continue;
+        }
+        let t = m["uptime_s"].as_f64().unwrap();
+        if t - last > 0.2 {
+            gaps += 1;
+        }
+        last = t;
+        if t >= newest {
+            break;
+        }
+        assert!(
+            t2.elapsed() < Duration::from_secs(10),
+            "the slow page never caught up"
+        );
+    }
+    assert!(gaps >= 1, "the stalled page missed no frame");
+    assert_eq!(
+        layouts.last().map(|v| v.as_slice()),
+        Some(&["ana".to_string()][..])
+    );
+    let log = d.stop();
+    assert!(log.contains(" 0 dropped"), "{log}");
 }

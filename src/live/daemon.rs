@@ -447,6 +447,10 @@ pub async fn serve(
                 None
             }
             Ok(l) => {
+                // Connections inherit the listener's send buffer: a page that reads slowly
+                // holds at most this much of the past and misses the frames after it.
+                let _ =
+                    socket2::SockRef::from(&l).set_send_buffer_size(super::monitor::SEND_BUFFER);
                 let at = l.local_addr().unwrap_or(addr);
                 tracing::info!("monitor on http://{at}/ (the page; /ws, /api/status, /metrics)");
                 bound.monitor = Some(at);

@@ -179,21 +179,17 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
             return;
         };
         let now = self.start.elapsed().as_secs_f64();
+        let many = self.roster.len() > 1;
         let seq = self.seq[slot].get_or_insert_with(|| Sequence::new(self.hold_s));
         let restart = match seq.accept(origin, n, now) {
             Verdict::Take => false,
             Verdict::Restart(r) => {
                 self.stats.restarts.fetch_add(1, Ordering::Relaxed);
                 view.stats.restarts.fetch_add(1, Ordering::Relaxed);
-                let many = self.roster.len() > 1;
                 self.once.say(Note::Restart(r), || {
                     format!(
                         "new input sequence from frame {n}{}: {} (counted as restarts)",
-                        if many {
-                            format!(" for actor {}", view.name())
-                        } else {
-                            String::new()
-                        },
+                        for_actor(many, &view),
                         r.name()
                     )
                 });
@@ -226,15 +222,10 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
                 // The sender's clock stepped: the frame starts a new clock, as a restart does.
                 restart = true;
                 self.stats.clock_steps.fetch_add(1, Ordering::Relaxed);
-                let many = self.roster.len() > 1;
                 self.once.say(Note::ClockStep, || {
                     format!(
                         "the sender's capture clock stepped by {step:+.3} s at frame {n}{}; following it (counted as clock steps)",
-                        if many {
-                            format!(" for actor {}", view.name())
-                        } else {
-                            String::new()
-                        }
+                        for_actor(many, &view)
                     )
                 });
             }
@@ -279,6 +270,15 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
             stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
             view.stats.drop_input_ring.fetch_add(1, Ordering::Relaxed);
         }
+    }
+}
+
+/// Which actor a line is about (" for actor NAME"), when the stage has more than one.
+fn for_actor(many: bool, view: &ActorView) -> String {
+    if many {
+        format!(" for actor {}", view.name())
+    } else {
+        String::new()
     }
 }
 

@@ -556,6 +556,11 @@ fn layout_json(r: &Roster) -> serde_json::Value {
     serde_json::json!({ "type": "layout", "actors": actors })
 }
 
+/// The send buffer of each monitor connection, bytes: about 20 frames of one actor's page. A
+/// page that reads slowly (a slow link, a hidden tab) gets at most this much of the past, then
+/// the newest frame whenever it reads again: it misses frames, and nothing waits for it.
+pub(crate) const SEND_BUFFER: usize = 64 * 1024;
+
 /// The receive-to-send latency of the last second, per actor: each `/ws` session keeps the
 /// histograms it last read and the window they give.
 struct Window {

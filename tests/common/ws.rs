@@ -14,7 +14,24 @@ pub struct Ws {
 
 /// What an upgrade request got: the socket, or the HTTP status it was answered with.
 pub fn connect(to: SocketAddr, path: &str) -> Result<Ws, u16> {
-    let s = TcpStream::connect(to).expect("the monitor accepts connections");
+    upgrade(
+        TcpStream::connect(to).expect("the monitor accepts connections"),
+        to,
+        path,
+    )
+}
+
+/// The same, on a socket whose receive buffer is only `bytes` (a page on a slow link, or one
+/// that stops reading: the server's writes fill it after a few frames).
+pub fn connect_small(to: SocketAddr, path: &str, bytes: usize) -> Result<Ws, u16> {
+    let s = socket2::Socket::new(socket2::Domain::IPV4, socket2::Type::STREAM, None).unwrap();
+    s.set_recv_buffer_size(bytes).unwrap();
+    s.connect(&to.into())
+        .expect("the monitor accepts connections");
+    upgrade(s.into(), to, path)
+}
+
+fn upgrade(s: TcpStream, to: SocketAddr, path: &str) -> Result<Ws, u16> {
     s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let mut w = s.try_clone().unwrap();
     write!(
