@@ -335,14 +335,18 @@ fn a_sender_that_restarts_and_a_clock_that_steps_are_followed_within_the_hold() 
     let first = replay(&a.take, relay.addr, &[]);
     let sink = std::thread::spawn({
         let osc = osc.try_clone().unwrap();
-        move || collect(&osc, Instant::now() + Duration::from_secs(6), &a.shapes)
+        move || collect(&osc, Instant::now() + Duration::from_secs(7), &a.shapes)
     });
     std::thread::sleep(Duration::from_millis(4500));
-    // The sender restarts (numbering from 0 again, through the same relay port).
+    // The sender restarts (numbering from 0 again, through the same relay port), and again
+    // 1.2 s later.
     drop(first);
     let second = replay(&a.take, relay.addr, &[]);
-    let out = sink.join().unwrap();
+    std::thread::sleep(Duration::from_millis(1200));
     drop(second);
+    let third = replay(&a.take, relay.addr, &[]);
+    let out = sink.join().unwrap();
+    drop(third);
     let rep = relay.finish();
     d.drain();
     let log = d.stop();
@@ -355,13 +359,13 @@ fn a_sender_that_restarts_and_a_clock_that_steps_are_followed_within_the_hold() 
         "named once: {log}"
     );
     assert!(log.contains("capture clock stepped by -"), "{log}");
-    assert!(stopped(&log, "restarts") >= 1, "{log}");
+    assert_eq!(stopped(&log, "restarts"), 2, "{log}");
     assert_eq!(log.matches("new input sequence").count(), 1, "{log}");
     // Output went on throughout; each event held the face for less than the stall hold
     // (250 ms = 30 ticks at 120 Hz).
     assert_eq!(missing(&out, 60.0), 0);
     let held = stopped(&log, "held");
-    assert!(held < 3 * 30, "{held} ticks held: {log}");
+    assert!(held < 4 * 30, "{held} ticks held: {log}");
     let quiet = out[30..]
         .iter()
         .filter(|o| o.w.iter().all(|&w| w == 0.0))
@@ -394,27 +398,30 @@ fn a_vicon_server_that_goes_silent_with_its_connection_open_is_reconnected_to() 
         Duration::from_secs(10),
     )
     .expect("frames flow");
-    let silent = Instant::now();
-    proxy.mute.store(1, std::sync::atomic::Ordering::SeqCst);
-    let again = proxy
-        .accepted
-        .recv_timeout(Duration::from_secs(5))
-        .expect("no new connection within 5 s of the silence");
-    let took = again - silent;
-    eprintln!(
-        "reconnected {:.0} ms after the server went silent",
-        took.as_secs_f64() * 1e3
-    );
-    assert!(took < Duration::from_secs(2), "{took:?}");
-    // Frames flow again on the new connection.
-    d.drain();
-    d.wait_line(
-        |l| l.starts_with("expressd: in ") && !l.contains("in 0/s"),
-        Duration::from_secs(5),
-    )
-    .expect("frames flow again");
+    // Twice: the server goes silent on the first connection, then on the one made after it.
+    for conn in 1..=2u64 {
+        let silent = Instant::now();
+        proxy.mute.store(conn, std::sync::atomic::Ordering::SeqCst);
+        let again = proxy
+            .accepted
+            .recv_timeout(Duration::from_secs(5))
+            .expect("no new connection within 5 s of the silence");
+        let took = again - silent;
+        eprintln!(
+            "reconnected {:.0} ms after the server went silent ({conn})",
+            took.as_secs_f64() * 1e3
+        );
+        assert!(took < Duration::from_secs(2), "{took:?}");
+        // Frames flow again on the new connection.
+        d.drain();
+        d.wait_line(
+            |l| l.starts_with("expressd: in ") && !l.contains("in 0/s"),
+            Duration::from_secs(5),
+        )
+        .expect("frames flow again");
+    }
     let log = d.stop();
-    assert!(stopped(&log, "reconnects") >= 1, "{log}");
+    assert_eq!(stopped(&log, "reconnects"), 2, "{log}");
     // The server's LatencyInfo (capture to its send) plus the daemon's own share.
     let age = capture_to_send(&log).unwrap_or_else(|| panic!("{log}"));
     assert!(age.0 > 5.0 && age.1 < 100.0, "capture to send {age:?}");
