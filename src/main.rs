@@ -30,7 +30,8 @@ enum Cmd {
     Synth(cmd::synth::Args),
     /// Markers to blend-shape weights for a whole take.
     Solve(cmd::solve::Args),
-    /// Rigs: learn one from takes recorded with known blend-shape weights (`rig fit`).
+    /// Rigs: a range-of-motion cue sheet (`rig rom`), and learning a rig from a ROM take or from
+    /// takes recorded with known blend-shape weights (`rig fit`).
     Rig {
         #[command(subcommand)]
         cmd: cmd::rig::RigCmd,

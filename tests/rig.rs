@@ -78,6 +78,114 @@ fn weights_match_the_performers_within_target() {
     assert!(mean < 0.05, "mean absolute error {mean}");
 }
 
+/// The whole ARKit range of motion performed by the corpus's performer, with `skip` missed.
+fn rom(skip: &[&str]) -> expressd::performer::rom::RomPerformance {
+    rom_by(77, skip)
+}
+
+fn rom_by(seed: u64, skip: &[&str]) -> expressd::performer::rom::RomPerformance {
+    let all: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let (cues, len) = expressd::rig::rom::cue_sheet(&all, 1.5, 1.0);
+    let skip: Vec<String> = skip.iter().map(|s| s.to_string()).collect();
+    expressd::performer::Performer::new(seed).perform_rom(&cues, len, &skip)
+}
+
+fn rom_cues() -> Vec<expressd::rig::rom::Cue> {
+    let all: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    expressd::rig::rom::cue_sheet(&all, 1.5, 1.0).0
+}
+
+fn speech_error(rig: &Rig) -> (f64, Vec<(String, f64)>) {
+    let mut acc = vec![(0.0, 0.0); 52];
+    for e in ["neutral", "happy", "angry", "sad"] {
+        for u in ["utt001", "utt002", "utt003", "utt004", "utt005", "utt006"] {
+            let (take, gt) = load(e, u);
+            let (w, _) = solve_take(rig, &take, SolverParams::default()).unwrap();
+            errors(&gt, &w, &mut acc);
+        }
+    }
+    summary(&acc)
+}
+
+#[test]
+fn a_rig_from_the_performers_range_of_motion_solves_speech_nearly_as_well_as_its_own() {
+    use expressd::rig::rom::{fit_rom, Found};
+    let own = rig();
+    // Performances by three seeds (the same face: the rig is the face's, not the seed's).
+    for seed in [77, 3, 8] {
+        let p = rom_by(seed, &[]);
+        // The performer was late, early, short and leaky: the fit must cope with all of it.
+        assert!(p.holds.iter().any(|h| h.offset_s.abs() > 0.6));
+        assert!(p.holds.iter().any(|h| h.offset_s < 0.0));
+        assert!(p
+            .holds
+            .iter()
+            .all(|h| !h.leaks.is_empty() || h.shape == "tongueOut"));
+        let rep = fit_rom(&p.take, &rom_cues(), None).unwrap();
+        // Every cue whose shape moves a marker by more than 1 mm is found, near where it was held.
+        for c in &rep.cues[1..] {
+            let k = own.shapes.iter().position(|s| *s == c.cue.shape).unwrap();
+            let largest = own.basis[k]
+                .chunks_exact(3)
+                .map(|d| (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt())
+                .fold(0.0, f64::max);
+            let truth = p.holds.iter().find(|h| h.shape == c.cue.shape).unwrap();
+            match &c.found {
+                Found::Hold { offset_s, .. } => {
+                    assert!(
+                        (offset_s - truth.offset_s).abs() < 0.5,
+                        "seed {seed}: {}: found {offset_s:+.2} s, held {:+.2} s",
+                        c.cue.shape,
+                        truth.offset_s
+                    );
+                }
+                Found::Hold { .. } => {}
+                Found::Nothing => assert!(
+                    largest <= 1.0,
+                    "seed {seed}: {} moves a marker {largest:.2} mm but was not found",
+                    c.cue.shape
+                ),
+            }
+        }
+    }
+    let rep = fit_rom(&rom(&[]).take, &rom_cues(), None).unwrap();
+    let (base, _) = speech_error(&own);
+    let (got, worst) = speech_error(&rep.rig);
+    eprintln!(
+        "speech solved with the ROM rig: mean absolute weight error over moving shapes {got:.4} (the performer's own linearised rig: {base:.4}); worst {worst:?}"
+    );
+    assert!(got <= base + 0.015, "ROM rig {got:.4} vs own {base:.4}");
+}
+
+#[test]
+fn a_cue_the_actor_skipped_is_reported_not_fitted_to_noise() {
+    use expressd::rig::rom::{fit_rom, Found};
+    let p = rom(&["mouthSmileLeft", "browInnerUp"]);
+    let rep = fit_rom(&p.take, &rom_cues(), None).unwrap();
+    for name in ["mouthSmileLeft", "browInnerUp"] {
+        let c = rep.cues.iter().find(|c| c.cue.shape == name).unwrap();
+        assert_eq!(c.found, Found::Nothing, "{name}");
+        let k = rep.rig.shapes.iter().position(|s| s == name).unwrap();
+        assert!(rep.rig.basis[k].iter().all(|&v| v == 0.0), "{name} fitted");
+    }
+    // Its neighbours are still found, each in its own place.
+    for name in [
+        "mouthSmileRight",
+        "mouthFrownLeft",
+        "browDownRight",
+        "browOuterUpLeft",
+    ] {
+        let c = rep.cues.iter().find(|c| c.cue.shape == name).unwrap();
+        assert!(matches!(c.found, Found::Hold { .. }), "{name} not found");
+    }
+}
+
 #[test]
 fn kkt_conditions_hold_on_every_frame() {
     let rig = rig();

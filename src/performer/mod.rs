@@ -10,6 +10,7 @@ pub mod capture;
 pub mod emotion;
 pub mod face;
 pub mod rand;
+pub mod rom;
 pub mod speech;
 
 use crate::error::{Error, Result};
@@ -154,25 +155,42 @@ impl Performer {
             visemes,
             track,
         };
-        let mut local = vec![0f32; MARKERS * 3];
         let mut hint = 0;
+        let filmed = self.film(frames, &mut rc, &head, |t| p.controls(t, true, &mut hint));
+        (p.take, p.weights, p.poses, p.artifacts) = filmed;
+        Ok(p)
+    }
+
+    /// Films a face driven by `controls(t)` for `frames` frames: head motion, marker noise,
+    /// occlusions and spikes as a VICON-like stage adds them.
+    pub(crate) fn film(
+        &self,
+        frames: usize,
+        rc: &mut Rand,
+        head: &HeadMotion,
+        mut controls: impl FnMut(f64) -> [f32; COUNT],
+    ) -> (Take, Vec<[f32; COUNT]>, Vec<Rigid>, Artifacts) {
+        let mut take = Take::new(self.face.labels(), RATE_HZ, frames);
+        let mut weights = Vec::with_capacity(frames);
+        let mut poses = Vec::with_capacity(frames);
+        let mut local = vec![0f32; MARKERS * 3];
         for f in 0..frames {
             let t = f as f64 / RATE_HZ;
-            let w = p.controls(t, true, &mut hint);
+            let w = controls(t);
             self.face.deform(&w, &mut local);
-            let pose = head_pose(&head, t, &w);
-            let out = p.take.frame_mut(f);
+            let pose = head_pose(head, t, &w);
+            let out = take.frame_mut(f);
             for m in 0..MARKERS {
                 let q = pose.apply([local[3 * m], local[3 * m + 1], local[3 * m + 2]]);
                 for k in 0..3 {
                     out[3 * m + k] = q[k] + (NOISE_MM * rc.normal()) as f32;
                 }
             }
-            p.weights.push(w);
-            p.poses.push(pose);
+            weights.push(w);
+            poses.push(pose);
         }
         let face = &self.face;
-        p.artifacts = Artifacts::draw(&mut rc, frames, RATE_HZ, MARKERS, |m| {
+        let artifacts = Artifacts::draw(rc, frames, RATE_HZ, MARKERS, |m| {
             match face.markers[m].region {
                 Region::UpperLipInner | Region::LowerLipInner => 4.0,
                 Region::UpperLid | Region::LowerLid => 3.0,
@@ -181,18 +199,18 @@ impl Performer {
                 _ => 1.0,
             }
         });
-        for &(m, start, len) in &p.artifacts.occlusions {
+        for &(m, start, len) in &artifacts.occlusions {
             for f in start..start + len {
-                p.take.frame_mut(f)[3 * m..3 * m + 3].fill(f32::NAN);
+                take.frame_mut(f)[3 * m..3 * m + 3].fill(f32::NAN);
             }
         }
-        for &(f, m, d) in &p.artifacts.spikes {
-            let v = &mut p.take.frame_mut(f)[3 * m..3 * m + 3];
+        for &(f, m, d) in &artifacts.spikes {
+            let v = &mut take.frame_mut(f)[3 * m..3 * m + 3];
             for k in 0..3 {
                 v[k] += d[k];
             }
         }
-        Ok(p)
+        (take, weights, poses, artifacts)
     }
 
     /// The corpus's linearised rig (SPEC section 5): rest pose and one displacement per ARKit
@@ -528,9 +546,15 @@ pub fn write_corpus_with(
         }
     }
     bar.finish_and_clear();
-    let rig = dir.join("rig.json");
-    let text =
-        serde_json::to_string(&performer.rig_json()).map_err(|e| Error::Other(e.to_string()))?;
-    std::fs::write(&rig, text).map_err(|e| Error::write(&rig, e))?;
+    write_rig(dir, seed)?;
     Ok(summary)
+}
+
+/// Writes the performer's linearised rig, `dir/rig.json`.
+pub fn write_rig(dir: &Path, seed: u64) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|err| Error::write(dir, err))?;
+    let rig = dir.join("rig.json");
+    let text = serde_json::to_string(&Performer::new(seed).rig_json())
+        .map_err(|e| Error::Other(e.to_string()))?;
+    std::fs::write(&rig, text).map_err(|e| Error::write(&rig, e))
 }

@@ -4,10 +4,12 @@
 //! - [`Rig`]: the rig file (`expressd-rig`), loaded and validated;
 //! - [`naming`]: output names (`arkit`, `unreal`, `raw`, and a user rename table);
 //! - [`solve`]: the bounded, regularised, warm-started per-frame solver;
-//! - [`fit`]: learning a rig from takes recorded with known weights.
+//! - [`fit`]: learning a rig from takes recorded with known weights;
+//! - [`rom`]: learning a rig from a range-of-motion take and its cue sheet.
 
 pub mod fit;
 pub mod naming;
+pub mod rom;
 pub mod solve;
 
 use crate::error::{ParseError, Result};
