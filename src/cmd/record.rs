@@ -22,6 +22,10 @@ pub struct Args {
     /// CSV file, instead of markers to C3D.
     #[arg(long)]
     pub weights: bool,
+    /// A range-of-motion cue sheet (from `expressd rig rom`): each cue is shown as the take
+    /// reaches it (the next shape, a countdown, HOLD, rest), timed from the first frame.
+    #[arg(long, conflicts_with = "weights")]
+    pub cues: Option<PathBuf>,
     /// NatNet version of the stream.
     #[arg(long, default_value = "3.0")]
     pub natnet_version: String,
@@ -35,6 +39,7 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         format,
         natnet_version,
         weights,
+        cues,
     } = a;
     let mut report = Report::default();
     if weights {
@@ -58,12 +63,35 @@ pub fn run(a: Args) -> expressd::Result<Report> {
             "--rate {rate} must be positive"
         )));
     }
+    let cues = match &cues {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).map_err(|e| expressd::Error::read(p, e))?;
+            Some(expressd::rig::rom::read_cues(&text).map_err(|e| e.in_file(p))?)
+        }
+        None => None,
+    };
     let (sock, at, stop) = listen_until_stopped(&listen)?;
     eprintln!(
         "expressd: recording {at} to {} (Ctrl-C stops)",
         output.display()
     );
-    let s = expressd::live::record::record_as(&sock, &output, rate, fmt, &stop)?;
+    let frames = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let prompter = cues.map(|c| {
+        let (frames, stop) = (frames.clone(), stop.clone());
+        std::thread::spawn(move || prompt(&c, rate, &frames, &stop))
+    });
+    let s = expressd::live::record::record_as(&sock, &output, rate, fmt, &stop, &frames);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let shown = prompter.and_then(|p| p.join().ok());
+    let s = s?;
+    if let Some((shown, all)) = shown {
+        if shown < all {
+            report.err.push(format!(
+                "warning: the take stopped before its last {} of {all} cues: a fit needs the whole sheet",
+                all - shown
+            ));
+        }
+    }
     report.out.push(format!(
         "wrote {} frames to {} ({} received, {} gap frames left occluded, {} datagrams rejected)",
         s.frames,
@@ -142,4 +170,69 @@ fn record_weights(
         s.bad
     ));
     Ok(report)
+}
+
+/// Shows the cues to the actor as the take reaches them (one line each: the next shape and a
+/// countdown, HOLD, rest), timed by the frames recorded. Returns (cues reached, cues).
+fn prompt(
+    cues: &[expressd::rig::rom::Cue],
+    rate: f64,
+    frames: &std::sync::atomic::AtomicUsize,
+    stop: &std::sync::atomic::AtomicBool,
+) -> (usize, usize) {
+    use std::io::Write;
+    use std::sync::atomic::Ordering::Relaxed;
+    // Each moment to announce: (take time, text), in order.
+    let mut marks: Vec<(f64, String, bool)> = Vec::new();
+    for (i, c) in cues.iter().enumerate() {
+        if c.shape == expressd::rig::rom::NEUTRAL {
+            marks.push((
+                0.0,
+                format!(
+                    "cue {i}: NEUTRAL: relax the face, look ahead ({:.1} s)",
+                    c.end_s - c.start_s
+                ),
+                true,
+            ));
+        } else {
+            for n in (1..=3).rev() {
+                let t = c.start_s - n as f64;
+                if t >= cues[i - 1].start_s - 1e-9 {
+                    marks.push((t, format!("next: {} in {n}", c.shape), false));
+                }
+            }
+            marks.push((
+                c.start_s,
+                format!("cue {i}: HOLD {} ({:.1} s)", c.shape, c.end_s - c.start_s),
+                true,
+            ));
+        }
+        marks.push((c.end_s, "rest".into(), false));
+    }
+    marks.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let all = cues.len();
+    let (mut next, mut reached) = (0, 0);
+    let mut err = std::io::stderr();
+    if frames.load(Relaxed) == 0 {
+        let _ = writeln!(err, "cues: waiting for the first frame");
+    }
+    while next < marks.len() && !stop.load(Relaxed) {
+        let t = frames.load(Relaxed) as f64 / rate;
+        while next < marks.len() && marks[next].0 <= t + 1e-9 && frames.load(Relaxed) > 0 {
+            let (at, text, cue) = &marks[next];
+            if *cue {
+                reached += 1;
+            }
+            let _ = writeln!(err, "{at:>7.1} s  {text}");
+            next += 1;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    if next == marks.len() {
+        let _ = writeln!(
+            err,
+            "cues: all {all} shown; stop the recording when the actor is done"
+        );
+    }
+    (reached, all)
 }

@@ -209,6 +209,17 @@ fn fit_rom(
             expressd::rig::rom::TIMING_S
         ));
     }
+    if missing.len() + 1 == rep.cues.len() {
+        report.print();
+        return Err(expressd::Error::input(
+            rom,
+            "",
+            format!(
+                "no cue of {} was found in the take (is it the take performed to this sheet?); no rig written",
+                cues_path.display()
+            ),
+        ));
+    }
     rep.rig.save(output)?;
     report.out.push(format!(
         "found {} of {} cues in {} ({:.1} s); neutral from {:.1}-{:.1} s; wrote {}",

@@ -14,7 +14,7 @@ use crate::formats::c3d;
 use std::io::{Seek, SeekFrom, Write};
 use std::net::UdpSocket;
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
 
 /// Longest time between header rewrites.
@@ -54,16 +54,18 @@ pub fn record(
     rate_hz: f64,
     stop: &AtomicBool,
 ) -> Result<RecordSummary> {
-    record_as(sock, path, rate_hz, RecordFormat::Mkf1, stop)
+    record_as(sock, path, rate_hz, RecordFormat::Mkf1, stop, &AtomicUsize::new(0))
 }
 
-/// Records from `sock` into `path` until `stop` is set.
+/// Records from `sock` into `path` until `stop` is set; `frames` follows the frames taken so
+/// far (the take's time is `frames / rate_hz`, for cueing an actor).
 pub fn record_as(
     sock: &UdpSocket,
     path: &Path,
     rate_hz: f64,
     format: RecordFormat,
     stop: &AtomicBool,
+    frames: &AtomicUsize,
 ) -> Result<RecordSummary> {
     sock.set_read_timeout(Some(Duration::from_millis(50)))
         .map_err(|e| Error::Other(e.to_string()))?;
@@ -203,6 +205,7 @@ pub fn record_as(
         c3d::encode_frame(&xyz[..m * 3], &mut pending);
         written += 1;
         s.received += 1;
+        frames.store(written, Ordering::Relaxed);
     }
     flush(&mut file, &mut pending, written)?;
     // A clean stop pads the data to whole blocks, as C3D readers expect.

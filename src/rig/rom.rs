@@ -103,14 +103,33 @@ pub fn shape_list(text: &str) -> std::result::Result<Vec<String>, ParseError> {
 }
 
 fn hint(name: &str) -> String {
-    let lower = name.to_ascii_lowercase();
+    // The ARKit name fewest edits away (letters compared without case or separators).
+    let norm = |s: &str| -> Vec<char> {
+        s.chars()
+            .filter(|c| c.is_ascii_alphanumeric())
+            .map(|c| c.to_ascii_lowercase())
+            .collect()
+    };
+    let (a, n) = (norm(name), name.len().max(1));
+    let dist = |b: &[char]| {
+        let mut row: Vec<usize> = (0..=b.len()).collect();
+        for (i, x) in a.iter().enumerate() {
+            let mut prev = row[0];
+            row[0] = i + 1;
+            for (j, y) in b.iter().enumerate() {
+                let cur = row[j + 1];
+                row[j + 1] = (prev + usize::from(x != y)).min(row[j] + 1).min(cur + 1);
+                prev = cur;
+            }
+        }
+        row[b.len()]
+    };
     ARKIT
         .iter()
-        .find(|a| {
-            let a = a.to_ascii_lowercase();
-            a.starts_with(&lower[..lower.len().min(5)])
-        })
-        .map(|a| format!(" (did you mean {a:?}?)"))
+        .map(|s| (dist(&norm(s)), *s))
+        .min()
+        .filter(|(d, _)| *d * 2 <= n)
+        .map(|(_, s)| format!(" (did you mean {s:?}?)"))
         .unwrap_or_default()
 }
 
