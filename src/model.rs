@@ -24,6 +24,15 @@ pub struct EmotionTakes {
     pub takes: Vec<TakeCoords>,
 }
 
+/// `space` of a marker-space model (vectors of 3 per marker, mm).
+pub const MARKERS: &str = "markers";
+/// `space` of a weight-space model (vectors of one blend-shape weight per shape; SPEC section 11).
+pub const WEIGHTS: &str = "weights";
+
+fn markers_space() -> String {
+    MARKERS.into()
+}
+
 /// A phoneme-independent expression eigen-space.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Model {
@@ -31,13 +40,20 @@ pub struct Model {
     pub format: String,
     /// Format version (1).
     pub version: u32,
+    /// [`MARKERS`] (the default) or [`WEIGHTS`].
+    #[serde(default = "markers_space")]
+    pub space: String,
+    /// Shape names in the order of the vectors (weight space only).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub shapes: Vec<String>,
     /// Frames per second of the trajectories.
     pub rate_hz: f64,
     /// Length unit ("mm").
     pub units: String,
-    /// Markers in the order of the 3M vectors (x, y, z per marker).
+    /// Markers in the order of the 3M vectors (x, y, z per marker); empty in weight space.
+    #[serde(default)]
     pub markers: Vec<String>,
-    /// Markers left out (eyelids, markers never seen).
+    /// Markers (or, in weight space, shapes) left out (eyelids, blinks and gaze, never seen).
     pub ignored_markers: Vec<String>,
     /// Eigen-space dimensions.
     pub dims: usize,
@@ -51,7 +67,7 @@ pub struct Model {
     pub total_variance: f64,
     /// Fraction of the total held by the basis.
     pub variance_explained: f64,
-    /// Mean neutral pose in the stabilised face frame, 3M.
+    /// Mean neutral pose in the stabilised face frame, 3M (weight space: mean neutral weights).
     pub neutral_pose: Vec<f64>,
     /// Markers used for head stabilisation.
     #[serde(default)]
@@ -79,10 +95,29 @@ impl Model {
                 format!("{} is not a positive rate", self.rate_hz),
             );
         }
-        let n3 = self.markers.len() * 3;
-        if self.markers.is_empty() {
-            return bad("markers", "no markers".into());
-        }
+        let n3 = match self.space.as_str() {
+            MARKERS => {
+                if self.markers.is_empty() {
+                    return bad("markers", "no markers".into());
+                }
+                self.markers.len() * 3
+            }
+            WEIGHTS => {
+                if self.shapes.is_empty() {
+                    return bad("shapes", "no shapes (a weight-space model lists them)".into());
+                }
+                if !self.markers.is_empty() {
+                    return bad("markers", "a weight-space model lists shapes, not markers".into());
+                }
+                self.shapes.len()
+            }
+            other => {
+                return bad(
+                    "space",
+                    format!("{other:?} is not {MARKERS:?} or {WEIGHTS:?}"),
+                )
+            }
+        };
         if self.dims == 0 || self.basis.len() != self.dims || self.eigenvalues.len() != self.dims {
             return bad(
                 "basis",
@@ -98,11 +133,7 @@ impl Model {
             if v.len() != n3 {
                 return bad(
                     name,
-                    format!(
-                        "{} values for {} markers (want {n3})",
-                        v.len(),
-                        self.markers.len()
-                    ),
+                    format!("{} values (want {n3})", v.len()),
                 );
             }
             if v.iter().any(|x| !x.is_finite()) {
@@ -135,6 +166,16 @@ impl Model {
         Ok(())
     }
 
+    /// Whether the model is in weight space.
+    pub fn is_weights(&self) -> bool {
+        self.space == WEIGHTS
+    }
+
+    /// Values per vector (3 per marker, or one per shape).
+    pub fn width(&self) -> usize {
+        self.mean.len()
+    }
+
     /// Frames of trajectory for an emotion.
     pub fn frames(&self, emotion: &str) -> usize {
         self.emotions
@@ -162,15 +203,19 @@ impl Model {
 
     /// A few lines for `expressd inspect`.
     pub fn summary(&self) -> String {
+        let (over, unit) = if self.is_weights() {
+            (format!("{} shapes (weight space)", self.shapes.len()), "")
+        } else {
+            (format!("{} markers", self.markers.len()), " mm^2")
+        };
         let mut s = format!(
-            "PIEES model: {} dims over {} markers ({} ignored), {} Hz\n  variance explained {:.1}% (eigenvalues {} mm^2 of {:.3} total)",
+            "PIEES model: {} dims over {over} ({} ignored), {} Hz\n  variance explained {:.1}% (eigenvalues {}{unit} of {:.3} total)",
             self.dims,
-            self.markers.len(),
             self.ignored_markers.len(),
             self.rate_hz,
             100.0 * self.variance_explained,
             self.eigenvalues.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>().join(", "),
-            self.total_variance
+            self.total_variance,
         );
         for (e, t) in &self.emotions {
             let frames = self.frames(e);

@@ -20,6 +20,7 @@ pub mod empca;
 use crate::error::{Error, Result};
 use crate::formats::{self, alignment, Take};
 use crate::model::{EmotionTakes, Model, TakeCoords, FORMAT};
+use crate::rig::Rig;
 use crate::stabilise::{fill_gaps, remove_spikes, smooth_take, stabilise_take, Stabiliser};
 use align::{match_phones, speech_phones, Phone, TimeMap};
 use nalgebra::DMatrix;
@@ -57,6 +58,9 @@ pub struct Options {
     /// Leave out a take that is damaged (a truncated file, an alignment past its frames)
     /// with a warning, instead of refusing the corpus.
     pub skip_bad: bool,
+    /// Weight space (SPEC section 11): solve every take with this rig (the corpus's `rig.json`
+    /// when `None` is given inside `Some`) and analyse the weights instead of the markers.
+    pub weights: Option<Option<PathBuf>>,
 }
 
 impl Default for Options {
@@ -73,6 +77,7 @@ impl Default for Options {
             progress: false,
             keep_piems: false,
             skip_bad: false,
+            weights: None,
         }
     }
 }
@@ -373,55 +378,92 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     load_bar.finish_and_clear();
     let (labels, first_path, rate) =
         reference_labels.ok_or_else(|| Error::Usage("empty corpus".into()))?;
-
-    // --- Stable markers and their reference.
-    let rig = load_rig_reference(&dir.join("rig.json"), &mut summary.warnings);
-    let stable: Vec<String> = match (&opts.stable, &rig) {
-        (Some(s), _) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
-        (None, Some((sl, _))) if sl.iter().all(|l| labels.contains(l)) => sl.clone(),
-        _ => {
-            let takes: Vec<&Take> = raw.iter().map(|r| &r.3).collect();
-            let (chosen, note) = crate::stabilise::choose_stable(&labels, &takes);
-            summary.warnings.extend(note);
-            chosen
+    // Weight space: the rig that solves every take, and the shapes in place of markers.
+    let weight_rig = match &opts.weights {
+        None => None,
+        Some(path) => {
+            let path = path.clone().unwrap_or_else(|| dir.join("rig.json"));
+            let rig = Rig::load(&path)?;
+            if let Err(missing) = rig.marker_map(&labels) {
+                return Err(Error::input(
+                    &first_path,
+                    "POINT:LABELS",
+                    format!(
+                        "lacks the rig's markers {missing:?} ({}): solve with a rig of this corpus's face",
+                        path.display()
+                    ),
+                ));
+            }
+            Some(rig)
         }
     };
-    let stable_idx: Vec<usize> = stable
-        .iter()
-        .map(|l| {
-            labels
-                .iter()
-                .position(|x| x == l)
-                .ok_or_else(|| Error::Usage(format!("stable marker {l:?} is not in the takes")))
-        })
-        .collect::<Result<_>>()?;
-    if stable_idx.len() < 3 {
-        return Err(Error::Usage(format!(
-            "cannot stabilise heads: {} stable markers found (need 3; name them with --stable LABEL ...)",
-            stable_idx.len()
-        )));
-    }
-    let reference: Vec<[f32; 3]> = match &rig {
-        Some((rl, pos)) if *rl == stable => pos.clone(),
-        _ => first_visible(&raw[0].3, &stable_idx).ok_or_else(|| {
-            Error::input(
-                &first_path,
-                "",
-                "no frame shows all stable markers, so there is no head reference",
-            )
-        })?,
+    let marker_labels = labels;
+    let labels: Vec<String> = match &weight_rig {
+        Some(r) => r.shapes.clone(),
+        None => marker_labels.clone(),
+    };
+
+    // --- Stable markers and their reference (marker space: weights need none).
+    let (stable, stable_idx, reference) = if weight_rig.is_some() {
+        (Vec::new(), Vec::new(), Vec::new())
+    } else {
+        let rig = load_rig_reference(&dir.join("rig.json"), &mut summary.warnings);
+        let stable: Vec<String> = match (&opts.stable, &rig) {
+            (Some(s), _) => crate::stabilise::expand_stable(s, &marker_labels).map_err(Error::Usage)?,
+            (None, Some((sl, _))) if sl.iter().all(|l| marker_labels.contains(l)) => sl.clone(),
+            _ => {
+                let takes: Vec<&Take> = raw.iter().map(|r| &r.3).collect();
+                let (chosen, note) = crate::stabilise::choose_stable(&marker_labels, &takes);
+                summary.warnings.extend(note);
+                chosen
+            }
+        };
+        let stable_idx: Vec<usize> = stable
+            .iter()
+            .map(|l| {
+                marker_labels
+                    .iter()
+                    .position(|x| x == l)
+                    .ok_or_else(|| Error::Usage(format!("stable marker {l:?} is not in the takes")))
+            })
+            .collect::<Result<_>>()?;
+        if stable_idx.len() < 3 {
+            return Err(Error::Usage(format!(
+                "cannot stabilise heads: {} stable markers found (need 3; name them with --stable LABEL ...)",
+                stable_idx.len()
+            )));
+        }
+        let reference: Vec<[f32; 3]> = match &rig {
+            Some((rl, pos)) if *rl == stable => pos.clone(),
+            _ => first_visible(&raw[0].3, &stable_idx).ok_or_else(|| {
+                Error::input(
+                    &first_path,
+                    "",
+                    "no frame shows all stable markers, so there is no head reference",
+                )
+            })?,
+        };
+        (stable, stable_idx, reference)
     };
     let ignored: Vec<String> = match &opts.ignore {
         Some(v) => {
             for l in v {
                 if !labels.contains(l) {
-                    return Err(Error::Usage(format!(
-                        "--ignore {l:?}: no such marker in the corpus"
-                    )));
+                    return Err(Error::Usage(if weight_rig.is_some() {
+                        format!("--ignore {l:?}: no such shape in the rig")
+                    } else {
+                        format!("--ignore {l:?}: no such marker in the corpus")
+                    }));
                 }
             }
             v.clone()
         }
+        // Blinks and gaze come and go with no regard to emotion: left out, as the lids are.
+        None if weight_rig.is_some() => labels
+            .iter()
+            .filter(|l| l.contains("Blink") || l.contains("eyeLook"))
+            .cloned()
+            .collect(),
         None => labels
             .iter()
             .filter(|l| l.to_ascii_uppercase().contains("LID"))
@@ -434,10 +476,14 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     let mut neutral: BTreeMap<String, CorpusTake> = BTreeMap::new();
     let mut expressive: BTreeMap<String, BTreeMap<String, CorpusTake>> = BTreeMap::new();
     for (emotion, path, ap, mut take, phones) in raw {
-        let mut st = Stabiliser::new(stable_idx.clone(), reference.clone());
-        stabilise_take(&mut take, &mut st);
-        summary.spikes += remove_spikes(&mut take, opts.spike_mm);
-        summary.filled += fill_gaps(&mut take, max_gap);
+        if let Some(rig) = &weight_rig {
+            take = weights_take(rig, &take);
+        } else {
+            let mut st = Stabiliser::new(stable_idx.clone(), reference.clone());
+            stabilise_take(&mut take, &mut st);
+            summary.spikes += remove_spikes(&mut take, opts.spike_mm);
+            summary.filled += fill_gaps(&mut take, max_gap);
+        }
         smooth_take(&mut take, opts.smooth_hz);
         *summary.takes.entry(emotion.clone()).or_default() += 1;
         let ct = CorpusTake {
@@ -665,17 +711,33 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
             });
     }
     let explained: f64 = pca.eigenvalues.iter().sum();
+    // In weight space each shape rode as the first coordinate of a marker (the other two zero),
+    // so that the same warp and subtraction serve both spaces: keep that coordinate alone.
+    let first_of = |v: Vec<f64>| -> Vec<f64> {
+        if weight_rig.is_some() {
+            v.into_iter().step_by(3).collect()
+        } else {
+            v
+        }
+    };
+    let (space, shapes, markers) = if weight_rig.is_some() {
+        (crate::model::WEIGHTS, markers, Vec::new())
+    } else {
+        (crate::model::MARKERS, Vec::new(), markers)
+    };
     let model = Model {
         format: FORMAT.into(),
         version: 1,
+        space: space.into(),
+        shapes,
         rate_hz: rate,
-        units: "mm".into(),
+        units: if weight_rig.is_some() { "weight" } else { "mm" }.into(),
         markers,
         ignored_markers: ignored,
         dims: opts.dims,
-        mean: pca.mean.iter().copied().collect(),
+        mean: first_of(pca.mean.iter().copied().collect()),
         basis: (0..opts.dims)
-            .map(|k| pca.basis.column(k).iter().copied().collect())
+            .map(|k| first_of(pca.basis.column(k).iter().copied().collect()))
             .collect(),
         eigenvalues: pca.eigenvalues.clone(),
         total_variance: pca.total_variance,
@@ -684,7 +746,7 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         } else {
             0.0
         },
-        neutral_pose,
+        neutral_pose: first_of(neutral_pose),
         stable_markers: stable,
         emotions: emotions_out,
     };
@@ -697,6 +759,29 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         summary,
         stable_reference: reference,
     })
+}
+
+/// A take's weights solved with `rig`, as a take whose "markers" are the rig's shapes, each
+/// weight the first coordinate (the others zero), so warping and subtraction treat both spaces
+/// alike.
+fn weights_take(rig: &Rig, take: &Take) -> Take {
+    let mut out = Take::new(rig.shapes.clone(), take.rate_hz, take.frames());
+    out.first_frame = take.first_frame;
+    let mut solver = match crate::rig::solve::Solver::new(rig, &take.labels, Default::default()) {
+        Ok(s) => s,
+        // Checked against the corpus's labels before.
+        Err(_) => return out,
+    };
+    for f in 0..take.frames() {
+        solver.solve_frame(take.frame(f));
+        let row = out.frame_mut(f);
+        for (k, w) in solver.weights().iter().enumerate() {
+            row[3 * k] = *w as f32;
+            row[3 * k + 1] = 0.0;
+            row[3 * k + 2] = 0.0;
+        }
+    }
+    out
 }
 
 /// Neutral frames from the first phone's start to the last phone's end.

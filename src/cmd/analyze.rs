@@ -28,6 +28,13 @@ pub struct Args {
     /// warning, instead of refusing the corpus.
     #[arg(long)]
     pub skip_bad: bool,
+    /// markers (3-D marker displacement), or weights: every take solved to blend-shape weights
+    /// with the rig first, so the expression transfers to any face whose rig has the shapes.
+    #[arg(long, default_value = "markers")]
+    pub space: String,
+    /// The rig that solves the takes in weight space (default: the corpus's rig.json).
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> expressd::Result<Report> {
@@ -39,12 +46,29 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         ignore,
         stable,
         skip_bad,
+        space,
+        rig,
     } = a;
     let mut report = Report::default();
     if dims == 0 {
         return Err(expressd::Error::Usage("--dims must be at least 1".into()));
     }
+    let weights = match space.as_str() {
+        "markers" if rig.is_some() => {
+            return Err(expressd::Error::Usage(
+                "--rig solves the takes for --space weights; marker space needs none".into(),
+            ))
+        }
+        "markers" => None,
+        "weights" => Some(rig),
+        other => {
+            return Err(expressd::Error::Usage(format!(
+                "--space {other:?}: use markers or weights"
+            )))
+        }
+    };
     let opts = expressd::analysis::Options {
+        weights,
         dims,
         tier,
         ignore,
@@ -66,10 +90,14 @@ pub fn run(a: Args) -> expressd::Result<Report> {
     report
         .out
         .push(format!("PIEMS frames per emotion: {}", frames.join(", ")));
+    let (over, unit) = if a.model.is_weights() {
+        (format!("{} shapes (weight space)", a.model.shapes.len()), "")
+    } else {
+        (format!("{} markers", a.model.markers.len()), " mm^2")
+    };
     report.out.push(format!(
-        "PIEES: {} dims over {} markers explain {:.1}% of the PIEMS variance (eigenvalues {} mm^2)",
+        "PIEES: {} dims over {over} explain {:.1}% of the PIEMS variance (eigenvalues {}{unit})",
         a.model.dims,
-        a.model.markers.len(),
         100.0 * a.model.variance_explained,
         a.model
             .eigenvalues

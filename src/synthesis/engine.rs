@@ -51,7 +51,7 @@ impl Engine {
             )?;
             samplers.push(s);
         }
-        let m3 = model.markers.len() * 3;
+        let m3 = model.width();
         Ok(Engine {
             emotions: emotions.to_vec(),
             samplers,
@@ -74,7 +74,7 @@ impl Engine {
     }
 
     /// Advances every sampler one frame and returns the displacement `sum_e I_e (mean + B^T c_e)`
-    /// (face frame, model marker order, 3M values). Samplers advance whatever the intensity, so
+    /// (face frame, model marker order, 3M values; in weight space, one weight per model shape). Samplers advance whatever the intensity, so
     /// an intensity curve scales a trajectory without changing it. Allocates nothing.
     pub fn step(&mut self, intensities: &[f32]) -> &[f32] {
         let d = self.dims;

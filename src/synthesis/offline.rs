@@ -95,6 +95,11 @@ pub fn synthesize(
     intensity: &Intensity,
     opts: &SynthOptions,
 ) -> Result<SynthResult> {
+    if model.is_weights() {
+        return Err(Error::Usage(
+            "a weight-space model adds expression to blend-shape weights, not to markers: give a rig and a weights file (synth --rig RIG --weights OUT.csv)".into(),
+        ));
+    }
     let idx = marker_map(model, &neutral.labels).map_err(|missing| {
         Error::Usage(format!("the take lacks the model's markers {missing:?}"))
     })?;
@@ -123,46 +128,10 @@ pub fn synthesize(
         decimate(neutral, step, out_rate)
     };
     let frames = base.frames();
-    let m3 = model.markers.len() * 3;
-
-    // The expression at the synthesis rate over the take's duration.
+    let m3 = model.width();
+    let (track, any, coords, syn_frames) =
+        expression_track(model, &mut engine, intensity, neutral.duration_s(), out_rate, opts);
     let syn_rate = model.rate_hz;
-    let duration = neutral.duration_s();
-    let syn_frames = (duration * syn_rate).ceil() as usize + 1;
-    let mut track = vec![0f32; syn_frames * m3];
-    let mut weights = vec![0f32; emotions.len()];
-    let mut any = vec![false; syn_frames];
-    let mut coords: Vec<(String, Vec<Vec<f64>>)> =
-        emotions.iter().map(|e| (e.clone(), Vec::new())).collect();
-    for f in 0..syn_frames {
-        let t = f as f64 / syn_rate;
-        for (k, (_, c)) in intensity.curves.iter().enumerate() {
-            weights[k] = c.at(t) as f32;
-        }
-        any[f] = weights.iter().any(|&w| w != 0.0);
-        let d = engine.step(&weights);
-        track[f * m3..(f + 1) * m3].copy_from_slice(d);
-        if opts.keep_coords {
-            let dims = engine.dims();
-            for (k, (_, list)) in coords.iter_mut().enumerate() {
-                list.push(engine.last_coords()[k * dims..(k + 1) * dims].to_vec());
-            }
-        }
-    }
-    // Below the synthesis rate, low-pass the expression before sampling it (the paper: 120 Hz
-    // synthesis, then down to video rate).
-    if out_rate < syn_rate - 1e-9 {
-        let mut col = vec![0f64; syn_frames];
-        for i in 0..m3 {
-            for f in 0..syn_frames {
-                col[f] = track[f * m3 + i] as f64;
-            }
-            lowpass_track(&mut col, 0.4 * out_rate, syn_rate);
-            for f in 0..syn_frames {
-                track[f * m3 + i] = col[f] as f32;
-            }
-        }
-    }
 
     let mut out = base.clone();
     let mut poses = Vec::with_capacity(frames);
@@ -210,6 +179,160 @@ pub fn synthesize(
         stats: engine.stats(),
         unfitted,
         coords,
+    })
+}
+
+/// Expression over `duration` s at the model's rate, low-passed for a lower `out_rate`: the
+/// track (`width` values per frame), whether any intensity is on per frame, the coordinates
+/// (with `keep_coords`), and the frame count.
+#[allow(clippy::type_complexity)]
+fn expression_track(
+    model: &Model,
+    engine: &mut Engine,
+    intensity: &Intensity,
+    duration: f64,
+    out_rate: f64,
+    opts: &SynthOptions,
+) -> (Vec<f32>, Vec<bool>, Vec<(String, Vec<Vec<f64>>)>, usize) {
+    let m3 = model.width();
+    let syn_rate = model.rate_hz;
+    let syn_frames = (duration * syn_rate).ceil() as usize + 1;
+    let emotions: Vec<String> = intensity.curves.iter().map(|(e, _)| e.clone()).collect();
+    let mut track = vec![0f32; syn_frames * m3];
+    let mut weights = vec![0f32; emotions.len()];
+    let mut any = vec![false; syn_frames];
+    let mut coords: Vec<(String, Vec<Vec<f64>>)> =
+        emotions.iter().map(|e| (e.clone(), Vec::new())).collect();
+    for f in 0..syn_frames {
+        let t = f as f64 / syn_rate;
+        for (k, (_, c)) in intensity.curves.iter().enumerate() {
+            weights[k] = c.at(t) as f32;
+        }
+        any[f] = weights.iter().any(|&w| w != 0.0);
+        let d = engine.step(&weights);
+        track[f * m3..(f + 1) * m3].copy_from_slice(d);
+        if opts.keep_coords {
+            let dims = engine.dims();
+            for (k, (_, list)) in coords.iter_mut().enumerate() {
+                list.push(engine.last_coords()[k * dims..(k + 1) * dims].to_vec());
+            }
+        }
+    }
+    // Below the synthesis rate, low-pass the expression before sampling it (the paper: 120 Hz
+    // synthesis, then down to video rate).
+    if out_rate < syn_rate - 1e-9 {
+        let mut col = vec![0f64; syn_frames];
+        for i in 0..m3 {
+            for f in 0..syn_frames {
+                col[f] = track[f * m3 + i] as f64;
+            }
+            lowpass_track(&mut col, 0.4 * out_rate, syn_rate);
+            for f in 0..syn_frames {
+                track[f * m3 + i] = col[f] as f32;
+            }
+        }
+    }
+    (track, any, coords, syn_frames)
+}
+
+/// What a weight-space synthesis produced.
+#[derive(Debug, Clone)]
+pub struct WeightsResult {
+    /// The rig's shapes, the columns of `weights`.
+    pub shapes: Vec<String>,
+    /// Per output frame, the neutral take's solved weights plus the expression, in [0, 1].
+    pub weights: Vec<Vec<f64>>,
+    /// Output rate, Hz.
+    pub rate_hz: f64,
+    /// Per-emotion sampler counters.
+    pub stats: Vec<(String, PatchStats)>,
+    /// Model shapes the rig lacks (their expression is left out).
+    pub missing: Vec<String>,
+    /// Frames whose weights were held because the head could not be fitted.
+    pub held: usize,
+}
+
+/// Adds a weight-space model's expression to the weights `rig` solves from a neutral take
+/// (SPEC section 11): `clamp(w + sum_e I_e (mean + B^T c_e), 0, 1)` per shape the rig has.
+pub fn synthesize_weights(
+    model: &Model,
+    rig: &crate::rig::Rig,
+    neutral: &Take,
+    intensity: &Intensity,
+    opts: &SynthOptions,
+) -> Result<WeightsResult> {
+    if !model.is_weights() {
+        return Err(Error::Usage(
+            "synthesize_weights needs a weight-space model".into(),
+        ));
+    }
+    let (solved, held) = crate::rig::solve::solve_take(rig, neutral, Default::default())
+        .map_err(|missing| {
+            Error::Usage(format!("the take lacks the rig's markers {missing:?}"))
+        })?;
+    let emotions: Vec<String> = intensity.curves.iter().map(|(e, _)| e.clone()).collect();
+    let mut engine = Engine::new(model, &emotions, opts.params, opts.seed)?;
+    let in_rate = neutral.rate_hz;
+    let out_rate = opts.rate_hz.unwrap_or(in_rate);
+    let step = in_rate / out_rate;
+    if !(out_rate > 0.0 && out_rate <= in_rate + 1e-9) || (step - step.round()).abs() > 1e-9 {
+        return Err(Error::Usage(format!(
+            "output rate {out_rate} Hz must be positive and divide the take's rate {in_rate} Hz"
+        )));
+    }
+    let step = step.round() as usize;
+    let n = rig.shapes.len();
+    // The neutral weights on the output grid (low-passed first below the take's rate).
+    let mut base = solved;
+    if step > 1 {
+        let mut col = vec![0f64; base.len()];
+        for k in 0..n {
+            for (f, c) in col.iter_mut().enumerate() {
+                *c = base[f][k];
+            }
+            lowpass_track(&mut col, 0.4 * out_rate, in_rate);
+            for (f, c) in col.iter().enumerate() {
+                base[f][k] = *c;
+            }
+        }
+        base = base.into_iter().step_by(step).collect();
+    }
+    let map: Vec<Option<usize>> = model
+        .shapes
+        .iter()
+        .map(|s| rig.shapes.iter().position(|r| r == s))
+        .collect();
+    let missing: Vec<String> = model
+        .shapes
+        .iter()
+        .zip(&map)
+        .filter(|(_, m)| m.is_none())
+        .map(|(s, _)| s.clone())
+        .collect();
+    let (track, _, _, syn_frames) =
+        expression_track(model, &mut engine, intensity, neutral.duration_s(), out_rate, opts);
+    let w = model.width();
+    let syn_rate = model.rate_hz;
+    let mut weights = base;
+    for (f, row) in weights.iter_mut().enumerate() {
+        let ts = f as f64 / out_rate * syn_rate;
+        let i0 = (ts.floor() as usize).min(syn_frames - 1);
+        let i1 = (i0 + 1).min(syn_frames - 1);
+        let a = (ts - i0 as f64) as f32;
+        for (k, m) in map.iter().enumerate() {
+            let Some(r) = *m else { continue };
+            let (x, y) = (track[i0 * w + k], track[i1 * w + k]);
+            let d = if a == 0.0 { x } else { x + a * (y - x) };
+            row[r] = (row[r] + d as f64).clamp(0.0, 1.0);
+        }
+    }
+    Ok(WeightsResult {
+        shapes: rig.shapes.clone(),
+        weights,
+        rate_hz: out_rate,
+        stats: engine.stats(),
+        missing,
+        held,
     })
 }
 
