@@ -22,7 +22,8 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         None => Config::default(),
     };
     if check {
-        expressd::live::daemon::check(&cfg)?;
+        let actors = expressd::live::daemon::check(&cfg)?;
+        report.out.extend(actors);
         report.out.push(format!(
             "{}: configuration is valid",
             config

@@ -47,6 +47,8 @@ pub(crate) struct ActorView {
     pub shapes: Vec<String>,
     /// Its model's emotions (empty when expression is off).
     pub emotions: Vec<String>,
+    /// Where its expression comes from ([`space_of`]).
+    pub space: String,
     /// Where its frames go.
     pub outputs: Vec<OutSpec>,
     /// What it counts and publishes.
@@ -66,6 +68,27 @@ pub(crate) type Roster = Arc<Vec<Arc<ActorView>>>;
 #[derive(Default)]
 pub(crate) struct Assets {
     builtin: Option<(Model, Rig)>,
+    builtin_weights: Option<Model>,
+}
+
+/// Which model an actor's expression comes from, and in which space (for the start line and
+/// `serve --check`).
+pub(crate) fn space_of(model: Option<&Model>, rig: &Rig) -> String {
+    match model {
+        None => "no model: weights are the solve of the input alone".into(),
+        Some(m) if m.is_weights() => {
+            let lacking = m.shapes.iter().filter(|s| !rig.shapes.contains(s)).count();
+            if lacking == 0 {
+                "expression in weight space".into()
+            } else {
+                format!("expression in weight space ({lacking} of the model's shapes not in the rig, left out)")
+            }
+        }
+        Some(m) if m.markers.iter().all(|l| rig.markers.contains(l)) => {
+            "expression in marker space".into()
+        }
+        Some(_) => "expression off (the model's markers are not all in the rig)".into(),
+    }
 }
 
 impl Assets {
@@ -76,15 +99,46 @@ impl Assets {
         Ok(self.builtin.as_ref().expect("set above"))
     }
 
-    /// The actor's model and rig (its own files, else built in).
+    /// The actor's model and rig (its own files, else built in). The built-in model is the
+    /// marker-space one when its markers are all in the rig, else the weight-space one; a
+    /// marker-space model of the actor's own whose markers the rig lacks is refused.
     pub fn load(&mut self, a: &ActorCfg) -> Result<(Option<Model>, Rig)> {
         let rig = match &a.rig {
             None => self.builtin()?.1.clone(),
             Some(p) => Rig::load(p)?,
         };
+        let fits = |m: &Model| m.is_weights() || m.markers.iter().all(|l| rig.markers.contains(l));
         let model = match &a.model {
-            None => self.builtin()?.0.clone(),
-            Some(p) => Model::load(p)?,
+            None => {
+                let m = self.builtin()?.0.clone();
+                if fits(&m) {
+                    m
+                } else {
+                    if self.builtin_weights.is_none() {
+                        self.builtin_weights = Some(super::builtin::weights_model(true)?);
+                    }
+                    self.builtin_weights.clone().expect("set above")
+                }
+            }
+            Some(p) => {
+                let m = Model::load(p)?;
+                if !fits(&m) {
+                    let missing: Vec<&String> =
+                        m.markers.iter().filter(|l| !rig.markers.contains(l)).collect();
+                    return Err(Error::input(
+                        p,
+                        "markers",
+                        format!(
+                            "a marker-space model, but the rig lacks {} of its {} markers ({}{}): use a weight-space model (expressd analyze --space weights), which works with any rig of the same shapes",
+                            missing.len(),
+                            m.markers.len(),
+                            missing.iter().take(6).map(|s| s.as_str()).collect::<Vec<_>>().join(", "),
+                            if missing.len() > 6 { ", ..." } else { "" }
+                        ),
+                    ));
+                }
+                m
+            }
         };
         Ok((Some(model), rig))
     }
@@ -190,12 +244,21 @@ pub(crate) fn make(
         Timing::from(&cfg.resample),
     )
     .map_err(named)?;
-    if !core.expression_on() {
+    if !core.expression_on() && model.is_some() {
         tracing::warn!(
             "actor {}: the model's markers are not all in the rig: expression is off, weights are the solve of the input alone",
             a.name
         );
     }
+    if !core.missing_shapes().is_empty() {
+        tracing::warn!(
+            "actor {}: the rig lacks {} of the weight-space model's shapes ({}): their expression is left out",
+            a.name,
+            core.missing_shapes().len(),
+            core.missing_shapes().join(", ")
+        );
+    }
+    let space = space_of(model.as_ref(), &rig);
     let emotions = core.emotions().to_vec();
     let outputs = outputs(cfg, a, &rig.shapes)?;
     if let Some(dir) = cfg.state.directory() {
@@ -214,6 +277,7 @@ pub(crate) fn make(
         markers: rig.markers.clone(),
         shapes: rig.shapes.clone(),
         emotions,
+        space,
         outputs,
         stats: stats.clone(),
     });

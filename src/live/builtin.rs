@@ -18,15 +18,31 @@ pub fn cache_dir() -> PathBuf {
         .or_else(|| std::env::var_os("XDG_CACHE_HOME").map(|p| PathBuf::from(p).join("expressd")))
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/expressd")))
         .unwrap_or_else(|| std::env::temp_dir().join("expressd"));
-    base.join(format!("builtin-v1-{UTTERANCES}-{SEED}"))
+    base.join(format!("builtin-v2-{UTTERANCES}-{SEED}"))
 }
 
-/// The built-in model and rig, built (a few seconds) on first use.
+/// The built-in weight-space model (SPEC section 11: the same corpus, solved with its rig), for
+/// rigs that lack the marker-space model's markers.
+pub fn weights_model(progress: bool) -> Result<Model> {
+    let path = cache_dir().join("model.weights.json");
+    if let Ok(m) = Model::load(&path) {
+        return Ok(m);
+    }
+    assets(progress)?;
+    Model::load(&path)
+}
+
+/// The built-in model and rig, built (a few seconds) on first use (with the weight-space
+/// model beside them).
 pub fn assets(progress: bool) -> Result<(Model, Rig)> {
     let dir = cache_dir();
     let model_path = dir.join("model.json");
     let rig_path = dir.join("corpus/rig.json");
-    if let (Ok(m), Ok(r)) = (Model::load(&model_path), Rig::load(&rig_path)) {
+    if let (Ok(m), Ok(r), true) = (
+        Model::load(&model_path),
+        Rig::load(&rig_path),
+        dir.join("model.weights.json").is_file(),
+    ) {
         return Ok((m, r));
     }
     if progress {
@@ -54,6 +70,15 @@ pub fn assets(progress: bool) -> Result<(Model, Rig)> {
         },
     )?;
     a.model.save(&tmp.join("model.json"))?;
+    let w = crate::analysis::analyze(
+        &corpus,
+        &crate::analysis::Options {
+            progress,
+            weights: Some(None),
+            ..Default::default()
+        },
+    )?;
+    w.model.save(&tmp.join("model.weights.json"))?;
     if std::fs::rename(&tmp, &dir).is_err() {
         match (Model::load(&model_path), Rig::load(&rig_path)) {
             // Another process finished first: its cache is the same.

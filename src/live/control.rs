@@ -354,6 +354,7 @@ impl Stage {
                 markers: v.markers.clone(),
                 shapes: v.shapes.clone(),
                 emotions: v.emotions.clone(),
+                space: v.space.clone(),
                 outputs,
                 stats: v.stats.clone(),
             }));

@@ -145,7 +145,7 @@ fn make_actors(cfg: &Config, assets: &mut Assets, preset: Option<&Preset>) -> Re
 /// What `serve --check` does: validates the configuration and opens and checks every file it
 /// names (each actor's model and rig, labels, rename tables, NatNet and Vicon marker maps), as
 /// `serve` would at start. The first problem, naming the file and the line.
-pub fn check(cfg: &Config) -> Result<()> {
+pub fn check(cfg: &Config) -> Result<Vec<String>> {
     cfg.validate()
         .map_err(|(k, w)| Error::Usage(format!("{k}: {w}")))?;
     for (key, path) in cfg.files() {
@@ -165,7 +165,22 @@ pub fn check(cfg: &Config) -> Result<()> {
     if cfg.midi.device.is_some() || cfg.midi.map.is_some() {
         midi_map(cfg, &views)?;
     }
-    Ok(())
+    Ok(views
+        .iter()
+        .map(|v| {
+            let what = |p: &Option<std::path::PathBuf>| {
+                p.as_ref()
+                    .map_or("built-in".to_string(), |p| p.display().to_string())
+            };
+            format!(
+                "actor {}: model {}, rig {}: {}",
+                v.name(),
+                what(&v.cfg.model),
+                what(&v.cfg.rig),
+                v.space
+            )
+        })
+        .collect())
 }
 
 /// The MIDI mapping (`[midi] map`, else control change 7 is the intensity), checked against

@@ -195,8 +195,14 @@ pub struct Core {
     resampler: Resampler,
     engine: Option<Engine>,
     solver: Solver,
-    /// For each model marker, its index in the rig's markers.
+    /// For each model marker, its index in the rig's markers (marker space).
     model_to_rig: Vec<usize>,
+    /// (model shape, rig shape) pairs (weight space: the expression is added to the weights).
+    shape_map: Vec<(usize, usize)>,
+    /// The expression per rig shape this tick (weight space), preallocated.
+    expr_w: Vec<f32>,
+    /// The model's shapes the rig lacks (weight space; their expression is left out).
+    missing_shapes: Vec<String>,
     frame: Vec<f32>,
     face: Vec<f64>,
     offset: Vec<f64>,
@@ -244,12 +250,24 @@ impl Core {
         let mut model_to_rig = Vec::new();
         let mut intensities = Vec::new();
         let mut current = 0;
+        let mut shape_map = Vec::new();
+        let mut missing_shapes = Vec::new();
         if let Some(model) = model {
-            let map: Option<Vec<usize>> = model
-                .markers
-                .iter()
-                .map(|l| rig.markers.iter().position(|x| x == l))
-                .collect();
+            let map: Option<Vec<usize>> = if model.is_weights() {
+                for (k, s) in model.shapes.iter().enumerate() {
+                    match rig.shapes.iter().position(|x| x == s) {
+                        Some(r) => shape_map.push((k, r)),
+                        None => missing_shapes.push(s.clone()),
+                    }
+                }
+                Some(Vec::new())
+            } else {
+                model
+                    .markers
+                    .iter()
+                    .map(|l| rig.markers.iter().position(|x| x == l))
+                    .collect()
+            };
             if let Some(map) = map {
                 let emotions: Vec<String> = model.emotions.keys().cloned().collect();
                 current = emotions.iter().position(|e| e == emotion).ok_or_else(|| {
@@ -275,6 +293,9 @@ impl Core {
             engine,
             solver,
             model_to_rig,
+            shape_map,
+            expr_w: vec![0.0; rig.shapes.len()],
+            missing_shapes,
             frame: vec![f32::NAN; m3],
             face: vec![0.0; m3],
             offset: vec![0.0; m3],
@@ -294,6 +315,11 @@ impl Core {
             delay_s: timing.auto.map_or(timing.delay_s, |(_, max)| max),
             auto: timing.auto.map(|(min, max)| AutoDelay::new(min, max)),
         })
+    }
+
+    /// The model's shapes the rig lacks (weight space; their expression is left out).
+    pub fn missing_shapes(&self) -> &[String] {
+        &self.missing_shapes
     }
 
     /// The engine's emotions (empty when expression is off).
@@ -506,10 +532,17 @@ impl Core {
                 solved = true;
             }
         }
+        // Weight space: the expression is added to the solved weights (clamped to [0, 1]).
+        self.expr_w.fill(0.0);
+        if let Some(d) = disp {
+            for &(k, r) in &self.shape_map {
+                self.expr_w[r] = d[k];
+            }
+        }
         let w = self.solver.weights();
         for k in 0..self.n_shapes {
             let v = if solved {
-                w[k] as f32
+                (w[k] as f32 + self.expr_w[k]).clamp(0.0, 1.0)
             } else {
                 self.last_weights[k]
             };

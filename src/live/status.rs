@@ -181,10 +181,11 @@ pub(crate) fn start_line(cfg: &Config, bound: &Bound, roster: &[Arc<ActorView>])
     };
     if let [one] = roster {
         let expression = if one.emotions.is_empty() {
-            "expression off (no model fits the rig)".to_string()
+            one.space.clone()
         } else {
             format!(
-                "expression {} (of {})",
+                "{}: {} (of {})",
+                one.space,
                 expression_text(one),
                 one.emotions.join(", ")
             )
@@ -205,8 +206,15 @@ pub(crate) fn start_line(cfg: &Config, bound: &Bound, roster: &[Arc<ActorView>])
     let actors: Vec<String> = roster
         .iter()
         .map(|v| {
+            let space = if v.space.starts_with("expression in weight space") {
+                " in weight space"
+            } else if v.space.starts_with("expression in marker space") {
+                " in marker space"
+            } else {
+                ""
+            };
             format!(
-                "{} ({}, {}, {})",
+                "{} ({}, {}{space}, {})",
                 v.name(),
                 stream_text(v),
                 expression_text(v),
