@@ -11,13 +11,14 @@ use crate::geometry::{kabsch, Rigid};
 /// Labels that usually sit on rigid parts of the head (temples, ears, nose bridge, head bands).
 pub fn default_stable_labels(labels: &[String]) -> Vec<String> {
     let keys = [
-        "TEMPLE", "TRAGUS", "BRIDGE", "NASION", "HEAD_", "EAR", "FH_U",
+        "TEMPLE", "TRAGUS", "BRIDGE", "NASION", "NOSETOP", "HEAD_", "EAR", "FH_U",
     ];
     labels
         .iter()
         .filter(|l| {
             let u = l.to_ascii_uppercase();
-            keys.iter().any(|k| u.contains(k))
+            // "NoseHead_L" is the nose's tip, not a head marker.
+            keys.iter().any(|k| u.contains(k)) && !(u.contains("NOSEHEAD") || u.contains("NOSE_HEAD"))
         })
         .cloned()
         .collect()

@@ -17,6 +17,10 @@ pub struct Args {
     /// Write into a folder that already holds files (a corpus there is overwritten).
     #[arg(long)]
     pub force: bool,
+    /// Marker layout: default (the performer's 102), animface (the 41 of the real facial
+    /// capture), or head32.
+    #[arg(long, default_value = "default")]
+    pub layout: String,
     /// Also perform a range of motion to a cue sheet, with an actor's timing errors: rom/rom.c3d,
     /// rom/cues.csv, and the truth beside them (rom.weights.csv, holds.csv).
     #[arg(long)]
@@ -38,7 +42,9 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         rom,
         rom_cues,
         skip_cue,
+        layout,
     } = a;
+    let performer = expressd::performer::Performer::with_layout(seed, &layout)?;
     let mut report = Report::default();
     if utterances == 0 && !rom {
         return Err(expressd::Error::Usage(
@@ -76,9 +82,9 @@ pub fn run(a: Args) -> expressd::Result<Report> {
     }
     let t = std::time::Instant::now();
     let s = if utterances > 0 {
-        expressd::performer::write_corpus(&output, utterances, seed, true)?
+        expressd::performer::write_corpus_by(&output, utterances, &performer, true, true)?
     } else {
-        expressd::performer::write_rig(&output, seed)?;
+        expressd::performer::write_rig(&output, &performer)?;
         Default::default()
     };
     let per: Vec<String> = s
@@ -87,15 +93,15 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         .map(|(e, secs)| format!("{e} {secs:.1} s"))
         .collect();
     report.out.push(format!(
-        "wrote {} takes ({} frames at 120 Hz) to {}: {} (in {:.1} s)",
+        "wrote {} takes ({} frames at 120 Hz, {} markers, layout {layout}) to {}: {} (in {:.1} s)",
         s.takes,
         s.frames,
+        performer.face.markers.len(),
         output.display(),
         per.join(", "),
         t.elapsed().as_secs_f64()
     ));
     if rom {
-        let performer = expressd::performer::Performer::new(seed);
         let t = std::time::Instant::now();
         let secs =
             expressd::performer::rom::write_rom(&output, &performer, &cues.0, cues.1, &skip_cue)?;

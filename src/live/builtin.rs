@@ -45,6 +45,17 @@ pub fn assets(progress: bool) -> Result<(Model, Rig)> {
     ) {
         return Ok((m, r));
     }
+    // One build per process at a time (threads of one process would share its folder name);
+    // the next caller finds the cache.
+    static BUILDING: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one = BUILDING.lock().unwrap_or_else(|e| e.into_inner());
+    if let (Ok(m), Ok(r), true) = (
+        Model::load(&model_path),
+        Rig::load(&rig_path),
+        dir.join("model.weights.json").is_file(),
+    ) {
+        return Ok((m, r));
+    }
     if progress {
         tracing::info!(
             "building the built-in model from the synthetic performer in {} (once)",

@@ -68,6 +68,19 @@ pub struct Marker {
     lid: Option<([f32; 3], f32, f32)>,
     /// Surface offset (how far above the skull surface the marker sits).
     lift: f32,
+    /// What else moves it ([`tag`] bits: raised by a sneer, the near-rigid upper forehead,
+    /// the nose bridge).
+    tags: u8,
+}
+
+/// [`Marker`] tags.
+pub mod tag {
+    /// Nasolabial fold, nose wing or base: rises with a sneer and the upper lip.
+    pub const SNEER: u8 = 1;
+    /// Upper forehead: nearly, not perfectly, rigid.
+    pub const UPPER_FOREHEAD: u8 = 2;
+    /// Nose bridge: dips a little with the brows.
+    pub const BRIDGE: u8 = 4;
 }
 
 /// Height of the skull/skin surface in z at (x, y), before marker offsets.
@@ -111,6 +124,51 @@ fn gauss(d: f32, s: f32) -> f32 {
 pub struct Face {
     /// Markers in storage order.
     pub markers: Vec<Marker>,
+    /// (upper inner, lower inner, upper outer, lower outer) lip markers that collide.
+    pairs: Vec<(usize, usize, usize, usize)>,
+    /// The layout's name.
+    pub layout: String,
+}
+
+/// Where one marker of a layout sits on the performer's face.
+#[derive(Debug, Clone, Copy)]
+pub enum Place {
+    /// On the skin at (x, y), `lift` mm above the surface, moving as `region` does, with
+    /// [`tag`] bits.
+    Skin(f32, f32, f32, Region, u8),
+    /// On an eyelid: the eye's side (+1 left, -1 right), the offset across the eye, the lid
+    /// angle (upper lids above the equator, lower below).
+    Lid(f32, f32, f32, Region),
+}
+
+/// The jaw share of a skin marker of `region` at height `y`.
+fn jaw_share(region: Region, y: f32) -> f32 {
+    match region {
+        Region::LowerLip | Region::LowerLipInner | Region::Jaw => 1.0,
+        Region::Corner => 0.45,
+        Region::Cheek if y < -55.0 => 0.45,
+        Region::Cheek if y < -38.0 => 0.2,
+        _ => 0.0,
+    }
+}
+
+impl Marker {
+    fn place(label: &str, p: Place) -> Marker {
+        match p {
+            Place::Skin(x, y, lift, region, tags) => Marker {
+                label: label.to_string(),
+                rest: [x, y, surface(x, y) + lift],
+                region,
+                jaw: jaw_share(region, y),
+                lid: None,
+                lift,
+                tags,
+            },
+            Place::Lid(side, dx, angle, region) => {
+                lid_marker(label.to_string(), [32.0 * side, 0.0, 72.0], dx * side, angle, region)
+            }
+        }
+    }
 }
 
 impl Default for Face {
@@ -124,12 +182,15 @@ impl Face {
     pub fn new() -> Self {
         let mut m: Vec<Marker> = Vec::with_capacity(MARKERS);
         let mut add = |label: String, x: f32, y: f32, lift: f32, region: Region| {
-            let jaw = match region {
-                Region::LowerLip | Region::LowerLipInner | Region::Jaw => 1.0,
-                Region::Corner => 0.45,
-                Region::Cheek if y < -55.0 => 0.45,
-                Region::Cheek if y < -38.0 => 0.2,
-                _ => 0.0,
+            let jaw = jaw_share(region, y);
+            let tags = if label.starts_with("NLF") || label.starts_with("NOSE_ALA") || label == "NOSE_BASE" {
+                tag::SNEER
+            } else if label.starts_with("FH_U") {
+                tag::UPPER_FOREHEAD
+            } else if label == "NOSE_BRIDGE" {
+                tag::BRIDGE
+            } else {
+                0
             };
             let rest = [x, y, surface(x, y) + lift];
             m.push(Marker {
@@ -139,6 +200,7 @@ impl Face {
                 jaw,
                 lid: None,
                 lift,
+                tags,
             });
         };
         // Forehead 3 x 3.
@@ -293,7 +355,21 @@ impl Face {
             }
         }
         debug_assert_eq!(m.len(), MARKERS);
-        Face { markers: m }
+        Face {
+            markers: m,
+            pairs: PAIR_INDEX.to_vec(),
+            layout: "default".into(),
+        }
+    }
+
+    /// A face with its markers placed by a layout: each (label, place). Layouts without inner
+    /// lip markers have no lip collision.
+    pub fn with_markers(layout: &str, places: &[(&str, Place)]) -> Self {
+        Face {
+            markers: places.iter().map(|(l, p)| Marker::place(l, *p)).collect(),
+            pairs: Vec::new(),
+            layout: layout.into(),
+        }
     }
 
     /// Marker labels in storage order.
@@ -305,7 +381,7 @@ impl Face {
     pub fn stable_labels(&self) -> Vec<String> {
         self.markers
             .iter()
-            .filter(|m| m.region == Region::Skull || m.label.starts_with("FH_U"))
+            .filter(|m| m.region == Region::Skull || m.tags & tag::UPPER_FOREHEAD != 0)
             .map(|m| m.label.clone())
             .collect()
     }
@@ -319,13 +395,13 @@ impl Face {
             .collect()
     }
 
-    /// Rest pose, `MARKERS * 3` values.
+    /// Rest pose, 3 values per marker.
     pub fn rest(&self) -> Vec<f32> {
         self.markers.iter().flat_map(|m| m.rest).collect()
     }
 
     /// Marker positions (head frame, mm) for control weights `w` (clamped to 0..1), written to
-    /// `out` (`MARKERS * 3`).
+    /// `out` (3 per marker).
     pub fn deform(&self, w: &[f32; COUNT], out: &mut [f32]) {
         let c = |i: usize| w[i].clamp(0.0, 1.0);
         let side = |x: f32, l: usize, r: usize| {
@@ -458,10 +534,7 @@ impl Face {
                 y += ck * (3.0 * smile + 3.5 * cheek_sq);
                 x += sx * ck * 4.0 * c(S::CHEEK_PUFF);
             }
-            if mk.label.starts_with("NLF")
-                || mk.label.starts_with("NOSE_ALA")
-                || mk.label == "NOSE_BASE"
-            {
+            if mk.tags & tag::SNEER != 0 {
                 y += 3.0 * sneer + 1.5 * upper_up;
             }
 
@@ -482,11 +555,11 @@ impl Face {
                 x -= sx * fall * 3.5 * down * inner_b;
                 z += fall * 1.0 * down * inner_b;
             }
-            if mk.label.starts_with("FH_U") {
+            if mk.tags & tag::UPPER_FOREHEAD != 0 {
                 // The upper forehead is nearly, not perfectly, rigid.
                 y += 0.6 * c(S::BROW_INNER_UP);
             }
-            if mk.label == "NOSE_BRIDGE" {
+            if mk.tags & tag::BRIDGE != 0 {
                 y -= 0.8 * 0.5 * (c(S::BROW_DOWN_L) + c(S::BROW_DOWN_R));
             }
 
@@ -519,8 +592,7 @@ impl Face {
     /// Lips cannot pass through each other: where the lower inner lip rises above the upper one,
     /// both meet, compress and bulge forward; the outer lips follow part of the way.
     fn collide_lips(&self, press: f32, out: &mut [f32]) {
-        const PAIRS: [(usize, usize, usize, usize); 4] = PAIR_INDEX;
-        for (ui, li, uo, lo) in PAIRS {
+        for &(ui, li, uo, lo) in &self.pairs {
             let gap_min = 0.4 - 0.3 * press;
             let (uy, ly) = (out[3 * ui + 1], out[3 * li + 1]);
             let pen = ly - (uy - gap_min);
@@ -543,7 +615,7 @@ impl Face {
     /// The linearised rig: per control, the displacement at weight 1 (secant from rest).
     pub fn linear_basis(&self) -> Vec<Vec<f32>> {
         let rest = self.rest();
-        let mut out = vec![0f32; MARKERS * 3];
+        let mut out = vec![0f32; self.markers.len() * 3];
         (0..COUNT)
             .map(|k| {
                 let mut w = [0f32; COUNT];
@@ -583,6 +655,7 @@ fn lid_marker(label: String, centre: [f32; 3], dx: f32, angle: f32, region: Regi
         jaw: 0.0,
         lid: Some((centre, dx, angle)),
         lift: 0.0,
+        tags: 0,
     }
 }
 

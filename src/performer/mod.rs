@@ -9,6 +9,7 @@
 pub mod capture;
 pub mod emotion;
 pub mod face;
+pub mod layout;
 pub mod rand;
 pub mod rom;
 pub mod speech;
@@ -19,7 +20,7 @@ use crate::geometry::Rigid;
 use crate::shapes::{idx as S, ARKIT, COUNT};
 use capture::{Artifacts, HeadMotion, NOISE_MM};
 use emotion::{style, ExpressionTrack, EMOTIONS};
-use face::{Face, Region, MARKERS};
+use face::{Face, Region};
 use rand::Rand;
 use speech::{Articulation, TimedPhone, Viseme, SIL};
 use std::path::Path;
@@ -106,6 +107,17 @@ impl Performer {
         }
     }
 
+    /// The same performer captured with another marker layout ([`layout::LAYOUTS`]).
+    pub fn with_layout(seed: u64, layout: &str) -> Result<Self> {
+        let face = layout::face(layout).ok_or_else(|| {
+            Error::Usage(format!(
+                "unknown layout {layout:?} (the performer knows {:?})",
+                layout::LAYOUTS
+            ))
+        })?;
+        Ok(Performer { face, seed })
+    }
+
     /// Speaks an utterance with an emotion (one of [`EMOTIONS`]).
     pub fn perform(&self, utt: &Utterance, emotion: &str) -> Result<Performance> {
         let words: Vec<Vec<&'static str>> = utt
@@ -173,14 +185,15 @@ impl Performer {
         let mut take = Take::new(self.face.labels(), RATE_HZ, frames);
         let mut weights = Vec::with_capacity(frames);
         let mut poses = Vec::with_capacity(frames);
-        let mut local = vec![0f32; MARKERS * 3];
+        let markers = self.face.markers.len();
+        let mut local = vec![0f32; markers * 3];
         for f in 0..frames {
             let t = f as f64 / RATE_HZ;
             let w = controls(t);
             self.face.deform(&w, &mut local);
             let pose = head_pose(head, t, &w);
             let out = take.frame_mut(f);
-            for m in 0..MARKERS {
+            for m in 0..markers {
                 let q = pose.apply([local[3 * m], local[3 * m + 1], local[3 * m + 2]]);
                 for k in 0..3 {
                     out[3 * m + k] = q[k] + (NOISE_MM * rc.normal()) as f32;
@@ -190,7 +203,7 @@ impl Performer {
             poses.push(pose);
         }
         let face = &self.face;
-        let artifacts = Artifacts::draw(rc, frames, RATE_HZ, MARKERS, |m| {
+        let artifacts = Artifacts::draw(rc, frames, RATE_HZ, markers, |m| {
             match face.markers[m].region {
                 Region::UpperLipInner | Region::LowerLipInner => 4.0,
                 Region::UpperLid | Region::LowerLid => 3.0,
@@ -337,8 +350,9 @@ impl Performance {
     pub fn expression_truth(&self, face: &Face, neutral: &Performance) -> Result<Vec<f32>> {
         let anchors = self.warp_from(neutral)?;
         let frames = neutral.take.frames();
-        let mut out = vec![0f32; frames * MARKERS * 3];
-        let (mut a, mut b) = (vec![0f32; MARKERS * 3], vec![0f32; MARKERS * 3]);
+        let m3 = face.markers.len() * 3;
+        let mut out = vec![0f32; frames * m3];
+        let (mut a, mut b) = (vec![0f32; m3], vec![0f32; m3]);
         let (mut h1, mut h2, mut seg) = (0, 0, 0);
         for f in 0..frames {
             let tn = f as f64 / RATE_HZ;
@@ -353,7 +367,7 @@ impl Performance {
             };
             face.deform(&self.controls(te, true, &mut h1), &mut a);
             face.deform(&self.controls(te, false, &mut h2), &mut b);
-            for (o, (x, y)) in out[f * MARKERS * 3..(f + 1) * MARKERS * 3]
+            for (o, (x, y)) in out[f * m3..(f + 1) * m3]
                 .iter_mut()
                 .zip(a.iter().zip(&b))
             {
@@ -481,7 +495,18 @@ pub fn write_corpus_with(
     progress: bool,
     ground_truth: bool,
 ) -> Result<CorpusSummary> {
-    let performer = Performer::new(seed);
+    write_corpus_by(dir, n, &Performer::new(seed), progress, ground_truth)
+}
+
+/// [`write_corpus_with`] by a given performer (another marker layout).
+pub fn write_corpus_by(
+    dir: &Path,
+    n: usize,
+    performer: &Performer,
+    progress: bool,
+    ground_truth: bool,
+) -> Result<CorpusSummary> {
+    let seed = performer.seed;
     let utts = utterances(n, seed);
     for e in EMOTIONS {
         std::fs::create_dir_all(dir.join(e)).map_err(|err| Error::write(&dir.join(e), err))?;
@@ -531,7 +556,7 @@ pub fn write_corpus_with(
             }
             if ei > 0 && ground_truth {
                 let truth = p.expression_truth(&performer.face, &neutral)?;
-                let m3 = MARKERS * 3;
+                let m3 = performer.face.markers.len() * 3;
                 write_frames_csv(
                     &stem.with_extension("expression.csv"),
                     &disp_cols,
@@ -546,15 +571,15 @@ pub fn write_corpus_with(
         }
     }
     bar.finish_and_clear();
-    write_rig(dir, seed)?;
+    write_rig(dir, performer)?;
     Ok(summary)
 }
 
 /// Writes the performer's linearised rig, `dir/rig.json`.
-pub fn write_rig(dir: &Path, seed: u64) -> Result<()> {
+pub fn write_rig(dir: &Path, performer: &Performer) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|err| Error::write(dir, err))?;
     let rig = dir.join("rig.json");
-    let text = serde_json::to_string(&Performer::new(seed).rig_json())
+    let text = serde_json::to_string(&performer.rig_json())
         .map_err(|e| Error::Other(e.to_string()))?;
     std::fs::write(&rig, text).map_err(|e| Error::write(&rig, e))
 }

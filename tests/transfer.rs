@@ -1,0 +1,192 @@
+//! Expression that transfers: the built-in weight-space model applied to the performer captured
+//! with other marker layouts, each with a rig fitted from its own range of motion.
+
+use expressd::formats::Take;
+use expressd::model::Model;
+use expressd::rig::fit::read_weights_csv;
+use expressd::rig::Rig;
+use expressd::synthesis::offline::synthesize_weights;
+use expressd::synthesis::{Intensity, SynthOptions};
+use std::path::Path;
+
+const UTTS: [&str; 6] = ["utt001", "utt002", "utt003", "utt004", "utt005", "utt006"];
+
+fn take(dir: &Path, e: &str, u: &str) -> Take {
+    expressd::formats::read_c3d_file(&dir.join(e).join(format!("{u}.c3d")))
+        .unwrap()
+        .take
+}
+
+fn truth(dir: &Path, e: &str, u: &str) -> (Vec<String>, Vec<Vec<f64>>) {
+    read_weights_csv(
+        &std::fs::read_to_string(dir.join(e).join(format!("{u}.weights.csv"))).unwrap(),
+    )
+    .unwrap()
+}
+
+/// The performer in `layout` (a corpus and its ROM), and the rig fitted from the ROM.
+fn stage(layout: &str, seed: u64) -> (tempfile::TempDir, Rig) {
+    let d = tempfile::tempdir().unwrap();
+    let p = expressd::performer::Performer::with_layout(seed, layout).unwrap();
+    expressd::performer::write_corpus_by(d.path(), UTTS.len(), &p, false, true).unwrap();
+    let all: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let (cues, len) = expressd::rig::rom::cue_sheet(&all, 1.5, 1.0);
+    let rom = p.perform_rom(&cues, len, &[]);
+    let rig = expressd::rig::rom::fit_rom(&rom.take, &cues, None)
+        .unwrap()
+        .rig;
+    (d, rig)
+}
+
+fn mean_offsets(rows: &[Vec<f64>], n: usize) -> Vec<f64> {
+    let mut m = vec![0.0; n];
+    for r in rows {
+        for (k, v) in r.iter().enumerate() {
+            m[k] += v;
+        }
+    }
+    m.iter_mut().for_each(|v| *v /= rows.len().max(1) as f64);
+    m
+}
+
+fn pearson(a: &[f64], b: &[f64]) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
+    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
+    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
+    cov / (va * vb).sqrt()
+}
+
+fn norm(v: &[f64]) -> f64 {
+    v.iter().map(|x| x * x).sum::<f64>().sqrt()
+}
+
+/// Per emotion: (r, magnitude ratio) of the expression the model adds against the ground
+/// truth's expressive-minus-neutral weights over the model's shapes, and r against the same
+/// offsets as this layout's own rig solves them from its expressive and neutral takes.
+fn transfer(model: &Model, dir: &Path, rig: &Rig) -> Vec<(String, f64, f64, f64)> {
+    let n = rig.shapes.len();
+    let (names, _) = truth(dir, "neutral", "utt001");
+    let mut neutral_rows = Vec::new();
+    for u in UTTS {
+        neutral_rows.extend(truth(dir, "neutral", u).1);
+    }
+    let neutral_mean = mean_offsets(&neutral_rows, names.len());
+    let solved = |e: &str| {
+        let mut rows = Vec::new();
+        for u in UTTS {
+            rows.extend(
+                expressd::rig::solve::solve_take(rig, &take(dir, e, u), Default::default())
+                    .unwrap()
+                    .0,
+            );
+        }
+        mean_offsets(&rows, n)
+    };
+    let solved_neutral = solved("neutral");
+    let mut out = Vec::new();
+    for e in ["angry", "happy", "sad"] {
+        let mut added = Vec::new();
+        let mut expressive = Vec::new();
+        for u in UTTS {
+            let t = take(dir, "neutral", u);
+            let opts = SynthOptions {
+                seed: 3,
+                ..Default::default()
+            };
+            let on =
+                synthesize_weights(model, rig, &t, &Intensity::constant(e, 1.0), &opts).unwrap();
+            let off =
+                synthesize_weights(model, rig, &t, &Intensity::constant(e, 0.0), &opts).unwrap();
+            assert!(on.missing.is_empty(), "{:?}", on.missing);
+            for (a, b) in on.weights.iter().zip(&off.weights) {
+                added.push(a.iter().zip(b).map(|(x, y)| x - y).collect::<Vec<f64>>());
+            }
+            expressive.extend(truth(dir, e, u).1);
+        }
+        let added = mean_offsets(&added, n);
+        let gt = mean_offsets(&expressive, names.len());
+        let seen = solved(e);
+        // Over the shapes the model carries, by name.
+        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
+        for s in &model.shapes {
+            let (Some(r), Some(g)) = (
+                rig.shapes.iter().position(|x| x == s),
+                names.iter().position(|x| x == s),
+            ) else {
+                continue;
+            };
+            a.push(added[r]);
+            b.push(gt[g] - neutral_mean[g]);
+            c.push(seen[r] - solved_neutral[r]);
+        }
+        let r = pearson(&a, &b);
+        let ratio = norm(&a) / norm(&b);
+        out.push((e.to_string(), r, ratio, pearson(&a, &c)));
+    }
+    out
+}
+
+#[test]
+fn the_built_in_weight_space_model_transfers_to_faces_with_other_markers() {
+    let model = expressd::live::builtin::weights_model(false).unwrap();
+    assert!(model.is_weights());
+    for layout in ["head32", "animface"] {
+        let (dir, rig) = stage(layout, 9);
+        assert!(
+            rig.markers.len() < 50,
+            "{layout}: {} markers",
+            rig.markers.len()
+        );
+        for (e, r, ratio, own) in transfer(&model, dir.path(), &rig) {
+            eprintln!(
+                "{layout} ({} markers, rig from its ROM): {e}: the expression's per-shape mean offsets against the truth: r = {r:.3}, magnitude {:.0}%; against this rig's solve of the expressive takes: r = {own:.3}",
+                rig.markers.len(),
+                100.0 * ratio
+            );
+            assert!(
+                own >= 0.8,
+                "{layout} {e}: r = {own:.3} against its own solve"
+            );
+            assert!(r >= 0.9, "{layout} {e}: r = {r:.3}");
+            assert!(
+                (0.75..=1.25).contains(&ratio),
+                "{layout} {e}: magnitude {ratio:.2}"
+            );
+        }
+    }
+}
+
+#[test]
+fn marker_and_weight_space_models_give_the_same_output_at_intensity_zero() {
+    let (markers, rig) = expressd::live::builtin::assets(false).unwrap();
+    let weights = expressd::live::builtin::weights_model(false).unwrap();
+    let d = tempfile::tempdir().unwrap();
+    expressd::performer::write_corpus(d.path(), 2, 4, false).unwrap();
+    for u in ["utt001", "utt002"] {
+        let t = take(d.path(), "neutral", u);
+        let zero = Intensity::constant("happy", 0.0);
+        let m =
+            expressd::synthesis::synthesize(&markers, &t, &zero, &SynthOptions::default()).unwrap();
+        let (from_markers, _) =
+            expressd::rig::solve::solve_take(&rig, &m.take, Default::default()).unwrap();
+        let w = synthesize_weights(&weights, &rig, &t, &zero, &SynthOptions::default()).unwrap();
+        assert_eq!(from_markers.len(), w.weights.len());
+        assert_eq!(from_markers, w.weights, "{u}");
+        // And with expression on, both add some.
+        let one = Intensity::constant("happy", 1.0);
+        let w1 = synthesize_weights(&weights, &rig, &t, &one, &SynthOptions::default()).unwrap();
+        let moved = w1
+            .weights
+            .iter()
+            .zip(&w.weights)
+            .flat_map(|(a, b)| a.iter().zip(b))
+            .filter(|(a, b)| (*a - *b).abs() > 0.01)
+            .count();
+        assert!(moved > 0);
+    }
+}
