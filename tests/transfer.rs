@@ -190,3 +190,127 @@ fn marker_and_weight_space_models_give_the_same_output_at_intensity_zero() {
         assert!(moved > 0);
     }
 }
+
+mod common;
+
+fn expressd(dir: &Path, args: &[&str]) -> String {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "{args:?}: {text}");
+    text
+}
+
+#[test]
+fn the_real_facial_capture_gets_expression_in_weight_space_through_serve() {
+    let Some(capture) = common::shared("facial/AnimFace_JawMoCap.c3d") else {
+        return;
+    };
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    // A rig for the capture's markers: the performer wearing them performs a ROM.
+    expressd(
+        dir,
+        &[
+            "corpus",
+            "-o",
+            "c",
+            "--layout",
+            "animface",
+            "--utterances",
+            "0",
+            "--rom",
+        ],
+    );
+    let fit = expressd(
+        dir,
+        &[
+            "rig",
+            "fit",
+            "--rom",
+            "c/rom/rom.c3d",
+            "--cues",
+            "c/rom/cues.csv",
+            "-o",
+            "rig.json",
+        ],
+    );
+    assert!(fit.contains("cues in c/rom/rom.c3d"), "{fit}");
+    let rig = Rig::load(&dir.join("rig.json")).unwrap();
+    let labels = expressd::formats::read_c3d_file(&capture)
+        .unwrap()
+        .take
+        .labels;
+    assert!(
+        rig.marker_map(&labels).is_ok(),
+        "every rig marker is in the capture"
+    );
+
+    let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let text = format!(
+        "[input]\nbind = \"127.0.0.1:0\"\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{}\"]\nrate_hz = 120\n[expression]\nemotion = \"happy\"\nintensity = 1.0\n[log]\nstatus_interval_s = 0.5\n[monitor]\nlisten = \"\"\n",
+        dir.join("rig.json").to_str().unwrap(),
+        osc.local_addr().unwrap().port()
+    );
+    std::fs::write(dir.join("expressd.toml"), &text).unwrap();
+    let check = expressd(dir, &["serve", "--config", "expressd.toml", "--check"]);
+    assert!(
+        check.contains("model built-in, rig ") && check.contains("expression in weight space"),
+        "{check}"
+    );
+    let mut served = common::Served::start_text(&text, &[]);
+    let start = served
+        .log
+        .iter()
+        .find(|l| l.starts_with("expressd: listening"))
+        .cloned()
+        .unwrap_or_default();
+    assert!(
+        start.contains("expression in weight space: happy 1.00"),
+        "{start}"
+    );
+    let _replay = served.replay_loop(&capture);
+    let shapes = rig.shapes.len();
+    // Wait for the stream, then 3 s of output.
+    served
+        .wait_line(
+            |l| l.starts_with("expressd: in ") && !l.starts_with("expressd: in 0/s"),
+            std::time::Duration::from_secs(20),
+        )
+        .unwrap_or_else(|| panic!("no status line: {}", served.log.join("\n")));
+    // What queued before now is not counted.
+    osc.set_nonblocking(true).unwrap();
+    let mut buf = vec![0u8; 65_536];
+    while osc.recv(&mut buf).is_ok() {}
+    osc.set_nonblocking(false).unwrap();
+    let t0 = std::time::Instant::now();
+    let frames = common::collect_vmc(&osc, t0 + std::time::Duration::from_secs(3), shapes);
+    let secs = t0.elapsed().as_secs_f64();
+    let log = served.stop();
+    eprintln!("{} frames in {secs:.2} s", frames.len());
+    assert!(
+        frames.len() as f64 >= 0.9 * 120.0 * 3.0,
+        "{} frames in 3 s at 120 Hz",
+        frames.len()
+    );
+    assert!(frames.iter().flatten().all(|w| (0.0..=1.0).contains(w)));
+    // The expression is on: the smile moves, though the capture's actor does not smile.
+    let smile = rig
+        .shapes
+        .iter()
+        .position(|s| s == "mouthSmileLeft")
+        .unwrap();
+    let top = frames.iter().map(|f| f[smile]).fold(0.0, f32::max);
+    assert!(top > 0.1, "mouthSmileLeft reached only {top}");
+    assert!(
+        !log.contains("of them the rig's"),
+        "a rig marker unmatched: {log}"
+    );
+}
