@@ -1,6 +1,8 @@
 //! Analysis end to end on one hour of capture (4 emotions, about 15 minutes each, 102 markers
 //! at 120 Hz). Target (issue: analysis): under 60 s on this machine, with EM-PCA's share and a
-//! full eigendecomposition of the same covariance beside it.
+//! full eigendecomposition of the same covariance beside it. Then the same hour in weight space
+//! (`analyze --space weights`: every take solved with the corpus rig first), pinned to one
+//! processor. Target (issue: any actor): under 60 s on one core.
 //!
 //! Run: `cargo bench --bench analysis` (set EXPRESSD_BENCH_UTTERANCES for a shorter run).
 
@@ -70,5 +72,29 @@ fn main() {
         cols.len(),
         em.iterations,
         empca::max_principal_angle(&em.basis, &v).to_degrees()
+    );
+    // Weight space, on one processor.
+    // SAFETY: a zeroed cpu_set_t is valid; CPU_SET and sched_setaffinity only read and write it.
+    let pinned = unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(0, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    };
+    let t = Instant::now();
+    let w = analyze(
+        dir.path(),
+        &Options {
+            weights: Some(None),
+            ..Default::default()
+        },
+    )
+    .expect("weight-space analysis");
+    let total = t.elapsed().as_secs_f64();
+    let (load, warp, pca) = w.summary.seconds;
+    println!(
+        "analyze --space weights: {total:.1} s end to end{} (solve+load {load:.1} s, warp {warp:.1} s, EM-PCA {pca:.1} s; {} shapes); variance explained {:.1}%",
+        if pinned { " on one core" } else { " (not pinned)" },
+        w.model.shapes.len(),
+        100.0 * w.model.variance_explained
     );
 }

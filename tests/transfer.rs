@@ -314,3 +314,151 @@ fn the_real_facial_capture_gets_expression_in_weight_space_through_serve() {
         "a rig marker unmatched: {log}"
     );
 }
+
+#[test]
+fn a_model_the_rig_cannot_carry_is_named() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path();
+    // A rig of four shapes, from a short ROM; a weight-space model of 42.
+    std::fs::write(
+        dir.join("few.txt"),
+        "jawOpen\nmouthSmileLeft\nmouthSmileRight\nbrowInnerUp\n",
+    )
+    .unwrap();
+    expressd(dir, &["rig", "rom", "--shapes", "few.txt", "-o", "few.csv"]);
+    expressd(
+        dir,
+        &[
+            "corpus",
+            "-o",
+            "c",
+            "--utterances",
+            "3",
+            "--rom",
+            "--rom-cues",
+            "few.csv",
+        ],
+    );
+    expressd(
+        dir,
+        &[
+            "rig",
+            "fit",
+            "--rom",
+            "c/rom/rom.c3d",
+            "--cues",
+            "few.csv",
+            "-o",
+            "few.json",
+        ],
+    );
+    expressd(dir, &["analyze", "c", "--space", "weights", "-o", "w.json"]);
+    expressd(dir, &["analyze", "c", "-o", "m.json"]);
+    let out = expressd(
+        dir,
+        &[
+            "synth",
+            "--model",
+            "w.json",
+            "--neutral",
+            "c/neutral/utt001.c3d",
+            "--expression",
+            "happy",
+            "--rig",
+            "few.json",
+            "--weights",
+            "out.csv",
+        ],
+    );
+    let named: Vec<&str> = out
+        .lines()
+        .filter(|l| l.contains("of the model's shapes"))
+        .collect();
+    assert_eq!(named.len(), 1, "{out}");
+    assert!(
+        named[0].contains("lacks 38 of the model's shapes") && named[0].contains("mouthFrownLeft"),
+        "{out}"
+    );
+    let (shapes, w) =
+        read_weights_csv(&std::fs::read_to_string(dir.join("out.csv")).unwrap()).unwrap();
+    assert_eq!(
+        shapes,
+        [
+            "jawOpen",
+            "mouthSmileLeft",
+            "mouthSmileRight",
+            "browInnerUp"
+        ]
+    );
+    let smile = w.iter().map(|r| r[1]).fold(0.0, f64::max);
+    assert!(
+        smile > 0.1,
+        "the shapes the rig has carry the expression: smile {smile}"
+    );
+
+    // Live: named once at start, the rest used.
+    let osc = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    let cfg = |model: &str, rig: &str| {
+        format!(
+            "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"127.0.0.1:{}\"]\n[monitor]\nlisten = \"\"\n",
+            dir.join(model).to_str().unwrap(),
+            dir.join(rig).to_str().unwrap(),
+            osc.local_addr().unwrap().port()
+        )
+    };
+    let served = common::Served::start_text(&cfg("w.json", "few.json"), &[]);
+    let log = served.stop();
+    assert_eq!(
+        log.matches("of the weight-space model's shapes").count(),
+        1,
+        "{log}"
+    );
+    assert!(
+        log.contains(
+            "expression in weight space (38 of the model's shapes not in the rig, left out)"
+        ),
+        "{log}"
+    );
+
+    // A marker-space model on a rig without its markers: refused, by name, with exit 2.
+    expressd(
+        dir,
+        &[
+            "corpus",
+            "-o",
+            "a",
+            "--layout",
+            "animface",
+            "--utterances",
+            "0",
+            "--rom",
+        ],
+    );
+    expressd(
+        dir,
+        &[
+            "rig",
+            "fit",
+            "--rom",
+            "a/rom/rom.c3d",
+            "--cues",
+            "a/rom/cues.csv",
+            "-o",
+            "animface.json",
+        ],
+    );
+    std::fs::write(dir.join("bad.toml"), cfg("m.json", "animface.json")).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
+        .current_dir(dir)
+        .args(["serve", "--config", "bad.toml", "--check"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("m.json")
+            && err.contains("a marker-space model, but the rig lacks")
+            && err.contains("--space weights"),
+        "{err}"
+    );
+}

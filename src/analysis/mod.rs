@@ -228,7 +228,8 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
         .filter_map(|e| e.ok())
         .filter(|e| e.path().is_dir())
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| n != "neutral" && !n.starts_with('.'))
+        // rom/ holds a range of motion (SPEC section 12), not an emotion.
+        .filter(|n| n != "neutral" && n != "rom" && !n.starts_with('.'))
         .collect();
     emotions.sort();
     if emotions.is_empty() {
