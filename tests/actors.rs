@@ -174,7 +174,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         .clone();
     assert!(
         start.contains("3 actors on 2 synthesis threads (2, 1 actors each)")
-            && start.contains("ana (stream 1, happy 0.40, to 127.0.0.1:")
+            && start.contains("ana (stream 1, happy 0.40 in marker space, to 127.0.0.1:")
             && start.contains("bob (stream 2, sad 0.70")
             && start.contains("cy (stream 3, angry 0.20"),
         "{start}"
@@ -400,7 +400,10 @@ fn an_actors_calibration_and_intensity_survive_a_sigkill() {
     // Started again: the same calibration and intensity from the first frames on.
     let d = Served::start_text(&text, &[]);
     let start = d.log.iter().find(|l| l.contains("listening")).unwrap();
-    assert!(start.contains("expression happy 0.00"), "{start}");
+    assert!(
+        start.contains("expression in marker space: happy 0.00"),
+        "{start}"
+    );
     assert!(
         d.log
             .iter()
@@ -434,7 +437,10 @@ fn an_actors_calibration_and_intensity_survive_a_sigkill() {
         d.log.join("\n")
     );
     let start = d.log.iter().find(|l| l.contains("listening")).unwrap();
-    assert!(start.contains("expression happy 1.00"), "{start}");
+    assert!(
+        start.contains("expression in marker space: happy 1.00"),
+        "{start}"
+    );
     assert!(state.join("default.json.corrupt").exists());
     d.stop();
 }

@@ -616,7 +616,9 @@ fn help_texts_name_what_each_command_takes() {
     assert!(h.contains("MKF1 or NatNet"), "{h}");
     let h = help(&[]);
     assert!(
-        h.contains("learn one from takes recorded with known blend-shape weights"),
+        h.contains(
+            "learning a rig from a ROM take or from takes recorded with known blend-shape weights"
+        ),
         "{h}"
     );
     let h = help(&["analyze"]);
