@@ -13,7 +13,10 @@ fn main() {
         println!("rom_fit_4_minutes: bench");
         return;
     }
-    let all: Vec<String> = expressd::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+    let all: Vec<String> = expressd::shapes::ARKIT
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
     let (cues, len) = cue_sheet(&all, 3.0, 1.6);
     let t = Instant::now();
     let p = Performer::new(1).perform_rom(&cues, len, &[]);

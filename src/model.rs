@@ -104,10 +104,16 @@ impl Model {
             }
             WEIGHTS => {
                 if self.shapes.is_empty() {
-                    return bad("shapes", "no shapes (a weight-space model lists them)".into());
+                    return bad(
+                        "shapes",
+                        "no shapes (a weight-space model lists them)".into(),
+                    );
                 }
                 if !self.markers.is_empty() {
-                    return bad("markers", "a weight-space model lists shapes, not markers".into());
+                    return bad(
+                        "markers",
+                        "a weight-space model lists shapes, not markers".into(),
+                    );
                 }
                 self.shapes.len()
             }
@@ -131,10 +137,7 @@ impl Model {
         }
         for (name, v) in [("mean", &self.mean), ("neutral_pose", &self.neutral_pose)] {
             if v.len() != n3 {
-                return bad(
-                    name,
-                    format!("{} values (want {n3})", v.len()),
-                );
+                return bad(name, format!("{} values (want {n3})", v.len()));
             }
             if v.iter().any(|x| !x.is_finite()) {
                 return bad(name, "holds a non-finite value".into());

@@ -18,7 +18,8 @@ pub fn default_stable_labels(labels: &[String]) -> Vec<String> {
         .filter(|l| {
             let u = l.to_ascii_uppercase();
             // "NoseHead_L" is the nose's tip, not a head marker.
-            keys.iter().any(|k| u.contains(k)) && !(u.contains("NOSEHEAD") || u.contains("NOSE_HEAD"))
+            keys.iter().any(|k| u.contains(k))
+                && !(u.contains("NOSEHEAD") || u.contains("NOSE_HEAD"))
         })
         .cloned()
         .collect()
@@ -414,6 +415,36 @@ mod rigid_tests {
             .contains("NOSE*"));
         assert!(glob("*", "") && glob("a*c", "abbc") && !glob("a?c", "abbc"));
     }
+}
+
+/// The stable markers of takes with `labels`, and their indices: those `named` (labels, comma
+/// lists or globs), else [`choose_stable`]'s (its note pushed onto `notes`). An error (for the
+/// user) when fewer than three are found.
+pub fn pick_stable(
+    named: Option<&[String]>,
+    labels: &[String],
+    takes: &[&crate::formats::Take],
+    notes: &mut Vec<String>,
+) -> Result<(Vec<String>, Vec<usize>), String> {
+    let stable = match named {
+        Some(s) => expand_stable(s, labels)?,
+        None => {
+            let (chosen, note) = choose_stable(labels, takes);
+            notes.extend(note);
+            chosen
+        }
+    };
+    let idx: Vec<usize> = stable
+        .iter()
+        .filter_map(|l| labels.iter().position(|x| x == l))
+        .collect();
+    if idx.len() < 3 {
+        return Err(format!(
+            "cannot stabilise heads: {} stable markers found (name them with --stable LABEL ...)",
+            idx.len()
+        ));
+    }
+    Ok((stable, idx))
 }
 
 /// The stable markers to use when none are named: those whose labels name rigid places, else

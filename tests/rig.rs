@@ -145,7 +145,6 @@ fn a_rig_from_the_performers_range_of_motion_solves_speech_nearly_as_well_as_its
                         truth.offset_s
                     );
                 }
-                Found::Hold { .. } => {}
                 Found::Nothing => assert!(
                     largest <= 1.0,
                     "seed {seed}: {} moves a marker {largest:.2} mm but was not found",

@@ -194,18 +194,9 @@ fn marker_and_weight_space_models_give_the_same_output_at_intensity_zero() {
 mod common;
 
 fn expressd(dir: &Path, args: &[&str]) -> String {
-    let o = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    assert!(o.status.success(), "{args:?}: {text}");
-    text
+    let (code, out, err) = common::run_in(dir, args);
+    assert_eq!(code, Some(0), "{args:?}: {out}{err}");
+    format!("{out}{err}")
 }
 
 #[test]

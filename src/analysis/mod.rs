@@ -410,7 +410,9 @@ pub fn analyze(dir: &Path, opts: &Options) -> Result<Analysis> {
     } else {
         let rig = load_rig_reference(&dir.join("rig.json"), &mut summary.warnings);
         let stable: Vec<String> = match (&opts.stable, &rig) {
-            (Some(s), _) => crate::stabilise::expand_stable(s, &marker_labels).map_err(Error::Usage)?,
+            (Some(s), _) => {
+                crate::stabilise::expand_stable(s, &marker_labels).map_err(Error::Usage)?
+            }
             (None, Some((sl, _))) if sl.iter().all(|l| marker_labels.contains(l)) => sl.clone(),
             _ => {
                 let takes: Vec<&Take> = raw.iter().map(|r| &r.3).collect();

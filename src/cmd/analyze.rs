@@ -91,7 +91,10 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         .out
         .push(format!("PIEMS frames per emotion: {}", frames.join(", ")));
     let (over, unit) = if a.model.is_weights() {
-        (format!("{} shapes (weight space)", a.model.shapes.len()), "")
+        (
+            format!("{} shapes (weight space)", a.model.shapes.len()),
+            "",
+        )
     } else {
         (format!("{} markers", a.model.markers.len()), " mm^2")
     };

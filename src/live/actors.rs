@@ -123,8 +123,11 @@ impl Assets {
             Some(p) => {
                 let m = Model::load(p)?;
                 if !fits(&m) {
-                    let missing: Vec<&String> =
-                        m.markers.iter().filter(|l| !rig.markers.contains(l)).collect();
+                    let missing: Vec<&String> = m
+                        .markers
+                        .iter()
+                        .filter(|l| !rig.markers.contains(l))
+                        .collect();
                     return Err(Error::input(
                         p,
                         "markers",

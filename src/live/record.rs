@@ -54,7 +54,14 @@ pub fn record(
     rate_hz: f64,
     stop: &AtomicBool,
 ) -> Result<RecordSummary> {
-    record_as(sock, path, rate_hz, RecordFormat::Mkf1, stop, &AtomicUsize::new(0))
+    record_as(
+        sock,
+        path,
+        rate_hz,
+        RecordFormat::Mkf1,
+        stop,
+        &AtomicUsize::new(0),
+    )
 }
 
 /// Records from `sock` into `path` until `stop` is set; `frames` follows the frames taken so

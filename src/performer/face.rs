@@ -164,9 +164,13 @@ impl Marker {
                 lift,
                 tags,
             },
-            Place::Lid(side, dx, angle, region) => {
-                lid_marker(label.to_string(), [32.0 * side, 0.0, 72.0], dx * side, angle, region)
-            }
+            Place::Lid(side, dx, angle, region) => lid_marker(
+                label.to_string(),
+                [32.0 * side, 0.0, 72.0],
+                dx * side,
+                angle,
+                region,
+            ),
         }
     }
 }
@@ -183,7 +187,10 @@ impl Face {
         let mut m: Vec<Marker> = Vec::with_capacity(MARKERS);
         let mut add = |label: String, x: f32, y: f32, lift: f32, region: Region| {
             let jaw = jaw_share(region, y);
-            let tags = if label.starts_with("NLF") || label.starts_with("NOSE_ALA") || label == "NOSE_BASE" {
+            let tags = if label.starts_with("NLF")
+                || label.starts_with("NOSE_ALA")
+                || label == "NOSE_BASE"
+            {
                 tag::SNEER
             } else if label.starts_with("FH_U") {
                 tag::UPPER_FOREHEAD

@@ -367,10 +367,7 @@ impl Performance {
             };
             face.deform(&self.controls(te, true, &mut h1), &mut a);
             face.deform(&self.controls(te, false, &mut h2), &mut b);
-            for (o, (x, y)) in out[f * m3..(f + 1) * m3]
-                .iter_mut()
-                .zip(a.iter().zip(&b))
-            {
+            for (o, (x, y)) in out[f * m3..(f + 1) * m3].iter_mut().zip(a.iter().zip(&b)) {
                 *o = x - y;
             }
         }
@@ -579,7 +576,7 @@ pub fn write_corpus_by(
 pub fn write_rig(dir: &Path, performer: &Performer) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|err| Error::write(dir, err))?;
     let rig = dir.join("rig.json");
-    let text = serde_json::to_string(&performer.rig_json())
-        .map_err(|e| Error::Other(e.to_string()))?;
+    let text =
+        serde_json::to_string(&performer.rig_json()).map_err(|e| Error::Other(e.to_string()))?;
     std::fs::write(&rig, text).map_err(|e| Error::write(&rig, e))
 }

@@ -115,25 +115,9 @@ pub fn fit_rig(takes: &[TrainingTake], stable: Option<&[String]>) -> Result<FitR
         }
     }
     let mut notes = Vec::new();
-    let stable: Vec<String> = match stable {
-        Some(s) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
-        None => {
-            let all: Vec<&crate::formats::Take> = takes.iter().map(|t| &t.take).collect();
-            let (chosen, note) = crate::stabilise::choose_stable(&labels, &all);
-            notes.extend(note);
-            chosen
-        }
-    };
-    let st_idx: Vec<usize> = stable
-        .iter()
-        .filter_map(|l| labels.iter().position(|x| x == l))
-        .collect();
-    if st_idx.len() < 3 {
-        return Err(Error::Usage(format!(
-            "cannot stabilise heads: {} stable markers found (name them with --stable LABEL ...)",
-            st_idx.len()
-        )));
-    }
+    let all: Vec<&crate::formats::Take> = takes.iter().map(|t| &t.take).collect();
+    let (stable, st_idx) =
+        crate::stabilise::pick_stable(stable, &labels, &all, &mut notes).map_err(Error::Usage)?;
     let reference = (0..first.take.frames())
         .find_map(|f| {
             st_idx

@@ -314,24 +314,8 @@ pub fn fit_rom(take: &Take, cues: &[Cue], stable: Option<&[String]>) -> Result<R
     let labels = take.labels.clone();
     let (m, frames) = (take.markers(), take.frames());
     let mut notes = Vec::new();
-    let stable: Vec<String> = match stable {
-        Some(s) => crate::stabilise::expand_stable(s, &labels).map_err(Error::Usage)?,
-        None => {
-            let (chosen, note) = crate::stabilise::choose_stable(&labels, &[take]);
-            notes.extend(note);
-            chosen
-        }
-    };
-    let st_idx: Vec<usize> = stable
-        .iter()
-        .filter_map(|l| labels.iter().position(|x| x == l))
-        .collect();
-    if st_idx.len() < 3 {
-        return bad(format!(
-            "cannot stabilise the head: {} stable markers found (name them with --stable LABEL ...)",
-            st_idx.len()
-        ));
-    }
+    let (_, st_idx) = crate::stabilise::pick_stable(stable, &labels, &[take], &mut notes)
+        .map_err(Error::Usage)?;
     // Clean and stabilise, as analysis does.
     let mut tk = take.clone();
     let spikes = remove_spikes(&mut tk, 4.0);

@@ -129,8 +129,14 @@ pub fn synthesize(
     };
     let frames = base.frames();
     let m3 = model.width();
-    let (track, any, coords, syn_frames) =
-        expression_track(model, &mut engine, intensity, neutral.duration_s(), out_rate, opts);
+    let (track, any, coords, syn_frames) = expression_track(
+        model,
+        &mut engine,
+        intensity,
+        neutral.duration_s(),
+        out_rate,
+        opts,
+    );
     let syn_rate = model.rate_hz;
 
     let mut out = base.clone();
@@ -267,9 +273,7 @@ pub fn synthesize_weights(
         ));
     }
     let (solved, held) = crate::rig::solve::solve_take(rig, neutral, Default::default())
-        .map_err(|missing| {
-            Error::Usage(format!("the take lacks the rig's markers {missing:?}"))
-        })?;
+        .map_err(|missing| Error::Usage(format!("the take lacks the rig's markers {missing:?}")))?;
     let emotions: Vec<String> = intensity.curves.iter().map(|(e, _)| e.clone()).collect();
     let mut engine = Engine::new(model, &emotions, opts.params, opts.seed)?;
     let in_rate = neutral.rate_hz;
@@ -309,8 +313,14 @@ pub fn synthesize_weights(
         .filter(|(_, m)| m.is_none())
         .map(|(s, _)| s.clone())
         .collect();
-    let (track, _, _, syn_frames) =
-        expression_track(model, &mut engine, intensity, neutral.duration_s(), out_rate, opts);
+    let (track, _, _, syn_frames) = expression_track(
+        model,
+        &mut engine,
+        intensity,
+        neutral.duration_s(),
+        out_rate,
+        opts,
+    );
     let w = model.width();
     let syn_rate = model.rate_hz;
     let mut weights = base;

@@ -434,6 +434,20 @@ pub fn bin() -> PathBuf {
 
 /// Runs a command to its end, as `Command::output` does, but kills it and fails the test if it
 /// is still running after `secs` (a daemon that should have refused to start).
+/// `expressd ARGS` run in `dir`: its exit code, standard output and standard error.
+pub fn run_in(dir: &std::path::Path, args: &[&str]) -> (Option<i32>, String, String) {
+    let o = std::process::Command::new(bin())
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stdout).into_owned(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
 pub fn output_within(cmd: &mut std::process::Command, secs: f64) -> std::process::Output {
     use std::process::Stdio;
     let child = cmd
