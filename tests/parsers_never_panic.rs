@@ -149,6 +149,33 @@ proptest! {
     }
 
     #[test]
+    fn cue_sheets_parse_forward_in_time_or_name_a_line(s in "(start_s,end_s,shape,weight\n)?([0-9.]{1,4},[0-9.]{1,4},(neutral|jawOpen|mouthSmileLeft|browInnerUp|jawOpn|),[0-9.]{1,3}\n){0,6}") {
+        match expressd::rig::rom::read_cues(&s) {
+            Err(e) => prop_assert!(e.to_string().contains("line") || e.to_string().contains("end of file"), "{}", e),
+            Ok(c) => {
+                prop_assert_eq!(c[0].shape.as_str(), "neutral");
+                for w in c.windows(2) {
+                    prop_assert!(w[1].start_s >= w[0].end_s && w[1].end_s > w[1].start_s);
+                }
+                prop_assert_eq!(expressd::rig::rom::read_cues(&expressd::rig::rom::write_cues(&c)).unwrap().len(), c.len());
+            }
+        }
+        let _ = expressd::rig::rom::shape_list(&s);
+    }
+
+    #[test]
+    fn written_cue_sheets_read_back(hold in 0.1f64..5.0, rest in 0.1f64..5.0, n in 1usize..52) {
+        let shapes: Vec<String> = expressd::shapes::ARKIT[..n].iter().map(|s| s.to_string()).collect();
+        let (cues, _) = expressd::rig::rom::cue_sheet(&shapes, hold, rest);
+        let back = expressd::rig::rom::read_cues(&expressd::rig::rom::write_cues(&cues)).unwrap();
+        prop_assert_eq!(back.len(), n + 1);
+        for (a, b) in back.iter().zip(&cues) {
+            prop_assert_eq!(&a.shape, &b.shape);
+            prop_assert!((a.start_s - b.start_s).abs() < 1e-3 && (a.end_s - b.end_s).abs() < 1e-3);
+        }
+    }
+
+    #[test]
     fn curve_monotone_points_pass_through_their_points(steps in proptest::collection::vec((0.01f64..1.0, 0.0f64..1.0), 2..12)) {
         let (mut x, mut y) = (0.0, 0.0);
         let mut text = String::from("x,y\n0,0\n");

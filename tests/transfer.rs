@@ -345,6 +345,13 @@ fn a_model_the_rig_cannot_carry_is_named() {
     );
     expressd(dir, &["analyze", "c", "--space", "weights", "-o", "w.json"]);
     expressd(dir, &["analyze", "c", "-o", "m.json"]);
+    // Both kinds of model are read by inspect and plot.
+    let i = expressd(dir, &["inspect", "w.json"]);
+    assert!(i.contains("shapes (weight space)"), "{i}");
+    expressd(dir, &["plot", "w.json", "-o", "w.svg"]);
+    assert!(std::fs::read_to_string(dir.join("w.svg"))
+        .unwrap()
+        .contains("<svg"));
     let out = expressd(
         dir,
         &[

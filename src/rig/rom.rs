@@ -48,17 +48,19 @@ pub fn cue_sheet(shapes: &[String], hold: f64, rest: f64) -> (Vec<Cue>, f64) {
         weight: 0.0,
     }];
     let mut t = NEUTRAL_S;
+    // Times to the millisecond, so the sheet reads as written.
+    let ms = |x: f64| (x * 1000.0).round() / 1000.0;
     for s in shapes {
-        let start = t + rest;
+        let start = ms(t + rest);
         cues.push(Cue {
             start_s: start,
-            end_s: start + hold,
+            end_s: ms(start + hold),
             shape: s.clone(),
             weight: 1.0,
         });
-        t = start + hold;
+        t = ms(start + hold);
     }
-    (cues, t + rest)
+    (cues, ms(t + rest))
 }
 
 /// The sheet as CSV.
@@ -67,7 +69,7 @@ pub fn write_cues(cues: &[Cue]) -> String {
     s.push('\n');
     for c in cues {
         s.push_str(&format!(
-            "{:.3},{:.3},{},{}\n",
+            "{},{},{},{}\n",
             c.start_s, c.end_s, c.shape, c.weight
         ));
     }
