@@ -4,6 +4,7 @@ and reads the effect in the daemon's VMC output with python-osc.
 
 usage: fader_check.py EXPRESSD_BINARY WORKDIR
 """
+import glob
 import os
 import socket
 import subprocess
@@ -55,7 +56,11 @@ def main():
     replay = None
     try:
         time.sleep(0.8)
-        neutral = os.path.join(os.environ["EXPRESSD_CACHE"], "builtin-v1-40-1", "corpus", "neutral", "utt001.c3d")
+        # The built-in corpus the daemon cached (its folder names the cache's version).
+        cached = sorted(glob.glob(os.path.join(os.environ["EXPRESSD_CACHE"], "builtin-v*-40-1", "corpus", "neutral", "utt001.c3d")))
+        if not cached:
+            raise SystemExit(f"no built-in corpus in {os.environ['EXPRESSD_CACHE']}")
+        neutral = cached[-1]
         replay = subprocess.Popen([binary, "replay", neutral, "--to", f"127.0.0.1:{IN_PORT}", "--loop"], stdout=subprocess.DEVNULL)
         w = open(feed, "w")
 
