@@ -71,7 +71,7 @@ fn inspect_json(path: &Path, bytes: &[u8]) -> Result<Option<Report>> {
                 })
                 .collect();
             let json = serde_json::json!({
-                "kind": "model", "dims": m.dims, "markers": m.markers.len(), "ignored_markers": m.ignored_markers,
+                "kind": "model", "space": m.space, "dims": m.dims, "markers": m.markers.len(), "shapes": m.shapes, "ignored_markers": m.ignored_markers,
                 "rate_hz": m.rate_hz, "eigenvalues": m.eigenvalues, "total_variance": m.total_variance,
                 "variance_explained": m.variance_explained, "emotions": emotions,
             });

@@ -348,6 +348,13 @@ fn a_model_the_rig_cannot_carry_is_named() {
     // Both kinds of model are read by inspect and plot.
     let i = expressd(dir, &["inspect", "w.json"]);
     assert!(i.contains("shapes (weight space)"), "{i}");
+    let j: serde_json::Value =
+        serde_json::from_str(&expressd(dir, &["inspect", "--json", "w.json"])).unwrap();
+    assert_eq!(j["space"], "weights");
+    assert_eq!(j["shapes"].as_array().map(|a| a.len()), Some(42));
+    let j: serde_json::Value =
+        serde_json::from_str(&expressd(dir, &["inspect", "--json", "m.json"])).unwrap();
+    assert_eq!(j["space"], "markers");
     expressd(dir, &["plot", "w.json", "-o", "w.svg"]);
     assert!(std::fs::read_to_string(dir.join("w.svg"))
         .unwrap()
