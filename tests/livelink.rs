@@ -356,3 +356,294 @@ fn a_live_link_output_defaults_to_port_11111() {
         assert!(line.contains(want), "{line}");
     }
 }
+
+/// Live Link Face in: packets written by PyPI's `pylivelinkface` (Epic's app's format, not
+/// expressd's encoder) for two subjects, each an actor's, come out of the daemon as VMC: the
+/// actor at intensity 0 sends exactly the weights the phone sent; the actor at intensity 1
+/// sends them with the built-in weight-space model's expression added (the trajectory an engine
+/// of the same model and seed makes, one step per tick, clamped to [0, 1]); both send the head
+/// the phone's angles describe. A third subject is no actor's (counted as unclaimed), and
+/// packets of another version, another count or a cut-off string are counted as malformed by
+/// cause.
+#[test]
+fn live_link_face_in_gets_expression_added_per_subject() {
+    if !common::python_has("pylivelinkface") {
+        return;
+    }
+    let model = expressd::live::builtin::weights_model(false).unwrap();
+    let (_, rig) = expressd::live::builtin::assets(false).unwrap();
+    let calm = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let glad = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let text = format!(
+        "[input]\nformat = \"livelink\"\nbind = \"127.0.0.1:0\"\n[control]\nlisten = \"127.0.0.1:0\"\n[log]\nstatus_interval_s = 0.5\n\
+         [expression]\nseed = 11\n\
+         [[actor]]\nname = \"calm\"\nlivelink_subject = \"PhoneA\"\nintensity = 0.0\n\
+         [[actor.output]]\ntargets = [\"{}\"]\nrate_hz = 120.0\n\
+         [[actor]]\nname = \"glad\"\nlivelink_subject = \"PhoneB\"\nexpression = \"happy\"\nintensity = 1.0\n\
+         [[actor.output]]\ntargets = [\"{}\"]\nrate_hz = 120.0\n",
+        calm.local_addr().unwrap(),
+        glad.local_addr().unwrap(),
+    );
+    let mut d = Served::start_text(&text, &[]);
+    let start = d.log.join("\n");
+    assert!(
+        start.contains("livelink on 127.0.0.1:"),
+        "the start line names the input: {start}"
+    );
+    // Output at the synthesis rate, so each frame is one tick's (lower rates average ticks).
+    // What the phones send: a weight per shape (exact in f32), and the head's angles.
+    let sent: Vec<f32> = (0..52).map(|k| (8 + (k * 5) % 40) as f32 / 64.0).collect();
+    let angles = [0.125f32, -0.0625, 0.03125];
+    let script = r#"
+import socket, struct, sys, time, uuid
+from pylivelinkface import PyLiveLinkFace, FaceBlendShape
+port, weights, angles = int(sys.argv[1]), [float(x) for x in sys.argv[2].split(",")], [float(x) for x in sys.argv[3].split(",")]
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+faces = [PyLiveLinkFace(name=n, uuid=str(uuid.uuid4()), fps=60) for n in ("PhoneA", "PhoneB", "PhoneC")]
+for f in faces:
+    for k, w in enumerate(weights):
+        f.set_blendshape(FaceBlendShape(k), w, no_filter=True)
+    for k, a in enumerate(angles):
+        f.set_blendshape(FaceBlendShape(52 + k), a, no_filter=True)
+good = faces[0].encode()
+# Malformed: another version; 60 values; a subject whose length runs past the datagram.
+bad = [bytes([5]) + good[1:], good[:4 + 37 + 4 + 6 + 16] + bytes([60]) + good[4 + 37 + 4 + 6 + 17:-4],
+       good[:4 + 37 + 4 + 3]]
+for b in bad:
+    sock.sendto(b, ("127.0.0.1", port))
+t0 = time.monotonic()
+for k in range(180):
+    for f in faces:
+        sock.sendto(f.encode(), ("127.0.0.1", port))
+    time.sleep(max(0.0, t0 + (k + 1) / 60 - time.monotonic()))
+"#;
+    let join = |v: &[f32]| {
+        v.iter()
+            .map(|x| format!("{x:?}"))
+            .collect::<Vec<_>>()
+            .join(",")
+    };
+    // Collected while the phones send (after they stop, the held face eases to neutral).
+    let sending = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let collect = |sock: UdpSocket| {
+        let sending = sending.clone();
+        std::thread::spawn(move || {
+            let mut all = Vec::new();
+            while sending.load(std::sync::atomic::Ordering::Relaxed) {
+                all.extend(datagrams(
+                    sock.try_clone().unwrap(),
+                    Instant::now() + Duration::from_millis(50),
+                ));
+            }
+            all
+        })
+    };
+    let (rc, rg) = (collect(calm), collect(glad));
+    let out = std::process::Command::new("python3")
+        .args([
+            "-c",
+            script,
+            &d.input.port().to_string(),
+            &join(&sent),
+            &join(&angles),
+        ])
+        .output()
+        .unwrap();
+    sending.store(false, std::sync::atomic::Ordering::Relaxed);
+    // Calibrate does not apply to weights in, and the daemon says so.
+    let control: std::net::SocketAddr = start
+        .split("OSC control on ")
+        .nth(1)
+        .and_then(|r| r.split([';', ',', ' ']).next())
+        .and_then(|a| a.parse().ok())
+        .expect("the control address in the start line");
+    let m = rosc::OscPacket::Message(rosc::OscMessage {
+        addr: "/expressd/calibrate".into(),
+        args: vec![],
+    });
+    UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .send_to(&rosc::encoder::encode(&m).unwrap(), control)
+        .unwrap();
+    assert!(
+        d.wait_line(
+            |l| l.contains("calibrate in the Live Link Face app"),
+            Duration::from_secs(10)
+        )
+        .is_some(),
+        "no word on calibrate: {}",
+        d.log.join("\n")
+    );
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (calm, glad) = (
+        vmc_frames(&rc.join().unwrap()),
+        vmc_frames(&rg.join().unwrap()),
+    );
+    d.drain();
+    let log = d.stop();
+
+    // The frames carrying the phone's face: from the first that moves to the last before the
+    // stalled stream eases out (the hold keeps the last frame exactly).
+    let live = |frames: &[Vmc]| -> Vec<(i64, [f32; 52], [f32; 4])> {
+        frames
+            .iter()
+            .filter_map(|f| {
+                let mut w = [0f32; 52];
+                for (name, v) in &f.weights {
+                    w[ARKIT.iter().position(|n| n == name)?] = *v;
+                }
+                // Before the first frame, VMC carries the head at rest.
+                let h = f.head.filter(|h| *h != [0.0, 0.0, 0.0, 1.0])?;
+                Some(((f.t as f64 * 120.0).round() as i64, w, h))
+            })
+            .collect()
+    };
+    let (calm, glad) = (live(&calm), live(&glad));
+    assert!(
+        calm.len() > 300 && glad.len() > 300,
+        "{} and {}: {log}",
+        calm.len(),
+        glad.len()
+    );
+    for (tick, w, h) in &calm {
+        assert_eq!(
+            &w[..],
+            &sent[..],
+            "calm at tick {tick}: the phone's weights, unchanged"
+        );
+        let a = expressd::live::livelink::head_angles(*h);
+        for (g, s) in a.iter().zip(angles) {
+            assert!((g - s).abs() < 1e-4, "head {a:?} vs {angles:?}");
+        }
+    }
+
+    // The engine glad's core runs: the same model, emotions and seed (expression.seed + slot).
+    let emotions: Vec<String> = model.emotions.keys().cloned().collect();
+    let mut engine = expressd::synthesis::Engine::new(
+        &model,
+        &emotions,
+        expressd::synthesis::PatchParams::default(),
+        12,
+    )
+    .unwrap();
+    let mut mix = vec![0f32; emotions.len()];
+    mix[emotions.iter().position(|e| e == "happy").unwrap()] = 1.0;
+    let expression: Vec<Vec<f32>> = (0..120 * 120)
+        .map(|_| engine.step_active(&mix).to_vec())
+        .collect();
+    let with = |j: usize| -> [f32; 52] {
+        std::array::from_fn(|k| {
+            let e = model
+                .shapes
+                .iter()
+                .position(|s| s == ARKIT[k])
+                .filter(|_| rig.shapes.iter().any(|r| r == ARKIT[k]))
+                .map_or(0.0, |i| expression[j][i]);
+            (sent[k] + e).clamp(0.0, 1.0)
+        })
+    };
+    // The engine step of the first frame fixes how the ticks are numbered; every later frame
+    // must then be that many steps on.
+    let (t0, w0, _) = glad[0];
+    let j0 = (0..expression.len())
+        .find(|&j| with(j) == w0)
+        .unwrap_or_else(|| {
+            panic!("no step of the model's trajectory gives glad's first frame {w0:?}")
+        });
+    let mut moved = 0;
+    for (tick, w, _) in &glad {
+        let j = (j0 as i64 + tick - t0) as usize;
+        assert_eq!(*w, with(j), "glad at tick {tick} (step {j})");
+        moved += w
+            .iter()
+            .zip(&sent)
+            .filter(|(a, b)| (*a - *b).abs() > 0.01)
+            .count();
+    }
+    assert!(
+        moved > glad.len() * 3,
+        "the expression moves {moved} weights in {} frames",
+        glad.len()
+    );
+
+    // Each actor's status line names its subject and that no markers come in.
+    for who in ["actor calm (subject PhoneA)", "actor glad (subject PhoneB)"] {
+        assert!(
+            log.lines()
+                .any(|l| l.contains(who) && l.contains("rig markers seen - (weights in)")),
+            "{who}: {log}"
+        );
+    }
+    assert!(log.contains("receive-based only"), "{log}");
+    // The third phone, and the damaged packets, are counted and named.
+    assert!(
+        log.contains("Live Link Face subject \"PhoneC\" is no actor's"),
+        "{log}"
+    );
+    for cause in ["version 1", "marker_count 1", "truncated 1"] {
+        assert!(log.contains(cause), "{cause}: {log}");
+    }
+}
+
+/// Live Link Face input at `--check`: with no bind written it listens where the app sends
+/// (port 11111, every interface) and says that its expression is in weight space; two actors
+/// that both take the first subject, two that claim one subject, a marker-space model, and an
+/// output sent back into the input are refused (exit 2) by name.
+#[test]
+fn live_link_face_input_is_checked() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("expressd.toml");
+    let check = |text: &str| {
+        std::fs::write(&cfg, text).unwrap();
+        let out = common::output_within(
+            std::process::Command::new(common::bin())
+                .args(["serve", "--check", "--config"])
+                .arg(&cfg),
+            120.0,
+        );
+        let all = String::from_utf8_lossy(&out.stdout).to_string()
+            + &String::from_utf8_lossy(&out.stderr);
+        (out.status.code(), all)
+    };
+    let base = "[input]\nformat = \"livelink\"\n[control]\nlisten = \"\"\n";
+    let (code, said) = check(base);
+    assert_eq!(code, Some(0), "{said}");
+    assert!(said.contains("0.0.0.0:11111"), "{said}");
+    assert!(
+        said.contains("expression in weight space (Live Link Face weights in)"),
+        "{said}"
+    );
+    let two = |x: &str, y: &str| {
+        format!("{base}[[actor]]\nname = \"ana\"\n{x}[[actor]]\nname = \"bob\"\n{y}")
+    };
+    for (k, (text, says)) in [
+        (
+            two("", ""),
+            "actor[1].livelink_subject: actors \"ana\" and \"bob\" both take the first subject heard",
+        ),
+        (
+            two("livelink_subject = \"iPhone\"\n", "livelink_subject = \"iPhone\"\n"),
+            "both claim subject \"iPhone\"",
+        ),
+        (
+            format!("{base}[model]\npath = {:?}\n", a.model.to_str().unwrap()),
+            "Live Link Face input carries weights, not markers",
+        ),
+        (
+            format!("{base}[output]\nprofile = \"livelink\"\n"),
+            "is this daemon's own input",
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let (code, said) = check(&text);
+        assert_eq!(code, Some(2), "case {k}: {said}");
+        assert!(said.contains(says), "case {k}: wanted {says:?} in {said}");
+    }
+}

@@ -269,6 +269,50 @@ fn synthesis_thread_tick_allocates_nothing() {
 }
 
 #[test]
+fn a_weights_input_tick_allocates_nothing() {
+    // Live Link Face in: ARKit weights and head angles, expression added in weight space.
+    use expressd::live::pipeline::{Command, Core, InFrame, OutFrame, Timing, WEIGHTS_IN};
+    let model = expressd::live::builtin::weights_model(false).unwrap();
+    let (_, rig) = expressd::live::builtin::assets(false).unwrap();
+    let mut core =
+        Core::weights_input(&rig, Some(&model), "happy", 0.8, 3, Timing::default()).unwrap();
+    let mut out = OutFrame::empty();
+    let mut frame = Box::new(InFrame::empty());
+    let step = |core: &mut Core, k: u64, frame: &mut InFrame, out: &mut OutFrame| {
+        let t = k as f64 / 120.0;
+        if k % 1000 < 940 && k % 2 == 0 {
+            frame.recv_s = t;
+            frame.frame_number = k as u32 / 2;
+            for (i, v) in frame.xyz[..WEIGHTS_IN].iter_mut().enumerate() {
+                *v = 0.4 + 0.3 * ((k as f32) * 0.01 + i as f32).sin();
+            }
+            core.push(frame);
+        }
+        if k % 500 == 0 {
+            core.command(Command::Intensity((k % 7) as f32 / 7.0));
+            core.command(Command::Expression((k / 500 % 3) as usize));
+            core.command(Command::Calibrate);
+        }
+        core.tick(k, t, out);
+    };
+    for k in 0..300 {
+        step(&mut core, k, &mut frame, &mut out);
+    }
+    let before = allocations();
+    for k in 300..20_300 {
+        step(&mut core, k, &mut frame, &mut out);
+    }
+    let after = allocations();
+    assert!(out.head.is_some() && out.weights[..out.n].iter().all(|w| w.is_finite()));
+    assert_eq!(
+        after - before,
+        0,
+        "the weights-input tick allocated {} times in 20,000 ticks",
+        after - before
+    );
+}
+
+#[test]
 fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
     // The whole thread, not only the tick: its rings, its control channel, its counters, its
     // sleeps (both ways of waiting), several actors, and an actor added and another removed

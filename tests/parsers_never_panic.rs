@@ -164,6 +164,28 @@ proptest! {
     }
 
     #[test]
+    fn live_link_face_packets_decode_or_say_why(cut in 0.0f64..1.2, flips in proptest::collection::vec((0.0f64..1.0, 0u8..8), 0..6), subject in "[A-Za-z0-9 ]{0,20}") {
+        use expressd::live::livelink;
+        let names: Vec<String> = expressd::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+        let mut e = livelink::Encoder::new(&livelink::device_id(&subject), &subject, &names, 60.0);
+        let w: Vec<f32> = (0..52).map(|k| k as f32 / 52.0).collect();
+        let mut p = e.encode(9, &w, None).to_vec();
+        prop_assert_eq!(livelink::decode(&p).unwrap().subject, subject.as_str());
+        let n = p.len();
+        for (at, bit) in &flips {
+            p[((*at * n as f64) as usize).min(n - 1)] ^= 1 << bit;
+        }
+        p.truncate(((cut * n as f64) as usize).min(n));
+        match livelink::decode(&p) {
+            Ok(q) => {
+                prop_assert_eq!(p[0], livelink::VERSION);
+                prop_assert!(q.values.iter().all(|v| v.is_finite()));
+            }
+            Err((_, what)) => prop_assert!(!what.is_empty()),
+        }
+    }
+
+    #[test]
     fn written_cue_sheets_read_back(hold in 0.1f64..5.0, rest in 0.1f64..5.0, n in 1usize..52) {
         let shapes: Vec<String> = expressd::shapes::ARKIT[..n].iter().map(|s| s.to_string()).collect();
         let (cues, _) = expressd::rig::rom::cue_sheet(&shapes, hold, rest);

@@ -102,12 +102,15 @@ impl Assets {
     /// The actor's model and rig (its own files, else built in). The built-in model is the
     /// marker-space one when its markers are all in the rig, else the weight-space one; a
     /// marker-space model of the actor's own whose markers the rig lacks is refused.
-    pub fn load(&mut self, a: &ActorCfg) -> Result<(Option<Model>, Rig)> {
+    /// With `weights_in` (Live Link Face input: no markers), only a weight-space model fits.
+    pub fn load(&mut self, a: &ActorCfg, weights_in: bool) -> Result<(Option<Model>, Rig)> {
         let rig = match &a.rig {
             None => self.builtin()?.1.clone(),
             Some(p) => Rig::load(p)?,
         };
-        let fits = |m: &Model| m.is_weights() || m.markers.iter().all(|l| rig.markers.contains(l));
+        let fits = |m: &Model| {
+            m.is_weights() || (!weights_in && m.markers.iter().all(|l| rig.markers.contains(l)))
+        };
         let model = match &a.model {
             None => {
                 let m = self.builtin()?.0.clone();
@@ -122,6 +125,13 @@ impl Assets {
             }
             Some(p) => {
                 let m = Model::load(p)?;
+                if weights_in && !m.is_weights() {
+                    return Err(Error::input(
+                        p,
+                        "space",
+                        "a marker-space model, and Live Link Face input carries weights, not markers: use a weight-space model (expressd analyze --space weights)",
+                    ));
+                }
                 if !fits(&m) {
                     let missing: Vec<&String> = m
                         .markers
@@ -230,15 +240,23 @@ pub(crate) fn make(
     assets: &mut Assets,
     preset: Option<&Preset>,
 ) -> Result<(Box<Actor>, Arc<ActorView>)> {
+    let weights_in = cfg.input.format == super::config::InputFormat::Livelink;
     let (model, rig) = match preset {
-        Some(p) if a.rig.is_none() && a.model.is_none() => (p.model.clone(), p.rig.clone()),
-        _ => assets.load(a)?,
+        Some(p) if a.rig.is_none() && a.model.is_none() && !weights_in => {
+            (p.model.clone(), p.rig.clone())
+        }
+        _ => assets.load(a, weights_in)?,
     };
     let named = |e: Error| match e {
         Error::Usage(m) => Error::Usage(format!("actor {}: {m}", a.name)),
         e => e,
     };
-    let mut core = Core::new(
+    let new = if weights_in {
+        Core::weights_input
+    } else {
+        Core::new
+    };
+    let mut core = new(
         &rig,
         model.as_ref(),
         &a.expression,
@@ -261,14 +279,22 @@ pub(crate) fn make(
             core.missing_shapes().join(", ")
         );
     }
-    let space = space_of(model.as_ref(), &rig);
+    let mut space = space_of(model.as_ref(), &rig);
+    // Live Link Face input has no markers: the monitor and status show none, and the rig
+    // names the shapes (its markers are not used).
+    let markers = if weights_in {
+        space += " (Live Link Face weights in)";
+        Vec::new()
+    } else {
+        rig.markers.clone()
+    };
     let emotions = core.emotions().to_vec();
     let outputs = outputs(cfg, a, &rig.shapes)?;
     if let Some(dir) = cfg.state.directory() {
         restore(&dir, a, &mut core, &emotions);
     }
     let stats = Arc::new(ActorStats::new(
-        rig.markers.len(),
+        markers.len(),
         core.emotion(),
         core.intensities(),
         core.calibration(),
@@ -277,7 +303,7 @@ pub(crate) fn make(
         slot,
         thread: slot % cfg.realtime.threads.max(1),
         cfg: a.clone(),
-        markers: rig.markers.clone(),
+        markers,
         shapes: rig.shapes.clone(),
         emotions,
         space,

@@ -17,6 +17,9 @@ pub enum InputFormat {
     Natnet,
     /// Vicon DataStream, from a server (`input.server`) or its UDP re-send.
     Vicon,
+    /// Live Link Face packets (Epic's iPhone app, SPEC section 10): ARKit weights and head
+    /// angles, to which expression is added in weight space.
+    Livelink,
 }
 
 impl std::fmt::Display for InputFormat {
@@ -25,6 +28,7 @@ impl std::fmt::Display for InputFormat {
             InputFormat::Mkf1 => "mkf1",
             InputFormat::Natnet => "natnet",
             InputFormat::Vicon => "vicon",
+            InputFormat::Livelink => "livelink",
         })
     }
 }
@@ -179,6 +183,10 @@ pub struct ActorCfg {
     /// Vicon subject whose markers are this actor's; none = any subject's.
     #[serde(with = "text_or_none")]
     pub vicon_subject: Option<String>,
+    /// Live Link Face subject (the name the iPhone app sends) that is this actor's; none = the
+    /// first subject heard (only one actor may say so).
+    #[serde(with = "text_or_none")]
+    pub livelink_subject: Option<String>,
     /// Rig file; none = the `[rig]` one (built in when that is empty too).
     #[serde(with = "path_or_none")]
     pub rig: Option<PathBuf>,
@@ -211,6 +219,7 @@ impl Default for ActorCfg {
             name: String::new(),
             stream_id: None,
             vicon_subject: None,
+            livelink_subject: None,
             rig: None,
             model: None,
             expression: String::new(),
@@ -669,7 +678,8 @@ impl Config {
     }
 
     /// An output with `profile = "livelink"` and no `targets` written sends to Live Link Face's
-    /// port on this machine (the OSC default, port 39539, is for VMC).
+    /// port on this machine (the OSC default, port 39539, is for VMC); Live Link Face input with
+    /// no `bind` written listens on that port.
     fn default_livelink_targets(&mut self, text: &str) {
         let Ok(table) = text.parse::<toml::Table>() else {
             return;
@@ -679,6 +689,13 @@ impl Config {
             [127, 0, 0, 1],
             crate::live::livelink::PORT,
         ))];
+        // Live Link Face input listens where Epic's app sends: port 11111, on every interface
+        // (the phone is never on this machine).
+        if self.input.format == InputFormat::Livelink
+            && table.get("input").and_then(|t| t.get("bind")).is_none()
+        {
+            self.input.bind = SocketAddr::from(([0, 0, 0, 0], crate::live::livelink::PORT));
+        }
         if self.output.profile == Profile::Livelink && !has_targets(table.get("output")) {
             self.output.targets = local.clone();
         }
@@ -799,6 +816,28 @@ impl Config {
         let o = &self.output;
         if o.targets.is_empty() {
             return err("output.targets", "no targets".into());
+        }
+        // A target that is this daemon's own input would feed its output back in.
+        let bind = self.input.bind;
+        let own = |t: &SocketAddr| {
+            t.port() == bind.port()
+                && (t.ip() == bind.ip() || (bind.ip().is_unspecified() && t.ip().is_loopback()))
+        };
+        let outputs = std::iter::once(("output".to_string(), o)).chain(
+            self.actors.iter().enumerate().flat_map(|(i, a)| {
+                a.output
+                    .iter()
+                    .enumerate()
+                    .map(move |(j, o)| (format!("actor[{i}].output[{j}]"), o))
+            }),
+        );
+        for (key, out) in outputs {
+            if let Some(t) = out.targets.iter().find(|t| own(t)) {
+                return err(
+                    &format!("{key}.targets"),
+                    format!("{t} is this daemon's own input (input.bind {bind}): its frames would come back in; send to another port"),
+                );
+            }
         }
         let step = r.rate_hz / o.rate_hz;
         if o.rate_hz.is_nan()
@@ -933,6 +972,22 @@ impl Config {
                     );
                 }
                 InputFormat::Natnet => {}
+                InputFormat::Livelink => {
+                    let s = a.livelink_subject.clone().unwrap_or_default();
+                    if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
+                        return err(
+                            k("livelink_subject"),
+                            if s.is_empty() {
+                                format!("actors {other:?} and {:?} both take the first subject heard: give each its livelink_subject", a.name)
+                            } else {
+                                format!(
+                                    "actors {other:?} and {:?} both claim subject {s:?}",
+                                    a.name
+                                )
+                            },
+                        );
+                    }
+                }
             }
             for (j, o) in a.output.iter().enumerate() {
                 if o.targets.is_empty() {

@@ -59,6 +59,8 @@ pub(crate) fn apply(
     for v in &targets {
         let cmd = match c {
             Control::Intensity(x) => Some(Command::Intensity(*x)),
+            // Live Link Face weights come calibrated by the app (its Calibrate button).
+            Control::Calibrate if v.markers.is_empty() => None,
             Control::Calibrate => Some(Command::Calibrate),
             Control::Expression(e) => v
                 .emotions
@@ -77,6 +79,12 @@ pub(crate) fn apply(
         }
     }
     if reached == 0 {
+        if let (Control::Calibrate, false) = (c, targets.is_empty()) {
+            return Err(
+                "calibrate: Live Link Face input takes no calibration here; calibrate in the Live Link Face app, whose weights come already calibrated"
+                    .into(),
+            );
+        }
         if let Control::Expression(e) | Control::Mix(e, _) = c {
             let has: Vec<String> = targets.iter().flat_map(|v| v.emotions.clone()).collect();
             let mut has: Vec<String> = has
@@ -195,6 +203,7 @@ pub(crate) struct Stage {
 fn same_core(a: &ActorCfg, b: &ActorCfg) -> bool {
     a.stream_id == b.stream_id
         && a.vicon_subject == b.vicon_subject
+        && a.livelink_subject == b.livelink_subject
         && a.rig == b.rig
         && a.model == b.model
         && a.calibration == b.calibration

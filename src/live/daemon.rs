@@ -165,9 +165,12 @@ pub fn check(cfg: &Config) -> Result<Vec<String>> {
     if cfg.midi.device.is_some() || cfg.midi.map.is_some() {
         midi_map(cfg, &views)?;
     }
-    Ok(views
-        .iter()
-        .map(|v| {
+    let input = match (cfg.input.format, &cfg.input.server) {
+        (super::config::InputFormat::Vicon, Some(server)) => format!("vicon from server {server}"),
+        (format, _) => format!("{format} on {}", cfg.input.bind),
+    };
+    Ok(std::iter::once(format!("input: {input}"))
+        .chain(views.iter().map(|v| {
             let what = |p: &Option<std::path::PathBuf>| {
                 p.as_ref()
                     .map_or("built-in".to_string(), |p| p.display().to_string())
@@ -179,7 +182,7 @@ pub fn check(cfg: &Config) -> Result<Vec<String>> {
                 what(&v.cfg.rig),
                 v.space
             )
-        })
+        }))
         .collect())
 }
 

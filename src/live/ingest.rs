@@ -458,6 +458,11 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
             ingest.refresh(&mut dec, true);
             tokio::spawn(udp(sock, dec, ingest, stop))
         }
+        (InputFormat::Livelink, _) => {
+            let mut dec = LiveLinkInput::default();
+            ingest.refresh(&mut dec, true);
+            tokio::spawn(udp(sock, dec, ingest, stop))
+        }
         (InputFormat::Mkf1, _) => {
             let mut dec = Mkf1Input {
                 labels: maps.labels.clone(),
@@ -785,6 +790,97 @@ impl Decode for NatNetInput {
         // is receive-based.
         frame.transit_s = f64::NAN;
         out.done(*slot, f.frame as u32);
+        Ok(())
+    }
+}
+
+/// Live Link Face packets (Epic's iPhone app): each subject an actor's, its ARKit weights and
+/// head angles the frame. The packets' frame times are not used for order or timing: senders'
+/// counters are not dependable (pylivelinkface's, from the wall clock, step back every few
+/// frames) and the phone's clock is not this machine's, so frames are numbered in arrival
+/// order and timed by arrival.
+#[derive(Default)]
+struct LiveLinkInput {
+    /// Subject name -> the slot of the actor that claims it.
+    claims: HashMap<String, usize>,
+    /// The actor that takes the first subject heard (no `livelink_subject`), and that subject.
+    first: Option<usize>,
+    first_subject: Option<String>,
+    /// Frames numbered so far, per slot.
+    count: HashMap<usize, u32>,
+}
+
+impl LiveLinkInput {
+    fn slot_of(&mut self, subject: &str) -> Option<usize> {
+        if let Some(&s) = self.claims.get(subject) {
+            return Some(s);
+        }
+        let first = self.first?;
+        match &self.first_subject {
+            None => {
+                self.first_subject = Some(subject.to_string());
+                Some(first)
+            }
+            Some(s) if s == subject => Some(first),
+            Some(_) => None,
+        }
+    }
+}
+
+impl Decode for LiveLinkInput {
+    fn roster(&mut self, roster: &[Arc<ActorView>]) {
+        self.claims.clear();
+        let first = self.first.take();
+        for v in roster {
+            match &v.cfg.livelink_subject {
+                Some(s) => {
+                    self.claims.insert(s.clone(), v.slot);
+                }
+                None => self.first = Some(v.slot),
+            }
+        }
+        if self.first != first
+            || self
+                .first_subject
+                .as_ref()
+                .is_some_and(|s| self.claims.contains_key(s))
+        {
+            self.first_subject = None;
+        }
+        self.count
+            .retain(|slot, _| roster.iter().any(|v| v.slot == *slot));
+    }
+
+    fn decode(
+        &mut self,
+        d: &[u8],
+        _src: SocketAddr,
+        out: &mut Frames,
+        stats: &Stats,
+        once: &mut Once<Note>,
+    ) -> std::result::Result<(), (Reject, String)> {
+        use super::livelink;
+        let p = livelink::decode(d)
+            .map_err(|(r, what)| (r, format!("a Live Link Face packet: {what}")))?;
+        let Some(slot) = self.slot_of(p.subject) else {
+            stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+            once.say(Note::Unclaimed, || {
+                format!(
+                    "Live Link Face subject {:?} is no actor's; its frames are ignored (counted as unclaimed; said for the first such subject)",
+                    p.subject
+                )
+            });
+            return Ok(());
+        };
+        let frame = out.frame(slot);
+        let c = crate::shapes::COUNT;
+        frame.xyz[..c + 3].copy_from_slice(&p.values[..c + 3]);
+        frame.xyz[c + 3..super::pipeline::WEIGHTS_IN].fill(0.0);
+        frame.capture_us = 0;
+        frame.transit_s = f64::NAN;
+        let n = self.count.entry(slot).or_insert(0);
+        *n = n.wrapping_add(1);
+        out.done(slot, *n);
         Ok(())
     }
 }

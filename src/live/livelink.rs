@@ -14,7 +14,11 @@
 //!
 //! The header is written once; each frame overwrites the frame time and the values in place,
 //! so encoding allocates nothing.
+//!
+//! And in: [`decode`] reads the same packets from Epic's iPhone app (or any sender of the
+//! format) strictly, for `[input] format = "livelink"`.
 
+use super::reject::Reject;
 use crate::shapes::{ARKIT, COUNT};
 
 /// The packet version Unreal accepts (`BLEND_SHAPE_PACKET_VER`).
@@ -71,6 +75,145 @@ pub fn head_angles(q: [f32; 4]) -> [f32; 3] {
     let yaw = rel[0][2].atan2(rel[2][2]);
     let roll = rel[1][0].atan2(rel[1][1]);
     [yaw as f32, pitch as f32, roll as f32]
+}
+
+/// The head rotation (x, y, z, w; head frame to stage) whose [`head_angles`] are `yaw`, `pitch`
+/// and `roll` (radians): the resting head turned by `Ry(yaw) Rx(pitch) Rz(roll)` in its own axes.
+pub fn head_rotation([yaw, pitch, roll]: [f32; 3]) -> [f32; 4] {
+    use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+    let rest =
+        Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_fn(|i, j| HEAD_AT_REST[i][j]));
+    let q = UnitQuaternion::from_rotation_matrix(&rest)
+        * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw as f64)
+        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), pitch as f64)
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll as f64);
+    [q.i as f32, q.j as f32, q.k as f32, q.w as f32]
+}
+
+/// One Live Link Face packet, as read by [`decode`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Packet<'a> {
+    /// The sender's device id (Epic's app: a UUID).
+    pub device_id: &'a str,
+    /// The subject name (the phone's name in the app's settings).
+    pub subject: &'a str,
+    /// The sender's frame time: frame number,
+    pub frame: i32,
+    /// the fraction of a frame,
+    pub subframe: f32,
+    /// and its rate (numerator, denominator).
+    pub rate: (i32, i32),
+    /// The 52 ARKit shapes in Apple's order, head yaw, pitch, roll, each eye's yaw, pitch, roll.
+    pub values: [f32; VALUES],
+}
+
+/// Reads a Live Link Face packet strictly: version 6, both strings whole UTF-8, 61 finite
+/// values, nothing after them. Never panics; a refusal says its cause and what was wrong.
+pub fn decode(d: &[u8]) -> Result<Packet<'_>, (Reject, String)> {
+    let Some(&version) = d.first() else {
+        return Err((Reject::Short, "an empty datagram".into()));
+    };
+    if version != VERSION {
+        return Err((
+            Reject::Version,
+            format!("Live Link Face packet version {version} (this reader takes {VERSION})"),
+        ));
+    }
+    let mut at = 1usize;
+    let mut string = |what: &str| -> Result<&str, (Reject, String)> {
+        let len = d.get(at..at + 4).ok_or_else(|| {
+            (
+                Reject::Truncated,
+                format!("it ends before the {what}'s length"),
+            )
+        })?;
+        let n = i32::from_be_bytes([len[0], len[1], len[2], len[3]]);
+        if n < 0 || n as usize > d.len() {
+            return Err((
+                Reject::Impossible,
+                format!("a {what} of {n} bytes in a {}-byte datagram", d.len()),
+            ));
+        }
+        let bytes = d.get(at + 4..at + 4 + n as usize).ok_or_else(|| {
+            (
+                Reject::Truncated,
+                format!("its {what} of {n} bytes is cut off at byte {}", d.len()),
+            )
+        })?;
+        at += 4 + n as usize;
+        std::str::from_utf8(bytes).map_err(|_| (Reject::Labels, format!("its {what} is not UTF-8")))
+    };
+    let device_id = string("device id")?;
+    let subject = string("subject name")?;
+    let need = at + 16 + 1 + 4 * VALUES;
+    if d.len() < at + 17 {
+        return Err((
+            Reject::Truncated,
+            format!("it ends inside the frame time ({} bytes)", d.len()),
+        ));
+    }
+    let word = |i: usize| [d[i], d[i + 1], d[i + 2], d[i + 3]];
+    let frame = i32::from_be_bytes(word(at));
+    let subframe = f32::from_be_bytes(word(at + 4));
+    let rate = (
+        i32::from_be_bytes(word(at + 8)),
+        i32::from_be_bytes(word(at + 12)),
+    );
+    let count = d[at + 16] as usize;
+    if count != VALUES {
+        return Err((
+            Reject::Count,
+            format!("{count} values (Live Link Face sends {VALUES})"),
+        ));
+    }
+    if d.len() != need {
+        return Err((
+            if d.len() < need {
+                Reject::Truncated
+            } else {
+                Reject::Length
+            },
+            format!("{} bytes where its header makes {need}", d.len()),
+        ));
+    }
+    let mut values = [0f32; VALUES];
+    for (k, v) in values.iter_mut().enumerate() {
+        *v = f32::from_be_bytes(word(at + 17 + 4 * k));
+        if !v.is_finite() {
+            return Err((
+                Reject::NotFinite,
+                format!("value {k} ({}) is not finite", value_name(k)),
+            ));
+        }
+    }
+    Ok(Packet {
+        device_id,
+        subject,
+        frame,
+        subframe,
+        rate,
+        values,
+    })
+}
+
+/// The name of a packet's `k`-th value.
+pub fn value_name(k: usize) -> &'static str {
+    const ANGLES: [&str; 9] = [
+        "headYaw",
+        "headPitch",
+        "headRoll",
+        "leftEyeYaw",
+        "leftEyePitch",
+        "leftEyeRoll",
+        "rightEyeYaw",
+        "rightEyePitch",
+        "rightEyeRoll",
+    ];
+    ARKIT
+        .get(k)
+        .copied()
+        .or_else(|| ANGLES.get(k - COUNT).copied())
+        .unwrap_or("?")
 }
 
 /// Each eye's yaw, pitch and roll (radians; left eye, then right) from the eyeLook shapes
@@ -243,6 +386,65 @@ mod tests {
         assert_eq!(e[3], 0.5 * EYE_RANGE_RAD);
         assert_eq!(e[4], 0.2 * EYE_RANGE_RAD);
         assert_eq!((e[1], e[2], e[5]), (0.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn head_rotation_is_the_rotation_head_angles_read() {
+        for a in [[0.0f32, 0.0, 0.0], [0.3, -0.2, 0.1], [-1.1, 0.7, -0.4]] {
+            let back = head_angles(head_rotation(a));
+            for (g, w) in back.iter().zip(a) {
+                assert!((g - w).abs() < 1e-5, "{back:?} vs {a:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn decode_reads_what_the_encoder_writes_and_names_what_is_wrong() {
+        let names: Vec<String> = ARKIT.iter().map(|s| s.to_string()).collect();
+        let id = device_id("ana");
+        let mut e = Encoder::new(&id, "iPhone", &names, 60.0);
+        let w: Vec<f32> = (0..COUNT).map(|k| k as f32 / 100.0).collect();
+        let good = e
+            .encode(41, &w, Some(head_rotation([0.2, 0.1, -0.1])))
+            .to_vec();
+        let p = decode(&good).unwrap();
+        assert_eq!(
+            (p.device_id, p.subject, p.frame),
+            (id.as_str(), "iPhone", 41)
+        );
+        assert_eq!((p.subframe, p.rate), (0.0, (60, 1)));
+        assert_eq!(&p.values[..COUNT], &w[..]);
+        assert!((p.values[COUNT] - 0.2).abs() < 1e-5);
+
+        let cause = |d: &[u8]| decode(d).unwrap_err().0;
+        let mut v5 = good.clone();
+        v5[0] = 5;
+        assert_eq!(cause(&v5), Reject::Version);
+        assert_eq!(cause(&[]), Reject::Short);
+        // The subject's length promises more than the datagram holds.
+        assert_eq!(cause(&good[..45]), Reject::Truncated);
+        let mut long = good.clone();
+        long[41..45].copy_from_slice(&1000i32.to_be_bytes());
+        assert_eq!(cause(&long), Reject::Impossible);
+        let mut neg = good.clone();
+        neg[1..5].copy_from_slice(&(-1i32).to_be_bytes());
+        assert_eq!(cause(&neg), Reject::Impossible);
+        let count_at = 1 + 4 + 36 + 4 + 6 + 16;
+        let mut c60 = good.clone();
+        c60[count_at] = 60;
+        assert_eq!(cause(&c60), Reject::Count);
+        assert_eq!(cause(&good[..good.len() - 1]), Reject::Truncated);
+        let mut extra = good.clone();
+        extra.push(0);
+        assert_eq!(cause(&extra), Reject::Length);
+        let mut nan = good.clone();
+        nan[count_at + 1..count_at + 5].copy_from_slice(&f32::NAN.to_be_bytes());
+        let (r, what) = decode(&nan).unwrap_err();
+        assert_eq!(r, Reject::NotFinite);
+        assert!(what.contains("eyeBlinkLeft"), "{what}");
+        let mut bad_utf8 = good.clone();
+        bad_utf8[45] = 0xff;
+        assert_eq!(cause(&bad_utf8), Reject::Labels);
     }
 
     #[test]

@@ -201,6 +201,8 @@ pub struct Core {
     shape_map: Vec<(usize, usize)>,
     /// The expression per rig shape this tick (weight space), preallocated.
     expr_w: Vec<f32>,
+    /// Weights input: this tick's input weights per rig shape, preallocated.
+    input_w: Vec<f32>,
     /// The model's shapes the rig lacks (weight space; their expression is left out).
     missing_shapes: Vec<String>,
     frame: Vec<f32>,
@@ -225,7 +227,15 @@ pub struct Core {
     /// The delay now, seconds, and what moves it when it is automatic.
     delay_s: f64,
     auto: Option<AutoDelay>,
+    /// Weights input (Live Link Face): for each rig shape, its index among the input frame's
+    /// ARKit shapes; the frame is those 52 weights, then head yaw, pitch and roll. `None` =
+    /// markers in.
+    weights_in: Option<Vec<Option<usize>>>,
 }
+
+/// The width of a weights-input frame: the 52 ARKit shapes, head yaw, pitch and roll, and two
+/// zeros (the resampler takes values in threes).
+pub const WEIGHTS_IN: usize = crate::shapes::COUNT + 5;
 
 impl Core {
     /// A core for a rig (and, when its markers are all in the rig, a model for expression).
@@ -295,6 +305,7 @@ impl Core {
             model_to_rig,
             shape_map,
             expr_w: vec![0.0; rig.shapes.len()],
+            input_w: vec![0.0; rig.shapes.len()],
             missing_shapes,
             frame: vec![f32::NAN; m3],
             face: vec![0.0; m3],
@@ -314,7 +325,52 @@ impl Core {
             n_shapes: rig.shapes.len(),
             delay_s: timing.auto.map_or(timing.delay_s, |(_, max)| max),
             auto: timing.auto.map(|(min, max)| AutoDelay::new(min, max)),
+            weights_in: None,
         })
+    }
+
+    /// A core whose input is ARKit weights and head angles (Live Link Face), not markers: each
+    /// input frame is [`WEIGHTS_IN`] values, resampled as markers are; the rig names the
+    /// shapes sent (those not among ARKit's are sent as 0). Expression needs a weight-space
+    /// model; a marker-space one is refused.
+    pub fn weights_input(
+        rig: &Rig,
+        model: Option<&Model>,
+        emotion: &str,
+        intensity: f32,
+        seed: u64,
+        timing: Timing,
+    ) -> crate::Result<Core> {
+        if let Some(m) = model.filter(|m| !m.is_weights()) {
+            return Err(crate::Error::Usage(format!(
+                "Live Link Face input carries weights, not markers: expression needs a weight-space model (expressd analyze --space weights), and this one is in marker space ({} markers)",
+                m.markers.len()
+            )));
+        }
+        let mut core = Core::new(rig, model, emotion, intensity, seed, timing)?;
+        core.resampler = Resampler::new(
+            WEIGHTS_IN / 3,
+            ResampleParams {
+                max_gap_s: timing.max_gap_s,
+            },
+        );
+        core.frame = vec![f32::NAN; WEIGHTS_IN];
+        core.weights_in = Some(
+            rig.shapes
+                .iter()
+                .map(|s| {
+                    crate::shapes::ARKIT
+                        .iter()
+                        .position(|a| a.eq_ignore_ascii_case(s))
+                })
+                .collect(),
+        );
+        Ok(core)
+    }
+
+    /// Whether the input is weights (Live Link Face) rather than markers.
+    pub fn takes_weights(&self) -> bool {
+        self.weights_in.is_some()
     }
 
     /// The model's shapes the rig lacks (weight space; their expression is left out).
@@ -481,7 +537,23 @@ impl Core {
             .as_mut()
             .map(|e| e.step_active(&self.intensities));
         let mut solved = false;
-        if fade > 0.0 {
+        if let (true, Some(map)) = (fade > 0.0, &self.weights_in) {
+            // Weights in: the input's weights stand for the solve, its angles for the pose.
+            if self.frame.iter().all(|v| v.is_finite()) {
+                for (k, i) in map.iter().enumerate() {
+                    self.input_w[k] = i.map_or(0.0, |i| self.frame[i]);
+                }
+                let c = crate::shapes::COUNT;
+                let q = super::livelink::head_rotation([
+                    self.frame[c],
+                    self.frame[c + 1],
+                    self.frame[c + 2],
+                ]);
+                out.head = Some([0.0, 0.0, 0.0, q[0], q[1], q[2], q[3]]);
+                solved = true;
+            }
+            self.calibrate = false;
+        } else if fade > 0.0 {
             if let Some(to_face) = self.solver.fit_head(&self.frame) {
                 let pose = to_face.inverse();
                 let m = self.frame.len() / 3;
@@ -539,10 +611,15 @@ impl Core {
                 self.expr_w[r] = d[k];
             }
         }
-        let w = self.solver.weights();
+        let solve = self.solver.weights();
         for k in 0..self.n_shapes {
+            let w = if self.weights_in.is_some() {
+                self.input_w[k]
+            } else {
+                solve[k] as f32
+            };
             let v = if solved {
-                (w[k] as f32 + self.expr_w[k]).clamp(0.0, 1.0)
+                (w + self.expr_w[k]).clamp(0.0, 1.0)
             } else {
                 self.last_weights[k]
             };
@@ -967,6 +1044,87 @@ mod tests {
             res.push(out.weights[..out.n].iter().map(|&w| w as f64).collect());
         }
         res
+    }
+
+    /// Live Link Face frames (ARKit weights, head angles) at 60 Hz into a weights-input core:
+    /// at intensity 0 the output is the input; at intensity 1 it is the input plus the
+    /// weight-space expression of an engine with the same model and seed, clamped, shape by
+    /// shape; the head comes out as the rotation of the angles sent.
+    #[test]
+    fn weights_in_come_out_with_the_weight_space_expression_added() {
+        let a = assets();
+        let model = crate::live::builtin::weights_model(false).unwrap();
+        let c = crate::shapes::COUNT;
+        let input = |k: usize, f: &mut InFrame| {
+            for i in 0..c {
+                f.xyz[i] = (0.3 + 0.25 * ((k as f32) * 0.05 + i as f32).sin()).clamp(0.0, 1.0);
+            }
+            f.xyz[c..c + 3].copy_from_slice(&[0.1, -0.05, 0.02]);
+            f.xyz[c + 3..WEIGHTS_IN].fill(0.0);
+        };
+        for intensity in [0.0f32, 1.0] {
+            let mut core =
+                Core::weights_input(&a.rig, Some(&model), "happy", intensity, 5, timing()).unwrap();
+            assert!(core.takes_weights() && core.expression_on());
+            let emotions = core.emotions().to_vec();
+            let mut engine = Engine::new(&model, &emotions, PatchParams::default(), 5).unwrap();
+            let mut mix = vec![0.0f32; emotions.len()];
+            mix[emotions.iter().position(|e| e == "happy").unwrap()] = intensity;
+            let (mut f, mut out) = (InFrame::empty(), OutFrame::empty());
+            let (mut checked, mut moved) = (0, 0);
+            for tick in 0..600u64 {
+                let t = tick as f64 / 120.0;
+                // A frame every other tick (60 Hz), exactly on the tick it is sampled at.
+                if tick % 2 == 0 {
+                    input(tick as usize, &mut f);
+                    f.recv_s = t;
+                    f.frame_number = tick as u32 / 2;
+                    core.push(&f);
+                }
+                core.tick(tick, t, &mut out);
+                let expr = engine.step_active(&mix).to_vec();
+                if tick % 2 != 0 || out.state != State::Live {
+                    continue;
+                }
+                assert_eq!(out.n, a.rig.shapes.len());
+                for (r, name) in a.rig.shapes.iter().enumerate() {
+                    let i = crate::shapes::ARKIT.iter().position(|x| x == name).unwrap();
+                    let e = model
+                        .shapes
+                        .iter()
+                        .position(|x| x == name)
+                        .map_or(0.0, |k| expr[k]);
+                    let want = (f.xyz[i] + e).clamp(0.0, 1.0);
+                    assert_eq!(
+                        out.weights[r], want,
+                        "{name} at tick {tick}, intensity {intensity}"
+                    );
+                    if intensity == 0.0 {
+                        assert_eq!(out.weights[r], f.xyz[i]);
+                    }
+                    moved += usize::from((out.weights[r] - f.xyz[i]).abs() > 0.01);
+                }
+                let h = out.head.unwrap();
+                let back = super::super::livelink::head_angles([h[3], h[4], h[5], h[6]]);
+                for (g, w) in back.iter().zip([0.1, -0.05, 0.02]) {
+                    assert!((g - w).abs() < 1e-5, "{back:?}");
+                }
+                checked += 1;
+            }
+            assert!(checked > 280, "{checked} live frames checked");
+            assert_eq!(
+                moved > checked,
+                intensity > 0.0,
+                "{moved} weights moved by expression"
+            );
+            // Calibrate does not touch weights in (the app calibrates them).
+            core.command(Command::Calibrate);
+            core.tick(600, 5.0, &mut out);
+            assert!(!core.take_calibrated());
+        }
+        let marker_model = &a.model;
+        let e = Core::weights_input(&a.rig, Some(marker_model), "happy", 1.0, 5, timing());
+        assert!(e.is_err_and(|e| e.to_string().contains("weight-space model")));
     }
 
     #[test]

@@ -27,10 +27,14 @@ pub(crate) fn expression_text(v: &ActorView) -> String {
 
 /// What names an actor's stream in its status line.
 fn stream_text(v: &ActorView) -> String {
-    match (&v.cfg.stream_id, &v.cfg.vicon_subject) {
-        (Some(id), _) => format!("stream {id}"),
-        (None, Some(s)) => format!("subject {s}"),
-        (None, None) => "first stream".to_string(),
+    match (
+        &v.cfg.stream_id,
+        &v.cfg.vicon_subject,
+        &v.cfg.livelink_subject,
+    ) {
+        (Some(id), _, _) => format!("stream {id}"),
+        (None, Some(s), _) | (None, None, Some(s)) => format!("subject {s}"),
+        (None, None, None) => "first stream".to_string(),
     }
 }
 
@@ -67,7 +71,9 @@ pub(crate) async fn status_loop(
         let ms = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.2}", x / 1e6));
         let us = |v: Option<f64>| v.map_or("-".to_string(), |x| format!("{:.0}", x / 1e3));
         let seen = |v: &ActorView, live: bool| {
-            if live {
+            if v.markers.is_empty() {
+                "- (weights in)".to_string()
+            } else if live {
                 format!(
                     "{}/{}",
                     v.stats.markers_seen.load(Ordering::Relaxed),
