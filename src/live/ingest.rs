@@ -60,8 +60,16 @@ impl Frames {
         }
     }
 
-    /// The frame buffer of `slot`, to fill in (markers in the actor's rig order, capture time).
+    /// The frame buffer of `slot`, to fill in (markers in the actor's rig order, capture time,
+    /// and the timecode when the format has one: none until the decoder sets it).
     pub(crate) fn frame(&mut self, slot: usize) -> &mut InFrame {
+        let f = self.frames[slot].get_or_insert_with(|| Box::new(InFrame::empty()));
+        f.timecode = f64::NAN;
+        f
+    }
+
+    /// The frame a decoder filled for `slot`.
+    fn filled(&mut self, slot: usize) -> &mut InFrame {
         self.frames[slot].get_or_insert_with(|| Box::new(InFrame::empty()))
     }
 
@@ -215,7 +223,7 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
                 return;
             }
         };
-        let f = self.frames.frame(slot);
+        let f = self.frames.filled(slot);
         let mut restart = restart;
         if f.capture_us != 0 {
             if let Some(step) = seq.clock(f.capture_us as f64 * 1e-6, now, restart) {
@@ -248,7 +256,7 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
         let stats = &self.stats;
         stats.frames_in.fetch_add(1, Ordering::Relaxed);
         view.stats.frames_in.fetch_add(1, Ordering::Relaxed);
-        let frame = self.frames.frame(view.slot);
+        let frame = self.frames.filled(view.slot);
         // How many of the rig's markers this frame carries, for the status line.
         let m = view.markers.len().min(MAX_MARKERS);
         let seen = frame.xyz[..3 * m]
@@ -998,6 +1006,10 @@ impl Decode for ViconInput {
                 once.say(Note::NoRigMarker, || unmatched(&f, &a.rig));
             }
             frame.capture_us = capture_us;
+            if let Some((tc, rate)) = f.timecode {
+                frame.timecode = tc;
+                frame.timecode_rate = rate;
+            }
             // The server's own figure, capture to its send (the network hop after it is not
             // in it: well under a millisecond on a stage's switch).
             frame.transit_s = f

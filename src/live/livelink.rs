@@ -302,12 +302,28 @@ impl Encoder {
     /// order, `head` the head's rotation (x, y, z, w) when known. The datagram is valid until
     /// the next call.
     pub fn encode(&mut self, frame: u32, weights: &[f32], head: Option<[f32; 4]>) -> &[u8] {
+        let rate = self.rate;
+        self.encode_at(frame as f64, rate, weights, head)
+    }
+
+    /// Encodes one frame at a frame time of its own: `frames` counted at `rate` (numerator,
+    /// denominator), the fraction of a frame as the subframe (the source timecode of the
+    /// instant shown, when the input carries one).
+    pub fn encode_at(
+        &mut self,
+        frames: f64,
+        rate: (i32, i32),
+        weights: &[f32],
+        head: Option<[f32; 4]>,
+    ) -> &[u8] {
         let values = self.values(weights, head);
         let t = self.time_at;
-        self.buf[t..t + 4].copy_from_slice(&(frame as i32).to_be_bytes());
-        self.buf[t + 4..t + 8].copy_from_slice(&0f32.to_be_bytes());
-        self.buf[t + 8..t + 12].copy_from_slice(&self.rate.0.to_be_bytes());
-        self.buf[t + 12..t + 16].copy_from_slice(&self.rate.1.to_be_bytes());
+        let whole = frames.floor();
+        let sub = (frames - whole) as f32;
+        self.buf[t..t + 4].copy_from_slice(&(whole as i64 as i32).to_be_bytes());
+        self.buf[t + 4..t + 8].copy_from_slice(&sub.to_be_bytes());
+        self.buf[t + 8..t + 12].copy_from_slice(&rate.0.to_be_bytes());
+        self.buf[t + 12..t + 16].copy_from_slice(&rate.1.to_be_bytes());
         let v = t + 17;
         for (i, x) in values.iter().enumerate() {
             self.buf[v + 4 * i..v + 4 * i + 4].copy_from_slice(&x.to_be_bytes());

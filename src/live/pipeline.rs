@@ -50,9 +50,18 @@ pub struct InFrame {
     /// The first frame of a new sequence (the sender started again): its capture clock is
     /// not the last one's.
     pub restart: bool,
+    /// The capture's timecode, counted in frames at `timecode_rate` (with the fraction of a
+    /// frame); NaN when the input carries none.
+    pub timecode: f64,
+    /// The timecode's rate (numerator, denominator).
+    pub timecode_rate: (i32, i32),
     /// Positions.
     pub xyz: [f32; MAX_MARKERS * 3],
 }
+
+/// A capture timecode: frames since midnight at its rate (with the fraction of a frame), and
+/// that rate (numerator, denominator).
+pub type Timecode = (f64, (i32, i32));
 
 impl InFrame {
     /// An empty frame.
@@ -64,6 +73,8 @@ impl InFrame {
             transit_s: f64::NAN,
             frame_number: 0,
             restart: false,
+            timecode: f64::NAN,
+            timecode_rate: (0, 0),
             xyz: [f32::NAN; MAX_MARKERS * 3],
         }
     }
@@ -91,6 +102,11 @@ pub struct OutFrame {
     pub transit_s: f64,
     /// The resampler's delay for this frame, seconds.
     pub delay_s: f64,
+    /// The capture timecode of the instant shown, in frames at `timecode_rate`; NaN when the
+    /// input carries none.
+    pub timecode: f64,
+    /// The timecode's rate (numerator, denominator).
+    pub timecode_rate: (i32, i32),
     /// Shapes in `weights`.
     pub n: usize,
     /// Weights, rig order.
@@ -117,6 +133,8 @@ impl OutFrame {
             recv_s: f64::NAN,
             transit_s: f64::NAN,
             delay_s: 0.0,
+            timecode: f64::NAN,
+            timecode_rate: (0, 0),
             n: 0,
             weights: [0.0; MAX_SHAPES],
             head: None,
@@ -231,6 +249,8 @@ pub struct Core {
     /// ARKit shapes; the frame is those 52 weights, then head yaw, pitch and roll. `None` =
     /// markers in.
     weights_in: Option<Vec<Option<usize>>>,
+    /// The newest frame's timecode (frames), its rate, and its instant on our clock.
+    timecode: (f64, (i32, i32), f64),
 }
 
 /// The width of a weights-input frame: the 52 ARKit shapes, head yaw, pitch and roll, and two
@@ -326,6 +346,7 @@ impl Core {
             delay_s: timing.auto.map_or(timing.delay_s, |(_, max)| max),
             auto: timing.auto.map(|(min, max)| AutoDelay::new(min, max)),
             weights_in: None,
+            timecode: (f64::NAN, (0, 0), 0.0),
         })
     }
 
@@ -459,6 +480,7 @@ impl Core {
         }
         if pushed == Pushed::Newest {
             self.newest = (f.frame_number, f.capture_us, f.recv_s);
+            self.timecode = (f.timecode, f.timecode_rate, cap + off);
         }
         if let Some(a) = self.auto.as_mut() {
             a.arrival(cap + off, f.recv_s, pushed == Pushed::Newest);
@@ -657,6 +679,13 @@ impl Core {
                     out.transit_s = tr - (r - m);
                 }
             }
+        }
+        // The timecode of the instant shown: the newest frame's, moved on at its rate.
+        let (tc, rate, at) = self.timecode;
+        out.timecode = f64::NAN;
+        out.timecode_rate = rate;
+        if st != State::Neutral && tc.is_finite() && rate.0 > 0 && rate.1 > 0 {
+            out.timecode = tc + (ts - at) * rate.0 as f64 / rate.1 as f64;
         }
         out.intensity = self.intensities.get(self.emotion).copied().unwrap_or(0.0);
         out.emotion = self.emotion;

@@ -235,7 +235,13 @@ pub(crate) fn send_loop(
                         }
                         Wire::LiveLink(enc) => {
                             let head = info.head.map(|h| [h[3], h[4], h[5], h[6]]);
-                            (&[], enc.encode((f.tick / o.step) as u32, &o.acc[..n], head))
+                            // The source timecode of the instant shown, else the tick.
+                            let p = if f.timecode.is_finite() {
+                                enc.encode_at(f.timecode, f.timecode_rate, &o.acc[..n], head)
+                            } else {
+                                enc.encode((f.tick / o.step) as u32, &o.acc[..n], head)
+                            };
+                            (&[], p)
                         }
                     };
                     for t in &o.targets {

@@ -165,6 +165,10 @@ impl<'a> Rd<'a> {
     fn u8(&mut self, w: &'static str) -> Result<u8, ViconError> {
         Ok(self.take(1, w)?[0])
     }
+    fn u16(&mut self, w: &'static str) -> Result<u16, ViconError> {
+        let s = self.take(2, w)?;
+        Ok(u16::from_le_bytes([s[0], s[1]]))
+    }
     fn u32(&mut self, w: &'static str) -> Result<u32, ViconError> {
         let s = self.take(4, w)?;
         Ok(u32::from_le_bytes([s[0], s[1], s[2], s[3]]))
@@ -262,6 +266,53 @@ pub struct Frame {
     pub subjects: Vec<SubjectFrame>,
     /// LatencyInfo's total: capture to the server's send, seconds (when the server sends it).
     pub latency_s: Option<f64>,
+    /// The Timecode, counted in frames since midnight at its standard's rate (with the
+    /// subframes as a fraction), and that rate (numerator, denominator); `None` when the
+    /// server sends none (or standard "none").
+    pub timecode: Option<super::pipeline::Timecode>,
+}
+
+/// The frame rate (numerator, denominator) and whether frames drop, of a Vicon timecode
+/// standard: 0 PAL, 1 NTSC, 2 NTSC drop-frame, 3 film, 4 NTSC film, 5 ATSC.
+fn timecode_standard(standard: u32) -> Option<((i32, i32), bool)> {
+    Some(match standard {
+        0 => ((25, 1), false),
+        1 => ((30000, 1001), false),
+        2 => ((30000, 1001), true),
+        3 => ((24, 1), false),
+        4 => ((24000, 1001), false),
+        5 => ((30, 1), false),
+        _ => return None,
+    })
+}
+
+/// A Timecode object's frames since midnight (with the subframe fraction) and rate.
+fn decode_timecode(p: &[u8]) -> Result<Option<super::pipeline::Timecode>, ViconError> {
+    let mut r = Rd { b: p, at: 0 };
+    let (h, m, s, f) = (
+        r.u8("Timecode")? as u64,
+        r.u8("Timecode")? as u64,
+        r.u8("Timecode")? as u64,
+        r.u8("Timecode")? as u64,
+    );
+    let sub = r.u16("Timecode")? as f64;
+    let per = r.u16("Timecode")? as f64;
+    let standard = r.u32("Timecode")?;
+    let Some((rate, drop)) = timecode_standard(standard) else {
+        return Ok(None);
+    };
+    if h > 23 || m > 59 || s > 59 {
+        return Ok(None);
+    }
+    let nominal = (rate.0 as f64 / rate.1 as f64).round() as u64;
+    let minutes = h * 60 + m;
+    let mut frames = (minutes * 60 + s) * nominal + f;
+    if drop {
+        // Drop-frame counting skips frame numbers 0 and 1 each minute, except every tenth.
+        frames -= 2 * (minutes - minutes / 10);
+    }
+    let frac = if per > 0.0 { (sub / per).min(1.0) } else { 0.0 };
+    Ok(Some((frames as f64 + frac, rate)))
 }
 
 /// Decoder state across packets (statics and dynamics carried forward by the frame rules).
@@ -377,6 +428,11 @@ impl Decoder {
             }
             None => None,
         };
+        let timecode = match self.dynamics.get(&ids::TIMECODE).and_then(|v| v.first()) {
+            // An unreadable timecode is no timecode: the frame's markers still count.
+            Some(p) => decode_timecode(p).ok().flatten(),
+            None => None,
+        };
         let mut recons: BTreeMap<(u32, u32), [f64; 3]> = BTreeMap::new();
         for p in self
             .dynamics
@@ -418,6 +474,7 @@ impl Decoder {
             y_up,
             subjects,
             latency_s,
+            timecode,
         }))
     }
 }
@@ -458,4 +515,34 @@ pub fn client_request(wants: &BTreeSet<u32>) -> Vec<u8> {
         out.extend_from_slice(&payload);
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tc(h: u8, m: u8, s: u8, f: u8, sub: u16, per: u16, standard: u32) -> Vec<u8> {
+        let mut p = vec![h, m, s, f];
+        p.extend_from_slice(&sub.to_le_bytes());
+        p.extend_from_slice(&per.to_le_bytes());
+        p.extend_from_slice(&standard.to_le_bytes());
+        p.extend_from_slice(&0u32.to_le_bytes());
+        p.push(0);
+        p
+    }
+
+    #[test]
+    fn timecodes_count_frames_since_midnight_at_their_standards_rate() {
+        let at = |p: Vec<u8>| decode_timecode(&p).unwrap();
+        assert_eq!(at(tc(10, 0, 0, 0, 0, 5, 3)), Some((864_000.0, (24, 1))));
+        assert_eq!(at(tc(0, 0, 1, 12, 2, 5, 0)), Some((37.4, (25, 1))));
+        assert_eq!(at(tc(0, 1, 0, 2, 0, 1, 1)), Some((1802.0, (30000, 1001))));
+        // Drop-frame: 00:01:00;02 is the 1,800th frame (00 and 01 were skipped).
+        assert_eq!(at(tc(0, 1, 0, 2, 0, 1, 2)), Some((1800.0, (30000, 1001))));
+        // ... but not in the tenth minute: 00:10:00;00 is frame 17,982.
+        assert_eq!(at(tc(0, 10, 0, 0, 0, 1, 2)), Some((17_982.0, (30000, 1001))));
+        assert_eq!(at(tc(1, 2, 3, 4, 0, 1, 0xFFFF_FFFF)), None);
+        assert_eq!(at(tc(24, 0, 0, 0, 0, 1, 0)), None);
+        assert!(decode_timecode(&[1, 2, 3]).is_err());
+    }
 }
