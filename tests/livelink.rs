@@ -649,63 +649,83 @@ fn live_link_face_input_is_checked() {
 }
 
 /// The frame time of a Live Link Face packet is the capture's timecode when the input carries
-/// one: from a Vicon DataStream server whose frames carry film timecode (24 frames a second,
-/// from 10:00:00:00; `expressd replay --format vicon` sends it), the packets' rate is 24/1 and
-/// their frame times run at 24 frames a second from ten o'clock, 0.4 of a frame per packet at
-/// 60 Hz (without it, they count the output's ticks: `live_link_face_carries_the_vmc_frames`).
+/// one: `expressd replay` sends film timecode (24 frames a second, from 10:00:00:00) in a Vicon
+/// server's Timecode and in NatNet's SMPTE fields, and the packets' rate is then 24/1 and their
+/// frame times run at 24 frames a second from ten o'clock, 0.4 of a frame per packet at 60 Hz
+/// (NatNet's timecode says no rate: it is learnt once a whole second has gone by). Without a
+/// timecode they count the output's ticks (`live_link_face_carries_the_vmc_frames`).
 #[test]
 fn live_link_face_frame_time_is_the_source_timecode() {
     let a = StageAssets::get();
-    let (_server, at) = common::vicon_server(&a.take, &["--loop"]);
-    let llf = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let mut d = Served::start(
-        a,
-        &llf,
-        0.5,
-        &[
-            ("input", &format!("format = \"vicon\"\nserver = \"{at}\"")),
-            ("output", "profile = \"livelink\"\nrate_hz = 60.0"),
-        ],
-    );
-    let packets: Vec<Packet> = datagrams(llf, Instant::now() + Duration::from_secs(3))
-        .iter()
-        .map(|p| read_packet(p).unwrap())
-        .collect();
-    d.drain();
-    let log = d.stop();
-    // The packets once the stream is live (the first come before any frame: the tick's).
-    let timed: Vec<&Packet> = packets.iter().filter(|p| p.rate == (24, 1)).collect();
-    assert!(
-        timed.len() > 100,
-        "{} of {} packets timed by the timecode: {log}",
-        timed.len(),
-        packets.len()
-    );
-    let ten = 10.0 * 3600.0 * 24.0;
-    // After the first half second, while the clock mapping settles on the stream's fastest
-    // arrivals.
-    for w in timed[30..].windows(2) {
-        let (x, y) = (
-            w[0].frame as f64 + w[0].subframe as f64,
-            w[1].frame as f64 + w[1].subframe as f64,
+    for format in ["vicon", "natnet"] {
+        let llf = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let (vicon, input) = match format {
+            "vicon" => {
+                let (server, at) = common::vicon_server(&a.take, &["--loop"]);
+                (
+                    Some(server),
+                    format!("format = \"vicon\"\nserver = \"{at}\""),
+                )
+            }
+            _ => (None, "format = \"natnet\"".to_string()),
+        };
+        let mut d = Served::start(
+            a,
+            &llf,
+            0.5,
+            &[
+                ("input", &input),
+                ("output", "profile = \"livelink\"\nrate_hz = 60.0"),
+            ],
         );
-        // (The first instant shown may be a little before the take's first frame.)
+        let _natnet = vicon.is_none().then(|| {
+            common::Kill(
+                std::process::Command::new(common::bin())
+                    .arg("replay")
+                    .arg(&a.take)
+                    .args(["--format", "natnet", "--to", &d.input.to_string(), "--loop"])
+                    .stdout(std::process::Stdio::null())
+                    .spawn()
+                    .unwrap(),
+            )
+        });
+        let packets: Vec<Packet> = datagrams(llf, Instant::now() + Duration::from_secs(4))
+            .iter()
+            .map(|p| read_packet(p).unwrap())
+            .collect();
+        d.drain();
+        let log = d.stop();
+        // The packets once the stream is live and its timecode read (before: the tick's).
+        let timed: Vec<&Packet> = packets.iter().filter(|p| p.rate == (24, 1)).collect();
         assert!(
-            x >= ten - 1.0 && x < ten + 3600.0 * 24.0,
-            "{x}: not from 10:00:00:00"
+            timed.len() > 100,
+            "{format}: {} of {} packets timed by the timecode: {log}",
+            timed.len(),
+            packets.len()
         );
-        // Forward every packet (the instant shown moves by a tick when the delay or the clock
-        // mapping does).
+        let ten = 10.0 * 3600.0 * 24.0;
+        let t = |p: &Packet| p.frame as f64 + p.subframe as f64;
+        // After the first half second, while the clock mapping settles on the stream's fastest
+        // arrivals.
+        let rest = &timed[30..];
+        for w in rest.windows(2) {
+            let (x, y) = (t(w[0]), t(w[1]));
+            // (The first instant shown may be a little before the take's first frame.)
+            assert!(
+                x >= ten - 1.0 && x < ten + 3600.0 * 24.0,
+                "{format}: {x}: not from 10:00:00:00"
+            );
+            // Forward every packet (the instant shown moves by a tick when the delay or the
+            // clock mapping does).
+            assert!(
+                y - x > 0.1 && y - x < 0.7,
+                "{format}: {x} then {y}: not 24 frames a second at 60 Hz"
+            );
+        }
+        let mean = (t(rest[rest.len() - 1]) - t(rest[0])) / (rest.len() - 1) as f64;
         assert!(
-            y - x > 0.1 && y - x < 0.7,
-            "{x} then {y}: not 24 frames a second at 60 Hz"
+            (mean - 0.4).abs() < 0.01,
+            "{format}: {mean} frames per packet, not 24/60"
         );
     }
-    let t = |p: &Packet| p.frame as f64 + p.subframe as f64;
-    let rest = &timed[30..];
-    let mean = (t(rest[rest.len() - 1]) - t(rest[0])) / (rest.len() - 1) as f64;
-    assert!(
-        (mean - 0.4).abs() < 0.01,
-        "{mean} frames per packet, not 24/60"
-    );
 }

@@ -398,6 +398,7 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
         expressd::live::natnet::encode_frame_v3(
             f as i32,
             f as f64 / 120.0,
+            (0, 0),
             take.frame(f),
             &mut buf,
         );

@@ -462,6 +462,7 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
                 y_up: cfg.input.up_axis == UpAxis::Y,
                 maps,
                 actor: None,
+                smpte: Default::default(),
             };
             ingest.refresh(&mut dec, true);
             tokio::spawn(udp(sock, dec, ingest, stop))
@@ -728,6 +729,8 @@ struct NatNetInput {
     maps: Arc<Maps>,
     /// The actor's slot, its rig's marker count, and (model id, marker id) -> rig marker index.
     actor: Option<(usize, usize, NatNetMap)>,
+    /// The stream's timecode, its rate learnt.
+    smpte: super::natnet::SmpteClock,
 }
 
 impl Decode for NatNetInput {
@@ -797,6 +800,10 @@ impl Decode for NatNetInput {
         // Motive's clocks count in a frequency only its server description gives: the age
         // is receive-based.
         frame.transit_s = f64::NAN;
+        if let Some((tc, rate)) = self.smpte.read(f.timecode) {
+            frame.timecode = tc;
+            frame.timecode_rate = rate;
+        }
         out.done(*slot, f.frame as u32);
         Ok(())
     }

@@ -399,9 +399,56 @@ pub fn decode_server_info(d: &[u8]) -> Result<ServerInfo, NatNetError> {
     })
 }
 
+/// Reads NatNet's SMPTE timecode (hours, minutes, seconds and frames packed a byte each, and
+/// a subframe: the capture frame within the timecode frame). The stream does not say the
+/// timecode's rate, so it is learnt: once a whole second has gone by, the rate is the highest
+/// frame number seen plus one (24, 25 or 30; a 29.97 timecode reads as 30/1), and the
+/// subframes per frame the highest subframe plus one. A stream with no timecode generator
+/// sends 0.
+#[derive(Debug, Clone, Default)]
+pub struct SmpteClock {
+    second: Option<u32>,
+    turns: u32,
+    max_frame: u32,
+    max_sub: u32,
+}
+
+impl SmpteClock {
+    /// The timecode of a frame, once its rate is known: frames since midnight (the subframe
+    /// as the fraction) and the rate.
+    pub fn read(&mut self, (tc, sub): (u32, u32)) -> Option<super::pipeline::Timecode> {
+        if tc == 0 && sub == 0 {
+            return None;
+        }
+        let (h, m, s, f) = (tc >> 24 & 255, tc >> 16 & 255, tc >> 8 & 255, tc & 255);
+        if h > 23 || m > 59 || s > 59 || sub > 1000 {
+            return None;
+        }
+        self.max_frame = self.max_frame.max(f);
+        self.max_sub = self.max_sub.max(sub);
+        if self.second != Some(s) {
+            self.turns += u32::from(self.second.is_some());
+            self.second = Some(s);
+        }
+        if self.turns < 2 {
+            return None;
+        }
+        let (rate, per) = (self.max_frame + 1, self.max_sub + 1);
+        let frames = ((h * 60 + m) * 60 + s) as u64 * rate as u64 + f as u64;
+        Some((frames as f64 + sub as f64 / per as f64, (rate as i32, 1)))
+    }
+}
+
 /// Encodes a NatNet 3.0 FrameOfData holding only labeled markers (model id 1, marker ids from
-/// 1, positions in metres; NaN positions are sent as occluded at the origin).
-pub fn encode_frame_v3(frame: i32, timestamp: f64, xyz_mm: &[f32], out: &mut Vec<u8>) {
+/// 1, positions in metres; NaN positions are sent as occluded at the origin), with its SMPTE
+/// timecode (packed hours, minutes, seconds, frames; and the subframe; 0 = none).
+pub fn encode_frame_v3(
+    frame: i32,
+    timestamp: f64,
+    timecode: (u32, u32),
+    xyz_mm: &[f32],
+    out: &mut Vec<u8>,
+) {
     out.clear();
     out.extend_from_slice(&NAT_FRAMEOFDATA.to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
@@ -425,8 +472,8 @@ pub fn encode_frame_v3(frame: i32, timestamp: f64, xyz_mm: &[f32], out: &mut Vec
     }
     out.extend_from_slice(&0i32.to_le_bytes()); // force plates
     out.extend_from_slice(&0i32.to_le_bytes()); // devices
-    out.extend_from_slice(&0u32.to_le_bytes());
-    out.extend_from_slice(&0u32.to_le_bytes());
+    out.extend_from_slice(&timecode.0.to_le_bytes());
+    out.extend_from_slice(&timecode.1.to_le_bytes());
     out.extend_from_slice(&timestamp.to_le_bytes());
     for _ in 0..3 {
         out.extend_from_slice(&0u64.to_le_bytes());
@@ -442,17 +489,40 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_timecode_rate_is_learnt_from_a_whole_second() {
+        let mut c = SmpteClock::default();
+        let pack = |h: u32, m: u32, s: u32, f: u32| h << 24 | m << 16 | s << 8 | f;
+        let mut got = Vec::new();
+        // 30 fps timecode from 01:00:00:20 on a 120 Hz capture (subframes 0-3).
+        for k in 0..240u32 {
+            let f = 20 + k / 4;
+            let tc = pack(1, 0, f / 30, f % 30);
+            got.push(c.read((tc, k % 4)));
+        }
+        // Nothing until a whole second has been seen (from 01:00:01:00 to 01:00:02:00).
+        let first = got.iter().position(|g| g.is_some()).unwrap();
+        assert_eq!(first, 4 * 40);
+        let (frames, rate) = got[first].unwrap();
+        assert_eq!(rate, (30, 1));
+        assert_eq!(frames, (3600 * 30 + 60) as f64);
+        assert_eq!(got[first + 1].unwrap().0, (3600 * 30 + 60) as f64 + 0.25);
+        assert_eq!(c.read((0, 0)), None);
+    }
+
+    #[test]
     fn encoder_round_trips_through_the_decoder() {
         let mut buf = Vec::new();
         encode_frame_v3(
             42,
             1.5,
+            (0x0A01_0203, 4),
             &[100.0, 200.0, 300.0, f32::NAN, f32::NAN, f32::NAN],
             &mut buf,
         );
         let f = decode_frame(&buf, Version(3, 0)).unwrap();
         assert_eq!(f.frame, 42);
         assert_eq!(f.timestamp, 1.5);
+        assert_eq!(f.timecode, (0x0A01_0203, 4));
         assert_eq!(f.labeled_markers.len(), 2);
         assert!((f.labeled_markers[0].pos[1] - 0.2).abs() < 1e-6);
         assert!(f.labeled_markers[1].occluded());

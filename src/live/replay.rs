@@ -8,6 +8,26 @@ use std::net::{SocketAddr, UdpSocket};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+/// The timecode replays send (NatNet and the Vicon server): film timecode, 24 frames a
+/// second, from 10:00:00:00 at the take's frame 0, the capture frames within each timecode
+/// frame as its subframes. Returns hours, minutes, seconds, frames, subframe and subframes per
+/// frame.
+pub fn film_timecode(frame: u64, rate_hz: f64) -> [u32; 6] {
+    let at = frame as f64 * 24.0 / rate_hz.max(1.0);
+    let frames = at.floor() as u64 + 10 * 3600 * 24;
+    let per = (rate_hz / 24.0).round().max(1.0);
+    let sub = ((at - at.floor()) * per).floor() as u32;
+    let secs = frames / 24;
+    [
+        (secs / 3600 % 24) as u32,
+        (secs / 60 % 60) as u32,
+        (secs % 60) as u32,
+        (frames % 24) as u32,
+        sub,
+        per as u32,
+    ]
+}
+
 /// Replay settings.
 #[derive(Debug, Clone)]
 pub struct ReplayOptions {
@@ -122,7 +142,15 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
             marker_count: take.markers(),
         };
         if opts.natnet {
-            super::natnet::encode_frame_v3(k as i32, k as f64 * period, take.frame(f), &mut buf);
+            let [h, m, s, ff, sub, _] = film_timecode(k, 1.0 / period);
+            let tc = (h << 24 | m << 16 | s << 8 | ff, sub);
+            super::natnet::encode_frame_v3(
+                k as i32,
+                k as f64 * period,
+                tc,
+                take.frame(f),
+                &mut buf,
+            );
         } else {
             mkf1::encode_frame(&h, take.frame(f), &mut buf);
         }

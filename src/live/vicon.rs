@@ -540,7 +540,10 @@ mod tests {
         // Drop-frame: 00:01:00;02 is the 1,800th frame (00 and 01 were skipped).
         assert_eq!(at(tc(0, 1, 0, 2, 0, 1, 2)), Some((1800.0, (30000, 1001))));
         // ... but not in the tenth minute: 00:10:00;00 is frame 17,982.
-        assert_eq!(at(tc(0, 10, 0, 0, 0, 1, 2)), Some((17_982.0, (30000, 1001))));
+        assert_eq!(
+            at(tc(0, 10, 0, 0, 0, 1, 2)),
+            Some((17_982.0, (30000, 1001)))
+        );
         assert_eq!(at(tc(1, 2, 3, 4, 0, 1, 0xFFFF_FFFF)), None);
         assert_eq!(at(tc(24, 0, 0, 0, 0, 1, 0)), None);
         assert!(decode_timecode(&[1, 2, 3]).is_err());

@@ -184,20 +184,10 @@ pub fn frame_packet(
     }
     if want(ids::TIMECODE) {
         contents.push((ids::TIMECODE, 1));
-        // Film timecode (24 frames a second) from 10:00:00:00 at frame 0, with the capture
-        // frames within each timecode frame as its subframes.
-        let at = frame_id as f64 * 24.0 / rate.max(1.0);
-        let frames = at.floor() as u64 + 10 * 3600 * 24;
-        let per = (rate / 24.0).round().max(1.0);
-        let sub = ((at - at.floor()) * per).floor() as u16;
-        let secs = frames / 24;
-        let mut tc = vec![
-            (secs / 3600 % 24) as u8,
-            (secs / 60 % 60) as u8,
-            (secs % 60) as u8,
-            (frames % 24) as u8,
-        ];
-        tc.extend_from_slice(&sub.to_le_bytes());
+        // Film timecode (standard 3) from 10:00:00:00, as every replay sends.
+        let [h, m, s, f, sub, per] = super::replay::film_timecode(frame_id as u64, rate);
+        let mut tc = vec![h as u8, m as u8, s as u8, f as u8];
+        tc.extend_from_slice(&(sub as u16).to_le_bytes());
         tc.extend_from_slice(&(per as u16).to_le_bytes());
         tc.extend_from_slice(&3u32.to_le_bytes());
         tc.extend_from_slice(&0u32.to_le_bytes());
