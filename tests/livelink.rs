@@ -669,6 +669,8 @@ fn live_link_face_frame_time_is_the_source_timecode() {
             }
             _ => (None, "format = \"natnet\"".to_string()),
         };
+        let dir = tempfile::tempdir().unwrap();
+        let csv = dir.path().join("sent.csv");
         let mut d = Served::start(
             a,
             &llf,
@@ -676,6 +678,7 @@ fn live_link_face_frame_time_is_the_source_timecode() {
             &[
                 ("input", &input),
                 ("output", "profile = \"livelink\"\nrate_hz = 60.0"),
+                ("record", &format!("weights = {:?}", csv.to_str().unwrap())),
             ],
         );
         let _natnet = vicon.is_none().then(|| {
@@ -726,6 +729,23 @@ fn live_link_face_frame_time_is_the_source_timecode() {
         assert!(
             (mean - 0.4).abs() < 0.01,
             "{format}: {mean} frames per packet, not 24/60"
+        );
+        // The weights recorded carry the same timecode (at 24 frames a second: FF below 24).
+        let text = std::fs::read_to_string(&csv).unwrap();
+        let codes: Vec<&str> = text
+            .lines()
+            .skip(1)
+            .filter_map(|l| l.split(',').nth(1))
+            .filter(|c| c.starts_with("10:00:0"))
+            .collect();
+        assert!(
+            codes.len() > 100,
+            "{format}: {} lines at 10:00:0x: {text:.400}",
+            codes.len()
+        );
+        assert!(
+            codes.iter().all(|c| c[9..11].parse::<u32>().unwrap() < 24),
+            "{codes:?}"
         );
     }
 }

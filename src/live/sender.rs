@@ -209,6 +209,7 @@ pub(crate) fn send_loop(
                             } else {
                                 f.head.map(|h| [h[3], h[4], h[5], h[6]])
                             },
+                            timecode: (f.timecode, f.timecode_rate),
                         };
                         rf.values[..rf.n].copy_from_slice(&weights[..rf.n]);
                         if r.try_push(rf).is_err() {

@@ -58,6 +58,8 @@ pub(crate) struct RecFrame {
     pub values: [f32; MAX_SHAPES],
     /// Head rotation (x, y, z, w), when known.
     pub head: Option<[f32; 4]>,
+    /// The source timecode of the instant shown (frames, NaN = none) and its rate.
+    pub timecode: super::pipeline::Timecode,
 }
 
 /// The Live Link Face app's column names: the 52 shapes as Unreal spells them, then the
@@ -96,6 +98,24 @@ pub fn timecode(at: SystemTime, rate_hz: f64) -> String {
         w % 60,
         frames.floor() as u64,
         ((frames - frames.floor()) * 1000.0).floor() as u64
+    )
+}
+
+/// A source timecode (frames since midnight at `rate`, with the fraction) as
+/// `HH:MM:SS:FF.fff`, counted at the rate's whole frames a second (a drop-frame timecode is
+/// written as its frames counted without drops).
+pub fn source_timecode(frames: f64, rate: (i32, i32)) -> String {
+    let fps = ((rate.0 as f64 / rate.1.max(1) as f64).round() as u64).max(1);
+    let whole = frames.max(0.0).floor();
+    let w = whole as u64;
+    let secs = w / fps;
+    format!(
+        "{:02}:{:02}:{:02}:{:02}.{:03}",
+        secs / 3600 % 24,
+        secs / 60 % 60,
+        secs % 60,
+        w % fps,
+        ((frames - whole) * 1000.0).floor() as u64
     )
 }
 
@@ -206,10 +226,15 @@ pub(crate) fn record_loop(
                 continue;
             };
             line.clear();
-            let tc = timecode(
-                wall_start + Duration::from_secs_f64(f.t_s.max(0.0)),
-                f.rate_hz as f64,
-            );
+            // The source's timecode where the input carries one, else the wall clock's.
+            let tc = if f.timecode.0.is_finite() {
+                source_timecode(f.timecode.0, f.timecode.1)
+            } else {
+                timecode(
+                    wall_start + Duration::from_secs_f64(f.t_s.max(0.0)),
+                    f.rate_hz as f64,
+                )
+            };
             use std::fmt::Write as _;
             match &mut file.llf {
                 None => {
@@ -265,6 +290,11 @@ mod tests {
         assert_eq!(timecode(at, 60.0), "01:02:03:30.000");
         let at = SystemTime::UNIX_EPOCH + Duration::from_secs_f64(59.0 + 0.2575);
         assert_eq!(timecode(at, 60.0), "00:00:59:15.450");
+        assert_eq!(source_timecode(864_000.5, (24, 1)), "10:00:00:00.500");
+        assert_eq!(
+            source_timecode(3600.0 * 30.0 + 61.25, (30000, 1001)),
+            "01:00:02:01.250"
+        );
         assert_eq!(
             actor_path(Path::new("/r/w.csv"), "ana", false),
             Path::new("/r/w.csv")
