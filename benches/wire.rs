@@ -61,6 +61,15 @@ fn bench(c: &mut Criterion) {
             llf.encode(k, black_box(&weights), black_box(head)).len()
         })
     });
+    // Live Link Face in: one packet from the iPhone app, decoded strictly.
+    let packet = llf.encode(7, &weights, head).to_vec();
+    c.bench_function("livelink_decode_61", |b| {
+        b.iter(|| {
+            expressd::live::livelink::decode(black_box(&packet))
+                .map(|p| p.values[17])
+                .unwrap_or(0.0)
+        })
+    });
     // A target's response stage: a One Euro filter on the 14 eye shapes, a gain on the smile,
     // a curve on jawOpen, then VRM 1.0 names.
     use expressd::live::response::{FilterRule, Located, NameMap, Names, ResponseRule, Stage};
