@@ -364,7 +364,8 @@ fn a_live_link_output_defaults_to_port_11111() {
 /// of the same model and seed makes, one step per tick, clamped to [0, 1]); both send the head
 /// the phone's angles describe. A third subject is no actor's (counted as unclaimed), and
 /// packets of another version, another count or a cut-off string are counted as malformed by
-/// cause.
+/// cause. Then two SIGHUPs, and the phones send again: the same faces, the expression's
+/// trajectory going on where it was.
 #[test]
 fn live_link_face_in_gets_expression_added_per_subject() {
     if !common::python_has("pylivelinkface") {
@@ -424,32 +425,55 @@ for k in range(180):
             .join(",")
     };
     // Collected while the phones send (after they stop, the held face eases to neutral).
-    let sending = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
-    let collect = |sock: UdpSocket| {
-        let sending = sending.clone();
-        std::thread::spawn(move || {
-            let mut all = Vec::new();
-            while sending.load(std::sync::atomic::Ordering::Relaxed) {
-                all.extend(datagrams(
-                    sock.try_clone().unwrap(),
-                    Instant::now() + Duration::from_millis(50),
-                ));
-            }
-            all
-        })
+    let port = d.input.port().to_string();
+    let send = || {
+        let sending = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let collect = |sock: UdpSocket| {
+            let sending = sending.clone();
+            std::thread::spawn(move || {
+                let mut all = Vec::new();
+                while sending.load(std::sync::atomic::Ordering::Relaxed) {
+                    all.extend(datagrams(
+                        sock.try_clone().unwrap(),
+                        Instant::now() + Duration::from_millis(50),
+                    ));
+                }
+                all
+            })
+        };
+        let (rc, rg) = (
+            collect(calm.try_clone().unwrap()),
+            collect(glad.try_clone().unwrap()),
+        );
+        let out = std::process::Command::new("python3")
+            .args(["-c", script, &port, &join(&sent), &join(&angles)])
+            .output()
+            .unwrap();
+        sending.store(false, std::sync::atomic::Ordering::Relaxed);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        (
+            vmc_frames(&rc.join().unwrap()),
+            vmc_frames(&rg.join().unwrap()),
+        )
     };
-    let (rc, rg) = (collect(calm), collect(glad));
-    let out = std::process::Command::new("python3")
-        .args([
-            "-c",
-            script,
-            &d.input.port().to_string(),
-            &join(&sent),
-            &join(&angles),
-        ])
-        .output()
-        .unwrap();
-    sending.store(false, std::sync::atomic::Ordering::Relaxed);
+    let (calm, glad) = send();
+    // Two reloads of the same stage keep both actors as they are (the glad actor's expression
+    // goes on where it was, checked below).
+    for _ in 0..2 {
+        d.signal("HUP");
+        assert!(
+            d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+                .is_some(),
+            "no reload: {}",
+            d.log.join("\n")
+        );
+    }
+    // The phones start again: the second stream is taken as the first was.
+    let (calm2, glad2) = send();
     // Calibrate does not apply to weights in, and the daemon says so.
     let control: std::net::SocketAddr = start
         .split("OSC control on ")
@@ -473,15 +497,6 @@ for k in range(180):
         .is_some(),
         "no word on calibrate: {}",
         d.log.join("\n")
-    );
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let (calm, glad) = (
-        vmc_frames(&rc.join().unwrap()),
-        vmc_frames(&rg.join().unwrap()),
     );
     d.drain();
     let log = d.stop();
@@ -569,6 +584,33 @@ for k in range(180):
         "the expression moves {moved} weights in {} frames",
         glad.len()
     );
+    // The second time the phones send, once the face has eased back in (the last 1.25 s):
+    // calm is the phone's face again, and glad the same trajectory, as many steps on as ticks.
+    let settled = |frames: Vec<(i64, [f32; 52], [f32; 4])>| {
+        let last = frames.last().map_or(0, |f| f.0);
+        frames
+            .into_iter()
+            .filter(|f| f.0 > last - 150)
+            .collect::<Vec<_>>()
+    };
+    let (calm2, glad2) = (settled(live(&calm2)), settled(live(&glad2)));
+    assert!(
+        calm2.len() > 120 && glad2.len() > 120,
+        "{} and {}",
+        calm2.len(),
+        glad2.len()
+    );
+    for (tick, w, _) in &calm2 {
+        assert_eq!(&w[..], &sent[..], "calm at tick {tick}, the second time");
+    }
+    for (tick, w, _) in &glad2 {
+        let j = (j0 as i64 + tick - t0) as usize;
+        assert_eq!(
+            *w,
+            with(j),
+            "glad at tick {tick} (step {j}), the second time"
+        );
+    }
 
     // Each actor's status line names its subject and that no markers come in.
     for who in ["actor calm (subject PhoneA)", "actor glad (subject PhoneB)"] {
@@ -584,9 +626,11 @@ for k in range(180):
         log.contains("Live Link Face subject \"PhoneC\" is no actor's"),
         "{log}"
     );
-    for cause in ["version 1", "marker_count 1", "truncated 1"] {
-        assert!(log.contains(cause), "{cause}: {log}");
-    }
+    // Three damaged packets each time the phones sent: each counted once, by its cause.
+    assert!(
+        log.contains("bad 6 (version 2, marker_count 2, truncated 2)"),
+        "{log}"
+    );
 }
 
 /// Live Link Face input at `--check`: with no bind written it listens where the app sends
