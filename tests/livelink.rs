@@ -377,7 +377,7 @@ fn live_link_face_in_gets_expression_added_per_subject() {
     let glad = UdpSocket::bind("127.0.0.1:0").unwrap();
     let text = format!(
         "[input]\nformat = \"livelink\"\nbind = \"127.0.0.1:0\"\n[control]\nlisten = \"127.0.0.1:0\"\n[log]\nstatus_interval_s = 0.5\n\
-         [expression]\nseed = 11\n\
+         [expression]\nseed = 11\n[monitor]\nlisten = \"127.0.0.1:0\"\n\
          [[actor]]\nname = \"calm\"\nlivelink_subject = \"PhoneA\"\nintensity = 0.0\n\
          [[actor.output]]\ntargets = [\"{}\"]\nrate_hz = 120.0\n\
          [[actor]]\nname = \"glad\"\nlivelink_subject = \"PhoneB\"\nexpression = \"happy\"\nintensity = 1.0\n\
@@ -498,6 +498,21 @@ for k in range(180):
         "no word on calibrate: {}",
         d.log.join("\n")
     );
+    // The monitor: every packet of each phone in, no markers to show, the damaged ones by cause.
+    let (code, body) = common::http(common::monitor_addr(&mut d), "GET", "/api/status", "", "");
+    assert_eq!(code, 200, "{body}");
+    let status: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let actors = status["actors"].as_array().unwrap();
+    assert_eq!(actors.len(), 2, "{status}");
+    for a in actors {
+        assert_eq!(a["frames_in"], 360, "{a}");
+        assert_eq!(
+            (&a["markers_rig"], &a["markers_seen"]),
+            (&0.into(), &0.into()),
+            "{a}"
+        );
+    }
+    assert_eq!(status["malformed"]["version"], 2, "{}", status["malformed"]);
     d.drain();
     let log = d.stop();
 
