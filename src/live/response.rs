@@ -225,6 +225,9 @@ pub struct Curve {
     m: Vec<f64>,
 }
 
+/// The largest magnitude of a curve's x and y.
+pub const CURVE_LIMIT: f64 = 1e6;
+
 impl Curve {
     /// Parses `x,y` lines (blank lines and `#` comments skipped; a first line that is not
     /// numbers is a header): at least two points, x strictly increasing, y monotone.
@@ -247,6 +250,14 @@ impl Curve {
                 return Err(ParseError::new(place, format!("expected x,y; found {l:?}")));
             };
             first = false;
+            // Weights and what they are mapped to: beyond a million, the cubic's rounding
+            // (about 1e-16 of the largest value) would be larger than the weights themselves.
+            if a.abs().max(b.abs()) > CURVE_LIMIT {
+                return Err(ParseError::new(
+                    place,
+                    format!("{a},{b}: a curve's x and y stay within ±{CURVE_LIMIT:.0}"),
+                ));
+            }
             if x.last().is_some_and(|&p| a <= p) {
                 return Err(ParseError::new(
                     place,
@@ -728,6 +739,16 @@ mod tests {
         assert!(!glob("jawOpen", "jawOpenX"));
         assert!(glob("*", "x"));
         assert!(glob("?awOpen", "jawOpen"));
+    }
+
+    #[test]
+    fn a_curve_of_huge_values_is_refused_by_line() {
+        // Found by the curve fuzz target: a first y of 1e72 and then 0.9 made the cubic dip
+        // below its points by rounding.
+        let text = format!("0,{}1\n0.33,.9\n1,.9\n3,.9\n", "9".repeat(72));
+        let e = Curve::parse(&text).unwrap_err().to_string();
+        assert!(e.contains("line 1") && e.contains("within ±1000000"), "{e}");
+        assert!(Curve::parse("0,0\n1000000,1\n").is_ok());
     }
 
     #[test]
