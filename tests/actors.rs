@@ -751,3 +751,155 @@ fn an_actor_removed_on_sighup_keeps_its_last_state() {
     }
     d.stop();
 }
+
+/// On NatNet input each actor takes its own asset's marker set (two Motive assets, "Ana" and
+/// "Bob", each replaying its own take into one port): each actor's output follows its own
+/// take's motion; an actor whose asset is not streamed stays neutral and gets no frames; frames
+/// carrying no actor's asset are counted as unclaimed and named with the assets they carry.
+#[test]
+fn natnet_assets_pick_their_actors() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let takes = takes(a);
+    let socks: Vec<UdpSocket> = (0..3)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect();
+    let port = |k: usize| socks[k].local_addr().unwrap().port();
+    let natnet = |actors: &[(&str, &str, u16)]| {
+        let mut t = config(a, 1, &[]).replace(
+            "[input]\nbind = \"127.0.0.1:0\"\n",
+            "[input]\nbind = \"127.0.0.1:0\"\nformat = \"natnet\"\n",
+        );
+        for (name, asset, port) in actors {
+            t += &format!(
+                "[[actor]]\nname = \"{name}\"\nnatnet_asset = \"{asset}\"\nintensity = 0.0\n[[actor.output]]\ntargets = [\"127.0.0.1:{port}\"]\nrate_hz = 60.0\n"
+            );
+        }
+        t
+    };
+    let mut d = Served::start_text(
+        &natnet(&[
+            ("ana", "Ana", port(0)),
+            ("bob", "Bob", port(1)),
+            ("cy", "Cy", port(2)),
+        ]),
+        &[],
+    );
+    let send = |take: &Path, asset: &str, to: std::net::SocketAddr| {
+        Kill(
+            std::process::Command::new(common::bin())
+                .arg("replay")
+                .arg(take)
+                .args([
+                    "--format",
+                    "natnet",
+                    "--subject",
+                    asset,
+                    "--to",
+                    &to.to_string(),
+                ])
+                .stdout(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let solved: Vec<Vec<Vec<f32>>> = (0..2).map(|k| solve(a, &takes[k].0, dir.path())).collect();
+    let players = [
+        send(&takes[0].0, "Ana", d.input),
+        send(&takes[1].0, "Bob", d.input),
+    ];
+    let shapes = a.shapes.len();
+    let until = Instant::now() + Duration::from_secs_f64(takes[0].1 as f64 / 120.0 + 1.0);
+    let got: Vec<Vec<Vec<f32>>> = std::thread::scope(|s| {
+        let r: Vec<_> = socks
+            .iter()
+            .map(|sock| s.spawn(move || common::collect_vmc(sock, until, shapes)))
+            .collect();
+        r.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    drop(players);
+    let jaw = a.shape("jawOpen");
+    for (k, name) in ["ana", "bob"].iter().enumerate() {
+        let series: Vec<f32> = got[k].iter().map(|w| w[jaw]).collect();
+        let c: Vec<f64> = solved
+            .iter()
+            .map(|s| {
+                let at60: Vec<f32> = s
+                    .chunks(2)
+                    .map(|p| p.iter().map(|w| w[jaw]).sum::<f32>() / p.len() as f32)
+                    .collect();
+                best_correlation(&series, &at60, 120)
+            })
+            .collect();
+        let other = c[1 - k];
+        assert!(
+            c[k] > 0.8 && c[k] > other + 0.2,
+            "actor {name}: correlation with its take {:.3}, with the other {other:.3}",
+            c[k]
+        );
+    }
+    assert!(
+        !got[2].is_empty() && got[2].iter().all(|w| w.iter().all(|v| *v == 0.0)),
+        "cy, whose asset is not streamed, stays neutral"
+    );
+    let cy = d
+        .wait_line(
+            |l| l.starts_with("expressd: actor cy "),
+            Duration::from_secs(3),
+        )
+        .unwrap();
+    assert!(cy.contains(" in 0/s") && cy.contains("(asset Cy)"), "{cy}");
+    let log = d.stop();
+    assert!(!log.contains("unclaimed"), "{log}");
+
+    // Without Ana's actor, her frames are no actor's: counted, and her asset named.
+    let mut d = Served::start_text(&natnet(&[("bob", "Bob", port(1))]), &[]);
+    let _ana = send(&takes[0].0, "Ana", d.input);
+    d.wait_line(
+        |l| l.contains("carry no actor's asset (their assets: Ana)"),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    d.wait_line(|l| l.contains("ignored unclaimed "), Duration::from_secs(3))
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    d.stop();
+}
+
+/// NatNet stages at `--check`: two actors on the labeled markers, or two on one asset, are
+/// refused by name.
+#[test]
+fn natnet_stages_are_checked() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let two = |x: &str, y: &str| {
+        config(a, 1, &[]).replace(
+            "[input]\nbind = \"127.0.0.1:0\"\n",
+            "[input]\nbind = \"127.0.0.1:0\"\nformat = \"natnet\"\n",
+        ) + &format!("[[actor]]\nname = \"ana\"\n{x}[[actor]]\nname = \"bob\"\n{y}")
+    };
+    for (k, (text, says)) in [
+        (
+            two("", ""),
+            "actor[1].natnet_asset: actors \"ana\" and \"bob\" both take the labeled markers",
+        ),
+        (
+            two("natnet_asset = \"Ana\"\n", "natnet_asset = \"Ana\"\n"),
+            "both claim asset \"Ana\"",
+        ),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let cfg = dir.path().join(format!("n{k}.toml"));
+        std::fs::write(&cfg, text).unwrap();
+        let out = common::output_within(
+            std::process::Command::new(common::bin())
+                .args(["serve", "--check", "--config"])
+                .arg(&cfg),
+            30.0,
+        );
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "case {k}: {err}");
+        assert!(err.contains(says), "case {k}: wanted {says:?} in {err}");
+    }
+}

@@ -399,6 +399,7 @@ fn natnet_multicast_is_joined_on_the_chosen_interface() {
             f as i32,
             f as f64 / 120.0,
             (0, 0),
+            None,
             take.frame(f),
             &mut buf,
         );

@@ -29,9 +29,11 @@ pub struct Args {
     /// the take as a Vicon DataStream server on --to).
     #[arg(long, default_value = "mkf1")]
     pub format: String,
-    /// Subject name, with --format vicon.
-    #[arg(long, default_value = "Face")]
-    pub subject: String,
+    /// Subject name: with --format vicon, the subject served (default Face); with --format
+    /// natnet, the asset (marker set) the markers are also sent under, as Motive sends an
+    /// asset's markers (default: none, labeled markers only).
+    #[arg(long)]
+    pub subject: Option<String>,
 }
 
 pub fn run(a: Args) -> expressd::Result<Report> {
@@ -51,6 +53,7 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         "mkf1" => false,
         "natnet" => true,
         "vicon" => {
+            let subject = subject.unwrap_or_else(|| "Face".into());
             let t = expressd::formats::read_c3d_file(&take)?.take;
             let listener = std::net::TcpListener::bind(&to)
                 .map_err(|e| expressd::Error::Usage(format!("--to {to}: {e}")))?;
@@ -96,6 +99,7 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         jitter_ms,
         seed: 1,
         natnet,
+        asset: subject.filter(|_| natnet),
     };
     let stop = std::sync::atomic::AtomicBool::new(false);
     let n = expressd::live::replay::replay(&t, &opts, &stop)?;

@@ -183,6 +183,11 @@ pub struct ActorCfg {
     /// Vicon subject whose markers are this actor's; none = any subject's.
     #[serde(with = "text_or_none")]
     pub vicon_subject: Option<String>,
+    /// NatNet asset (the marker set, by its name in Motive) whose markers are this actor's, in
+    /// the rig's marker order; none = the labeled markers (model 1, or `input.natnet_map`),
+    /// which only one actor may take.
+    #[serde(with = "text_or_none")]
+    pub natnet_asset: Option<String>,
     /// Live Link Face subject (the name the iPhone app sends) that is this actor's; none = the
     /// first subject heard (only one actor may say so).
     #[serde(with = "text_or_none")]
@@ -219,6 +224,7 @@ impl Default for ActorCfg {
             name: String::new(),
             stream_id: None,
             vicon_subject: None,
+            natnet_asset: None,
             livelink_subject: None,
             rig: None,
             model: None,
@@ -965,13 +971,19 @@ impl Config {
                         );
                     }
                 }
-                InputFormat::Natnet if self.actors.len() > 1 => {
-                    return err(
-                        "actor".into(),
-                        "NatNet input serves one actor (several NatNet assets in one daemon are not supported yet): run one daemon per asset".into(),
-                    );
+                InputFormat::Natnet => {
+                    let s = a.natnet_asset.clone().unwrap_or_default();
+                    if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
+                        return err(
+                            k("natnet_asset"),
+                            if s.is_empty() {
+                                format!("actors {other:?} and {:?} both take the labeled markers: give each its natnet_asset", a.name)
+                            } else {
+                                format!("actors {other:?} and {:?} both claim asset {s:?}", a.name)
+                            },
+                        );
+                    }
                 }
-                InputFormat::Natnet => {}
                 InputFormat::Livelink => {
                     let s = a.livelink_subject.clone().unwrap_or_default();
                     if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {

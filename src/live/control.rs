@@ -204,6 +204,7 @@ fn same_core(a: &ActorCfg, b: &ActorCfg) -> bool {
     a.stream_id == b.stream_id
         && a.vicon_subject == b.vicon_subject
         && a.livelink_subject == b.livelink_subject
+        && a.natnet_asset == b.natnet_asset
         && a.rig == b.rig
         && a.model == b.model
         && a.calibration == b.calibration

@@ -462,6 +462,7 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
                 y_up: cfg.input.up_axis == UpAxis::Y,
                 maps,
                 actor: None,
+                assets: Vec::new(),
                 smpte: Default::default(),
             };
             ingest.refresh(&mut dec, true);
@@ -721,14 +722,18 @@ impl Decode for Mkf1Input {
 /// (model id, marker id) -> rig marker index.
 type NatNetMap = HashMap<(u16, u16), usize>;
 
-/// OptiTrack NatNet frames of data (and the server information that gives their version),
-/// for one actor.
+/// OptiTrack NatNet frames of data (and the server information that gives their version):
+/// the labeled markers are one actor's (model 1, or `input.natnet_map`); each other actor takes
+/// the asset (marker set) it names, its markers in the rig's order.
 struct NatNetInput {
     version: super::natnet::Version,
     y_up: bool,
     maps: Arc<Maps>,
-    /// The actor's slot, its rig's marker count, and (model id, marker id) -> rig marker index.
+    /// The actor of the labeled markers: its slot, its rig's marker count, and (model id,
+    /// marker id) -> rig marker index.
     actor: Option<(usize, usize, NatNetMap)>,
+    /// The actors of assets: asset name, slot, the rig's marker count.
+    assets: Vec<(String, usize, usize)>,
     /// The stream's timecode, its rate learnt.
     smpte: super::natnet::SmpteClock,
 }
@@ -736,8 +741,13 @@ struct NatNetInput {
 impl Decode for NatNetInput {
     fn roster(&mut self, roster: &[Arc<ActorView>]) {
         self.actor = roster
-            .first()
+            .iter()
+            .find(|v| v.cfg.natnet_asset.is_none())
             .map(|v| (v.slot, v.markers.len(), self.maps.natnet_table(&v.markers)));
+        self.assets = roster
+            .iter()
+            .filter_map(|v| Some((v.cfg.natnet_asset.clone()?, v.slot, v.markers.len())))
+            .collect();
     }
 
     fn decode(
@@ -771,41 +781,94 @@ impl Decode for NatNetInput {
         }
         let f = natnet::decode_frame(d, self.version)
             .map_err(|e| ((&e).into(), format!("a NatNet frame: {e}")))?;
-        let Some((slot, markers, map)) = &self.actor else {
-            return Ok(());
+        // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
+        let capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
+        let timecode = self.smpte.read(f.timecode);
+        let y_up = self.y_up;
+        let stage = |p: [f32; 3]| {
+            let p = p.map(|v| v * 1000.0);
+            if y_up {
+                [p[0], -p[2], p[1]]
+            } else {
+                p
+            }
         };
-        let frame = out.frame(*slot);
-        frame.xyz[..markers * 3].fill(f32::NAN);
-        for m in &f.labeled_markers {
-            match map.get(&(m.model_id, m.marker_id)) {
-                Some(&r) if !m.occluded() => {
-                    let p = m.pos.map(|v| v * 1000.0);
-                    let q = if self.y_up { [p[0], -p[2], p[1]] } else { p };
-                    frame.xyz[3 * r..3 * r + 3].copy_from_slice(&q);
-                }
-                Some(_) => {}
-                None => {
-                    stats.unlabelled.fetch_add(1, Ordering::Relaxed);
-                    once.say(Note::NotInMap, || {
-                        format!(
-                            "NatNet marker {}/{} is not in input.natnet_map; ignored (counted as before-labels)",
-                            m.model_id, m.marker_id
-                        )
-                    });
+        let mut taken = false;
+        if let Some((slot, markers, map)) = &self.actor {
+            let frame = out.frame(*slot);
+            frame.xyz[..markers * 3].fill(f32::NAN);
+            for m in &f.labeled_markers {
+                match map.get(&(m.model_id, m.marker_id)) {
+                    Some(&r) if !m.occluded() => {
+                        frame.xyz[3 * r..3 * r + 3].copy_from_slice(&stage(m.pos));
+                    }
+                    Some(_) => {}
+                    None => {
+                        stats.unlabelled.fetch_add(1, Ordering::Relaxed);
+                        once.say(Note::NotInMap, || {
+                            format!(
+                                "NatNet marker {}/{} is not in input.natnet_map; ignored (counted as before-labels)",
+                                m.model_id, m.marker_id
+                            )
+                        });
+                    }
                 }
             }
+            taken = true;
+            finish(frame, capture_us, timecode);
+            out.done(*slot, f.frame as u32);
         }
-        // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
-        frame.capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
-        // Motive's clocks count in a frequency only its server description gives: the age
-        // is receive-based.
-        frame.transit_s = f64::NAN;
-        if let Some((tc, rate)) = self.smpte.read(f.timecode) {
-            frame.timecode = tc;
-            frame.timecode_rate = rate;
+        for (name, slot, markers) in &self.assets {
+            let Some((_, pts)) = f.marker_sets.iter().find(|(n, _)| n == name) else {
+                continue;
+            };
+            if pts.len() != *markers {
+                once.say(Note::PartialRig, || {
+                    format!(
+                        "NatNet asset {name:?} has {} markers and the rig {markers}: the asset's markers are the rig's in order, so {}",
+                        pts.len(),
+                        if pts.len() < *markers {
+                            format!("the rig's last {} are never seen", markers - pts.len())
+                        } else {
+                            format!("the asset's last {} are ignored", pts.len() - markers)
+                        }
+                    )
+                });
+            }
+            let frame = out.frame(*slot);
+            frame.xyz[..markers * 3].fill(f32::NAN);
+            for (k, p) in pts.iter().take(*markers).enumerate() {
+                // Motive sends an occluded marker of an asset at the origin.
+                if p.iter().all(|v| v.is_finite()) && *p != [0.0; 3] {
+                    frame.xyz[3 * k..3 * k + 3].copy_from_slice(&stage(*p));
+                }
+            }
+            taken = true;
+            finish(frame, capture_us, timecode);
+            out.done(*slot, f.frame as u32);
         }
-        out.done(*slot, f.frame as u32);
+        if !taken {
+            stats.unclaimed.fetch_add(1, Ordering::Relaxed);
+            once.say(Note::Unclaimed, || {
+                let names: Vec<&str> = f.marker_sets.iter().map(|(n, _)| n.as_str()).collect();
+                format!(
+                    "NatNet frames carry no actor's asset (their assets: {}); ignored (counted as unclaimed)",
+                    if names.is_empty() { "none".to_string() } else { names.join(", ") }
+                )
+            });
+        }
         Ok(())
+    }
+}
+
+/// The capture time and timecode of a NatNet frame. Motive's clocks count in a frequency only
+/// its server description gives: the age is receive-based.
+fn finish(frame: &mut InFrame, capture_us: u64, timecode: Option<super::pipeline::Timecode>) {
+    frame.capture_us = capture_us;
+    frame.transit_s = f64::NAN;
+    if let Some((tc, rate)) = timecode {
+        frame.timecode = tc;
+        frame.timecode_rate = rate;
     }
 }
 

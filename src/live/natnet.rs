@@ -439,13 +439,16 @@ impl SmpteClock {
     }
 }
 
-/// Encodes a NatNet 3.0 FrameOfData holding only labeled markers (model id 1, marker ids from
-/// 1, positions in metres; NaN positions are sent as occluded at the origin), with its SMPTE
-/// timecode (packed hours, minutes, seconds, frames; and the subframe; 0 = none).
+/// Encodes a NatNet 3.0 FrameOfData holding labeled markers (model id 1, marker ids from 1,
+/// positions in metres; NaN positions are sent as occluded at the origin), and, with `asset`,
+/// the same markers as that asset's marker set (an occluded one at the origin, as Motive sends
+/// it), with its SMPTE timecode (packed hours, minutes, seconds, frames; and the subframe;
+/// 0 = none).
 pub fn encode_frame_v3(
     frame: i32,
     timestamp: f64,
     timecode: (u32, u32),
+    asset: Option<&str>,
     xyz_mm: &[f32],
     out: &mut Vec<u8>,
 ) {
@@ -453,8 +456,24 @@ pub fn encode_frame_v3(
     out.extend_from_slice(&NAT_FRAMEOFDATA.to_le_bytes());
     out.extend_from_slice(&0u16.to_le_bytes());
     out.extend_from_slice(&frame.to_le_bytes());
-    for _ in 0..3 {
-        out.extend_from_slice(&0i32.to_le_bytes()); // marker sets, other markers, rigid bodies
+    let metres = |v: f32| if v.is_finite() { v * 1e-3 } else { 0.0 };
+    match asset {
+        Some(name) => {
+            out.extend_from_slice(&1i32.to_le_bytes());
+            out.extend_from_slice(name.as_bytes());
+            out.push(0);
+            out.extend_from_slice(&((xyz_mm.len() / 3) as i32).to_le_bytes());
+            for p in xyz_mm.chunks_exact(3) {
+                let gone = !p.iter().all(|v| v.is_finite());
+                for v in p {
+                    out.extend_from_slice(&(if gone { 0.0 } else { metres(*v) }).to_le_bytes());
+                }
+            }
+        }
+        None => out.extend_from_slice(&0i32.to_le_bytes()),
+    }
+    for _ in 0..2 {
+        out.extend_from_slice(&0i32.to_le_bytes()); // other markers, rigid bodies
     }
     out.extend_from_slice(&0i32.to_le_bytes()); // skeletons
     let n = xyz_mm.len() / 3;
@@ -516,6 +535,7 @@ mod tests {
             42,
             1.5,
             (0x0A01_0203, 4),
+            Some("Ana"),
             &[100.0, 200.0, 300.0, f32::NAN, f32::NAN, f32::NAN],
             &mut buf,
         );
@@ -523,6 +543,10 @@ mod tests {
         assert_eq!(f.frame, 42);
         assert_eq!(f.timestamp, 1.5);
         assert_eq!(f.timecode, (0x0A01_0203, 4));
+        assert_eq!(f.marker_sets.len(), 1);
+        assert_eq!(f.marker_sets[0].0, "Ana");
+        assert!((f.marker_sets[0].1[0][2] - 0.3).abs() < 1e-6);
+        assert_eq!(f.marker_sets[0].1[1], [0.0; 3]);
         assert_eq!(f.labeled_markers.len(), 2);
         assert!((f.labeled_markers[0].pos[1] - 0.2).abs() < 1e-6);
         assert!(f.labeled_markers[1].occluded());

@@ -47,6 +47,8 @@ pub struct ReplayOptions {
     pub seed: u64,
     /// Send NatNet 3.0 FrameOfData instead of MKF1.
     pub natnet: bool,
+    /// NatNet: the asset (marker set) name the markers are also sent under.
+    pub asset: Option<String>,
 }
 
 impl Default for ReplayOptions {
@@ -62,6 +64,7 @@ impl Default for ReplayOptions {
             jitter_ms: 0.0,
             seed: 1,
             natnet: false,
+            asset: None,
         }
     }
 }
@@ -148,6 +151,7 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
                 k as i32,
                 k as f64 * period,
                 tc,
+                opts.asset.as_deref(),
                 take.frame(f),
                 &mut buf,
             );

@@ -27,6 +27,9 @@ pub(crate) fn expression_text(v: &ActorView) -> String {
 
 /// What names an actor's stream in its status line.
 fn stream_text(v: &ActorView) -> String {
+    if let Some(a) = &v.cfg.natnet_asset {
+        return format!("asset {a}");
+    }
     match (
         &v.cfg.stream_id,
         &v.cfg.vicon_subject,
