@@ -6,6 +6,9 @@
 //! a thread polling the clock per actor would take a processor each). The actor count doubles until a trial fails, then the last gap is
 //! halved. A trial passes when every daemon took every frame, dropped none, was late on none,
 //! sent at least 99% of its output frames and kept latency beyond the delay p99 under 1 ms.
+//! The delay is fixed at 10 ms: the automatic one starts at its 50 ms ceiling and shrinks only
+//! after 10 s of arrivals (about 14 s to settle on a clean stream), longer than a trial, and the
+//! question here is how many actors the processors carry, not the delay.
 //!
 //! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
 //! EXPRESSD_SCALE_MAX, default 512; EXPRESSD_SCALE_START, the first trial's count, default 1:
@@ -30,6 +33,9 @@ struct Outcome {
     rss_mb: f64,
     /// CPU of every daemon while the streams ran, % of one processor.
     cpu_pct: f64,
+    /// How late this bench began each tick's sends, p99 and worst, ms (the load generator
+    /// shares the processors: frames it sends late reach the daemons late).
+    send_late_ms: (f64, f64),
 }
 
 fn field(summary: &str, key: &str) -> f64 {
@@ -77,7 +83,7 @@ fn trial(
     for (i, streams) in groups.into_iter().enumerate() {
         let port = free_port();
         let mut cfg = format!(
-            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[state]\nkeep = false\n[realtime]\nwait = \"sleep\"\ncpu_dma_latency_us = {latency_us}\n",
+            "[input]\nbind = \"127.0.0.1:{port}\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{out}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 60.0\n[state]\nkeep = false\n[resample]\ndelay = \"fixed\"\ndelay_ms = 10.0\n[realtime]\nwait = \"sleep\"\ncpu_dma_latency_us = {latency_us}\n",
             model.to_str().unwrap(),
             rig.to_str().unwrap(),
         );
@@ -137,11 +143,13 @@ fn trial(
         .sum();
     let mut buf = Vec::new();
     let mut rss_peak = 0u64;
+    let mut late = Vec::with_capacity(frames as usize);
     for k in 0..frames {
         let due = Duration::from_secs_f64(k as f64 / 120.0);
         if let Some(w) = due.checked_sub(start.elapsed()) {
             std::thread::sleep(w);
         }
+        late.push(start.elapsed().saturating_sub(due).as_secs_f64() * 1e3);
         let f = (k % take.frames() as u64) as usize;
         for (_, port, _, streams) in daemons.iter() {
             for &a in streams {
@@ -171,7 +179,13 @@ fn trial(
         - cpu0;
     let wall_s = start.elapsed().as_secs_f64();
     std::thread::sleep(Duration::from_millis(300));
+    late.sort_by(f64::total_cmp);
+    let send_late_ms = (
+        late.get(late.len() * 99 / 100).copied().unwrap_or(0.0),
+        late.last().copied().unwrap_or(0.0),
+    );
     let mut o = Outcome {
+        send_late_ms,
         ok: true,
         worst_latency_ms: 0.0,
         worst_synth_us: 0.0,
@@ -275,14 +289,16 @@ fn main() {
     loop {
         let o = trial(n, mode, seconds, bin, dir.path(), model, rig, &take);
         println!(
-            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor)",
+            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor); this bench's sends began p99 {:.2} ms, at worst {:.2} ms late",
             if o.ok { "sustained" } else { "NOT sustained" },
             o.worst_latency_ms,
             o.worst_synth_us,
             o.rss_mb,
             o.rss_mb / n as f64,
             o.cpu_pct,
-            o.cpu_pct / n as f64
+            o.cpu_pct / n as f64,
+            o.send_late_ms.0,
+            o.send_late_ms.1
         );
         for f in &o.failures {
             println!("        {f}");
