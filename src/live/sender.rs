@@ -51,6 +51,8 @@ struct Slot {
     outs: Vec<Out>,
     /// Its stream id, for the compact profile.
     stream_id: u32,
+    /// The newest tick of its frames read.
+    last: Option<u64>,
 }
 
 fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
@@ -91,6 +93,7 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
         view: view.clone(),
         outs,
         stream_id: view.cfg.stream_id.unwrap_or(0),
+        last: None,
     }
 }
 
@@ -168,6 +171,7 @@ pub(crate) fn send_loop(
                 let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
                     continue;
                 };
+                slot.last = Some(f.tick);
                 let mut sent = false;
                 for (j, o) in slot.outs.iter_mut().enumerate() {
                     // Lower output rates average the frames in between (a causal low-pass),
@@ -313,7 +317,16 @@ pub(crate) fn send_loop(
         // decimated away are read with it) `SEND_MARGIN` after its deadline, then look again
         // every `SEND_POLL` until they are there (a thread behind the others is waited for
         // the same way).
+        // A synthesis thread still in the middle of a tick (its first actors' frames read, not
+        // yet its last ones'): look again shortly, not at the next tick, or those actors' frames
+        // would go out a whole output period late.
+        let n = rings.len().max(1);
+        let partial = slots
+            .iter()
+            .flatten()
+            .any(|s| matches!((s.last, last_tick[s.view.thread % n]), (Some(a), Some(b)) if a < b));
         let due = match last_tick.iter().flatten().min() {
+            Some(_) if partial => Instant::now() + SEND_POLL,
             Some(&last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
             None => Instant::now() + SEND_POLL,
         };
