@@ -320,21 +320,36 @@ pub(crate) fn send_loop(
         // A synthesis thread still in the middle of a tick (its first actors' frames read, not
         // yet its last ones'): look again shortly, not at the next tick, or those actors' frames
         // would go out a whole output period late.
-        let n = rings.len().max(1);
-        let partial = slots
-            .iter()
-            .flatten()
-            .any(|s| matches!((s.last, last_tick[s.view.thread % n]), (Some(a), Some(b)) if a < b));
-        let due = match last_tick.iter().flatten().min() {
-            Some(_) if partial => Instant::now() + SEND_POLL,
-            Some(&last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
-            None => Instant::now() + SEND_POLL,
-        };
+        let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
+        let due = next_wake(Instant::now(), start, tick, step, actors, &last_tick);
         if due > Instant::now() {
             realtime::sleep_until(due);
         } else {
             std::thread::sleep(SEND_POLL);
         }
+    }
+}
+
+/// When the sender looks for frames next, at `now`: `SEND_MARGIN` after the deadline of the
+/// next tick it sends, or in `SEND_POLL` while there is nothing yet or while a synthesis thread
+/// is in the middle of a tick (`actors`: each actor's newest tick read and its thread; one of
+/// them behind the newest tick read from its thread's ring `last_tick`).
+fn next_wake(
+    now: Instant,
+    start: Instant,
+    tick: Duration,
+    step: u64,
+    mut actors: impl Iterator<Item = (Option<u64>, usize)>,
+    last_tick: &[Option<u64>],
+) -> Instant {
+    let n = last_tick.len().max(1);
+    let partial = actors.any(|(a, thread)| {
+        matches!((a, last_tick.get(thread % n).copied().flatten()), (Some(a), Some(b)) if a < b)
+    });
+    match last_tick.iter().flatten().min() {
+        Some(_) if partial => now + SEND_POLL,
+        Some(&last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
+        None => now + SEND_POLL,
     }
 }
 
@@ -353,7 +368,47 @@ const SEND_POLL: Duration = Duration::from_micros(200);
 
 #[cfg(test)]
 mod tests {
-    use super::next_sent;
+    use super::*;
+
+    #[test]
+    fn the_sender_looks_again_soon_while_a_thread_is_inside_a_tick() {
+        let start = Instant::now();
+        let tick = Duration::from_secs_f64(1.0 / 120.0);
+        let now = start + tick.mul_f64(10.2);
+        let at_11 = start + tick.mul_f64(11.0) + SEND_MARGIN;
+        // Every actor's tick-10 frame read: wake for tick 11.
+        let done = [(Some(10), 0), (Some(10), 0), (Some(10), 1)];
+        let rings = [Some(10), Some(10)];
+        assert_eq!(
+            next_wake(now, start, tick, 1, done.into_iter(), &rings),
+            at_11
+        );
+        // Thread 0 has written tick 10 for its first actor, not yet for its second: look again
+        // in SEND_POLL (waking at tick 11 would send that actor's frame a period late).
+        let midway = [(Some(10), 0), (Some(9), 0), (Some(10), 1)];
+        assert_eq!(
+            next_wake(now, start, tick, 1, midway.into_iter(), &rings),
+            now + SEND_POLL
+        );
+        // An actor whose thread is behind the other thread is not midway: wait for the tick.
+        let behind = [(Some(10), 0), (Some(9), 1)];
+        assert_eq!(
+            next_wake(
+                now,
+                start,
+                tick,
+                1,
+                behind.into_iter(),
+                &[Some(10), Some(9)]
+            ),
+            start + tick.mul_f64(10.0) + SEND_MARGIN
+        );
+        // Nothing read yet.
+        assert_eq!(
+            next_wake(now, start, tick, 1, [(None, 0)].into_iter(), &[None]),
+            now + SEND_POLL
+        );
+    }
 
     #[test]
     fn the_sender_wakes_for_the_next_frame_it_sends() {
