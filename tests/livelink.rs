@@ -407,9 +407,11 @@ for f in faces:
     for k, a in enumerate(angles):
         f.set_blendshape(FaceBlendShape(52 + k), a, no_filter=True)
 good = faces[0].encode()
-# Malformed: another version; 60 values; a subject whose length runs past the datagram.
-bad = [bytes([5]) + good[1:], good[:4 + 37 + 4 + 6 + 16] + bytes([60]) + good[4 + 37 + 4 + 6 + 17:-4],
-       good[:4 + 37 + 4 + 3]]
+# Malformed: another version; 60 values; a subject whose length runs past the datagram; a byte
+# after the last value; a first value that is NaN.
+at = 4 + 37 + 4 + 6 + 16
+bad = [bytes([5]) + good[1:], good[:at] + bytes([60]) + good[at + 1:-4],
+       good[:4 + 37 + 4 + 3], good + bytes([0]), good[:at + 1] + struct.pack(">f", float("nan")) + good[at + 5:]]
 for b in bad:
     sock.sendto(b, ("127.0.0.1", port))
 t0 = time.monotonic()
@@ -641,11 +643,14 @@ for k in range(180):
         log.contains("Live Link Face subject \"PhoneC\" is no actor's"),
         "{log}"
     );
-    // Three damaged packets each time the phones sent: each counted once, by its cause.
+    // Five damaged packets each time the phones sent: each counted once, by its cause.
     assert!(
-        log.contains("bad 6 (version 2, marker_count 2, truncated 2)"),
+        log.contains("bad 10 (version 2, length 2, not_finite 2, marker_count 2, truncated 2)"),
         "{log}"
     );
+    // Every packet of the third phone (180 each time) counted as no actor's.
+    let stopped = log.lines().rfind(|l| l.contains("stopped:")).unwrap_or("");
+    assert!(stopped.contains("unclaimed 360"), "{stopped}");
 }
 
 /// Live Link Face input at `--check`: with no bind written it listens where the app sends
