@@ -11,7 +11,9 @@
 //! case: nothing but the delay absorbs them); the clean cases go straight from replay to the
 //! daemon (the relay's own thread would add wake-up jitter of its own).
 //!
-//! Run: `cargo bench --bench network` (EXPRESSD_NET_SECS per case, 30 by default).
+//! Run: `cargo bench --bench network` (EXPRESSD_NET_SECS per case, 30 by default;
+//! EXPRESSD_NET_ONLY=TEXT runs the clean reference and the cases whose names contain TEXT,
+//! e.g. `clean 2` for the clean streams under the automatic delay).
 
 mod common;
 #[path = "common/relay.rs"]
@@ -252,6 +254,8 @@ fn main() {
     let rig = expressd::rig::Rig::load(&a.rig).unwrap();
     let shapes = rig.shapes.clone();
     let solve = offline_solve(&a.rig, &take);
+    let only = std::env::var("EXPRESSD_NET_ONLY").unwrap_or_default();
+    let wanted = |name: &str| name.contains(only.as_str());
     let fixed = "delay = \"fixed\"";
     let auto = "delay = \"auto\"";
     let case = |name: &str, imp: Impair, resample: &str, speed: &str| {
@@ -340,6 +344,9 @@ fn main() {
             },
         ),
     ] {
+        if !wanted(name) {
+            continue;
+        }
         let (n, r) = case(name, imp, fixed, "1");
         let rep = r.relay.clone();
         line(
@@ -360,6 +367,9 @@ fn main() {
         ("jitter 2 ms and 1% 20 ms late, delay fixed 10 ms", fixed),
         ("jitter 2 ms and 1% 20 ms late, delay auto", auto),
     ] {
+        if !wanted(name) {
+            continue;
+        }
         let (n, r) = case(name, jitter(), resample, "1");
         let (late, held) = (count(&r.stop, "late") as f64, count(&r.stop, "held") as f64);
         let extra = format!(
@@ -379,6 +389,9 @@ fn main() {
         ("clean 120 Hz, delay auto", "1"),
         ("clean 240 Hz, delay auto", "2"),
     ] {
+        if !wanted(name) {
+            continue;
+        }
         let (n, r) = case(name, Impair::default(), auto, speed);
         let d = r.last_delay.map_or("-".into(), |d| {
             format!("{:.2} (from {:.2} to {:.2})", d.0, d.1, d.2)
@@ -404,6 +417,9 @@ fn main() {
                     .unwrap_or("-")
             );
         }
+    }
+    if !only.is_empty() {
+        return;
     }
     // The sender restarts half way; the capture clock steps back 10 s at a quarter and
     // forward again at three quarters.

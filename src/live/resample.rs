@@ -217,6 +217,12 @@ pub const AUTO_MARGIN_S: f64 = 0.0001;
 /// ... and this share of the lateness: the largest of a window is a sample of the tail, and
 /// the next late frame may come a little later still.
 pub const AUTO_SPREAD: f64 = 0.1;
+/// The share of a window's latest arrivals the delay leaves out (0.25%: three frames in 10 s at
+/// 120 Hz). They are the machines' own hiccups (a sender or receiver woken a millisecond late),
+/// and each costs one held tick; covering them would keep the delay up by that millisecond for
+/// every frame. A real tail of the network (1% of frames 20 ms late) is four times this share
+/// and is covered.
+pub const AUTO_TAIL: f64 = 0.0025;
 /// How fast the delay grows (5%: the output grid runs at 95% of real time while it grows).
 pub const AUTO_GROW: f64 = 0.05;
 /// How fast it shrinks (1%: the grid runs at 101%).
@@ -230,7 +236,7 @@ const WINDOW_FRAMES: usize = 4096;
 const GAPS: usize = 15;
 
 /// `[resample] delay = "auto"`: the delay is one input period, plus the largest lateness of
-/// the last [`AUTO_WINDOW_S`] but for the latest 0.1% of frames (lateness: arrival minus
+/// the last [`AUTO_WINDOW_S`] but for the latest [`AUTO_TAIL`] of frames (lateness: arrival minus
 /// mapped capture time, how much later than the stream's earliest-arriving frames a frame
 /// came) and [`AUTO_SPREAD`] of it, plus [`AUTO_MARGIN_S`], kept within `[min, max]`. It starts at `max`; it grows as soon as a frame comes later than the delay
 /// covers, and shrinks only once a whole window has been seen; in both directions it moves
@@ -342,9 +348,9 @@ impl AutoDelay {
         if !self.period_s.is_finite() || self.len == 0 {
             return self.delay_s;
         }
-        // The largest lateness, leaving out the latest 0.1% (one frame in 10 s at 120 Hz: a
+        // The largest lateness, leaving out the latest [`AUTO_TAIL`] (three frames in 10 s at 120 Hz: a
         // hiccup of either machine, not the network's tail).
-        let skip = self.len / 1000;
+        let skip = (self.len as f64 * AUTO_TAIL) as usize;
         let (mut b, mut seen) = (self.top, 0usize);
         loop {
             seen += self.bins[b] as usize;
