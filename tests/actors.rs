@@ -79,6 +79,36 @@ fn best_correlation(a: &[f32], b: &[f32], max_lag: usize) -> f64 {
     best
 }
 
+/// How well one actor's jawOpen (sent at 60 Hz) follows each take's offline solve (120 Hz,
+/// averaged in pairs), at the best lag.
+fn jaw_correlations(sent: &[Vec<f32>], solved: &[Vec<Vec<f32>>], jaw: usize) -> Vec<f64> {
+    let series: Vec<f32> = sent.iter().map(|w| w[jaw]).collect();
+    solved
+        .iter()
+        .map(|s| {
+            let at60: Vec<f32> = s
+                .chunks(2)
+                .map(|p| p.iter().map(|w| w[jaw]).sum::<f32>() / p.len() as f32)
+                .collect();
+            best_correlation(&series, &at60, 120)
+        })
+        .collect()
+}
+
+/// Actor `name` follows take `own` (correlation over 0.8) far better than every other take.
+fn assert_follows(name: &str, own: usize, c: &[f64]) {
+    for (j, other) in c.iter().enumerate() {
+        if j != own {
+            assert!(
+                c[own] > 0.8 && c[own] > other + 0.2,
+                "actor {name}: correlation with its take {:.3}, with take {} {other:.3}",
+                c[own],
+                j + 1
+            );
+        }
+    }
+}
+
 fn replay(to: std::net::SocketAddr, take: &Path, stream: u32) -> Kill {
     Kill(
         std::process::Command::new(common::bin())
@@ -136,7 +166,7 @@ fn send_control(to: std::net::SocketAddr, addr: &str, args: Vec<rosc::OscType>) 
 fn stop_figures(log: &str, name: &str) -> (u64, u64, u64, u64) {
     let l = log
         .lines()
-        .find(|l| l.starts_with(&format!("expressd: actor {name}: ")))
+        .find(|l| l.starts_with(&format!("expressd: actor {name}: ")) && l.contains(" frames in"))
         .unwrap_or_else(|| panic!("no stop line for actor {name}: {log}"));
     let n = |what: &str| -> u64 {
         let before = l.split(what).next().unwrap();
@@ -235,31 +265,12 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
             "actor {name}: {} frames in {secs:.1} s is not the output rate 60 Hz",
             frames.len()
         );
-        let series: Vec<f32> = frames.iter().map(|w| w[jaw]).collect();
-        let c: Vec<f64> = solved
-            .iter()
-            .map(|s| {
-                let at60: Vec<f32> = s
-                    .chunks(2)
-                    .map(|p| p.iter().map(|w| w[jaw]).sum::<f32>() / p.len() as f32)
-                    .collect();
-                best_correlation(&series, &at60, 120)
-            })
-            .collect();
+        let c = jaw_correlations(frames, &solved, jaw);
         eprintln!(
             "actor {name}: {} frames at {rate:.1} Hz, correlation with the takes {c:.3?}",
             frames.len()
         );
-        for (j, other) in c.iter().enumerate() {
-            if j != k {
-                assert!(
-                    c[k] > 0.8 && c[k] > other + 0.2,
-                    "actor {name}: correlation with its take {:.3}, with take {} {other:.3}",
-                    c[k],
-                    j + 1
-                );
-            }
-        }
+        assert_follows(name, k, &c);
     }
     // The fourth actor's stream reaches the fourth target.
     let dee = replay(d.input, &takes[3].0, 4);
@@ -804,44 +815,44 @@ fn natnet_assets_pick_their_actors() {
         )
     };
     let solved: Vec<Vec<Vec<f32>>> = (0..2).map(|k| solve(a, &takes[k].0, dir.path())).collect();
-    let players = [
-        send(&takes[0].0, "Ana", d.input),
-        send(&takes[1].0, "Bob", d.input),
-    ];
     let shapes = a.shapes.len();
-    let until = Instant::now() + Duration::from_secs_f64(takes[0].1 as f64 / 120.0 + 1.0);
-    let got: Vec<Vec<Vec<f32>>> = std::thread::scope(|s| {
-        let r: Vec<_> = socks
-            .iter()
-            .map(|sock| s.spawn(move || common::collect_vmc(sock, until, shapes)))
-            .collect();
-        r.into_iter().map(|h| h.join().unwrap()).collect()
-    });
-    drop(players);
     let jaw = a.shape("jawOpen");
-    for (k, name) in ["ana", "bob"].iter().enumerate() {
-        let series: Vec<f32> = got[k].iter().map(|w| w[jaw]).collect();
-        let c: Vec<f64> = solved
-            .iter()
-            .map(|s| {
-                let at60: Vec<f32> = s
-                    .chunks(2)
-                    .map(|p| p.iter().map(|w| w[jaw]).sum::<f32>() / p.len() as f32)
-                    .collect();
-                best_correlation(&series, &at60, 120)
-            })
-            .collect();
-        let other = c[1 - k];
+    // Twice: the second time after a reload, with the senders started again (and in the other
+    // order), each actor still takes its own asset.
+    for run in 0..2 {
+        let players = if run == 0 {
+            [
+                send(&takes[0].0, "Ana", d.input),
+                send(&takes[1].0, "Bob", d.input),
+            ]
+        } else {
+            d.signal("HUP");
+            d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+                .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+            [
+                send(&takes[1].0, "Bob", d.input),
+                send(&takes[0].0, "Ana", d.input),
+            ]
+        };
+        let until = Instant::now() + Duration::from_secs_f64(takes[0].1 as f64 / 120.0 + 1.0);
+        let got: Vec<Vec<Vec<f32>>> = std::thread::scope(|s| {
+            let r: Vec<_> = socks
+                .iter()
+                .map(|sock| s.spawn(move || common::collect_vmc(sock, until, shapes)))
+                .collect();
+            r.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        drop(players);
+        for (k, name) in ["ana", "bob"].iter().enumerate() {
+            let c = jaw_correlations(&got[k], &solved, jaw);
+            eprintln!("run {run}: actor {name}: correlation with the takes {c:.3?}");
+            assert_follows(name, k, &c);
+        }
         assert!(
-            c[k] > 0.8 && c[k] > other + 0.2,
-            "actor {name}: correlation with its take {:.3}, with the other {other:.3}",
-            c[k]
+            !got[2].is_empty() && got[2].iter().all(|w| w.iter().all(|v| *v == 0.0)),
+            "run {run}: cy, whose asset is not streamed, stays neutral"
         );
     }
-    assert!(
-        !got[2].is_empty() && got[2].iter().all(|w| w.iter().all(|v| *v == 0.0)),
-        "cy, whose asset is not streamed, stays neutral"
-    );
     let cy = d
         .wait_line(
             |l| l.starts_with("expressd: actor cy "),
@@ -901,5 +912,182 @@ fn natnet_stages_are_checked() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "case {k}: {err}");
         assert!(err.contains(says), "case {k}: wanted {says:?} in {err}");
+    }
+}
+
+/// The port an actor listens on, from the start line ("ana (port 127.0.0.1:PORT, ...").
+fn actor_port(line: &str, name: &str) -> std::net::SocketAddr {
+    line.split(&format!("{name} (port "))
+        .nth(1)
+        .and_then(|r| r.split([',', ')']).next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no port for actor {name}: {line}"))
+}
+
+/// Actors with input ports of their own (`[[actor]] bind`): two senders that both send stream 0
+/// reach their own actors on their own ports, a third on the shared port reaches the actor
+/// there; a reload keeps the ports (a sender started again after it still reaches its actor)
+/// and adds a fourth actor on a port of its own, which then gets its sender's frames.
+#[test]
+fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let takes = takes(a);
+    let socks: Vec<UdpSocket> = (0..4)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect();
+    let port = |k: usize| socks[k].local_addr().unwrap().port();
+    let own = |name: &str, k: usize| {
+        format!(
+            "[[actor]]\nname = \"{name}\"\nbind = \"127.0.0.1:0\"\nintensity = 0.0\n[[actor.output]]\ntargets = [\"127.0.0.1:{}\"]\nrate_hz = 60.0\n",
+            port(k)
+        )
+    };
+    let shared = format!(
+        "[[actor]]\nname = \"cy\"\nintensity = 0.0\n[[actor.output]]\ntargets = [\"127.0.0.1:{}\"]\nrate_hz = 60.0\n",
+        port(2)
+    );
+    let three = vec![own("ana", 0), own("bob", 1), shared];
+    let mut d = Served::start_text(&config(a, 1, &three), &[]);
+    let start = d
+        .log
+        .iter()
+        .find(|l| l.contains("listening"))
+        .unwrap()
+        .clone();
+    let (ana, bob) = (actor_port(&start, "ana"), actor_port(&start, "bob"));
+    assert!(
+        ana != bob && ana != d.input && bob != d.input && start.contains("cy (first stream"),
+        "{start}"
+    );
+    let solved: Vec<Vec<Vec<f32>>> = (0..4).map(|k| solve(a, &takes[k].0, dir.path())).collect();
+    let jaw = a.shape("jawOpen");
+    let shapes = a.shapes.len();
+    let collect = |k: &[usize], secs: f64| -> Vec<Vec<Vec<f32>>> {
+        let until = Instant::now() + Duration::from_secs_f64(secs);
+        std::thread::scope(|s| {
+            let r: Vec<_> = k
+                .iter()
+                .map(|&k| {
+                    let sock = &socks[k];
+                    s.spawn(move || common::collect_vmc(sock, until, shapes))
+                })
+                .collect();
+            r.into_iter().map(|h| h.join().unwrap()).collect()
+        })
+    };
+    // Every sender sends stream 0: only the port tells them apart.
+    let players = [
+        replay(ana, &takes[0].0, 0),
+        replay(bob, &takes[1].0, 0),
+        replay(d.input, &takes[2].0, 0),
+    ];
+    let got = collect(&[0, 1, 2], takes[0].1 as f64 / 120.0 + 1.0);
+    drop(players);
+    for (k, name) in ["ana", "bob", "cy"].iter().enumerate() {
+        let c = jaw_correlations(&got[k], &solved[..3], jaw);
+        eprintln!("actor {name}: correlation with the takes {c:.3?}");
+        assert_follows(name, k, &c);
+    }
+
+    // A reload that adds dee on a port of its own; ana's port stays where it was.
+    let mut four = three.clone();
+    four.push(own("dee", 3));
+    std::fs::write(&d.config, config(a, 1, &four)).unwrap();
+    d.drain();
+    d.signal("HUP");
+    let hup = d
+        .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    assert!(hup.contains("actor dee added"), "{hup}");
+    let line = d
+        .wait_line(
+            |l| l.contains("actor dee: input on "),
+            Duration::from_secs(5),
+        )
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    let dee: std::net::SocketAddr = line
+        .rsplit("input on ")
+        .next()
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    assert!(dee != ana && dee != bob && dee != d.input, "{line}");
+    // The second time: ana's sender started again on the same port, and dee's.
+    let players = [replay(ana, &takes[0].0, 0), replay(dee, &takes[3].0, 0)];
+    let got = collect(&[0, 3], takes[0].1 as f64 / 120.0 + 1.0);
+    drop(players);
+    for (j, (k, name)) in [(0, "ana"), (3, "dee")].into_iter().enumerate() {
+        let c = jaw_correlations(&got[j], &solved, jaw);
+        eprintln!("after the reload: actor {name}: correlation with the takes {c:.3?}");
+        assert_follows(name, k, &c);
+    }
+    let log = d.stop();
+    for name in ["ana", "bob", "cy", "dee"] {
+        let (fin, _, dropped, late) = stop_figures(&log, name);
+        assert!(fin > 0 && dropped == 0 && late == 0, "{name}: {log}");
+    }
+    assert!(!log.contains("unclaimed"), "{log}");
+}
+
+/// Own ports at `--check`: one that is input.bind's, two actors on one port, and an output
+/// sent to an actor's own port are refused by name.
+#[test]
+fn actor_ports_are_checked() {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let check = |actors: &str| {
+        // "vicon:" first: Vicon input from a server.
+        let (input, actors) = match actors.strip_prefix("vicon:") {
+            Some(rest) => (
+                "bind = \"127.0.0.1:9100\"\nformat = \"vicon\"\nserver = \"127.0.0.1:801\"",
+                rest,
+            ),
+            None => ("bind = \"127.0.0.1:9100\"", actors),
+        };
+        let text = config(a, 1, &[]).replace("bind = \"127.0.0.1:0\"", input) + actors;
+        let path = dir.path().join("expressd.toml");
+        std::fs::write(&path, text).unwrap();
+        let out = std::process::Command::new(common::bin())
+            .args(["serve", "--check", "--config"])
+            .arg(&path)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+            String::from_utf8_lossy(&out.stdout).to_string(),
+        )
+    };
+    let (code, _, out) = check(
+        "[[actor]]\nname = \"ana\"\nbind = \"127.0.0.1:9101\"\n[[actor]]\nname = \"bob\"\nbind = \"127.0.0.1:9102\"\n",
+    );
+    assert_eq!(code, Some(0), "{out}");
+    assert!(
+        out.contains("actor ana: input on 127.0.0.1:9101, "),
+        "{out}"
+    );
+    for (actors, says) in [
+        (
+            "[[actor]]\nname = \"ana\"\nbind = \"127.0.0.1:9100\"\n",
+            "actor[0].bind: 127.0.0.1:9100 is input.bind's port",
+        ),
+        (
+            "[[actor]]\nname = \"ana\"\nbind = \"127.0.0.1:9101\"\n[[actor]]\nname = \"bob\"\nbind = \"0.0.0.0:9101\"\n",
+            "actor[1].bind: actors \"ana\" and \"bob\" both listen on 0.0.0.0:9101",
+        ),
+        (
+            "[[actor]]\nname = \"ana\"\nbind = \"127.0.0.1:9101\"\n[[actor]]\nname = \"bob\"\n[[actor.output]]\ntargets = [\"127.0.0.1:9101\"]\n",
+            "actor[1].output[0].targets: 127.0.0.1:9101 is this daemon's own input (actor[0].bind 127.0.0.1:9101)",
+        ),
+        (
+            "vicon:[[actor]]\nname = \"ana\"\nbind = \"127.0.0.1:9101\"\n",
+            "actor[0].bind: 127.0.0.1:9101: with input.server the frames come over the Vicon server's connection",
+        ),
+    ] {
+        let (code, err, _) = check(actors);
+        assert_eq!(code, Some(2), "{actors}: {err}");
+        assert!(err.contains(says), "{actors}: {err}");
     }
 }

@@ -53,6 +53,8 @@ pub(crate) struct ActorView {
     pub outputs: Vec<OutSpec>,
     /// What it counts and publishes.
     pub stats: Arc<ActorStats>,
+    /// The address its own input port is bound to (`[[actor]] bind`), once the input has it.
+    pub input: std::sync::OnceLock<std::net::SocketAddr>,
 }
 
 impl ActorView {
@@ -309,6 +311,7 @@ pub(crate) fn make(
         space,
         outputs,
         stats: stats.clone(),
+        input: Default::default(),
     });
     Ok((Box::new(Actor { slot, core, stats }), view))
 }

@@ -180,6 +180,11 @@ pub struct ActorCfg {
     /// MKF1 stream id; none (-1) = the first stream heard (only one actor may say so).
     #[serde(with = "minus_one_none")]
     pub stream_id: Option<u32>,
+    /// An input port of this actor's own (`"0.0.0.0:9001"`): every frame that comes to it is
+    /// this actor's (of the stream or subject it names, else the first heard there), and it
+    /// takes nothing from `input.bind`; none = `input.bind`, shared with the other actors.
+    #[serde(with = "text_or_none")]
+    pub bind: Option<SocketAddr>,
     /// Vicon subject whose markers are this actor's; none = any subject's.
     #[serde(with = "text_or_none")]
     pub vicon_subject: Option<String>,
@@ -223,6 +228,7 @@ impl Default for ActorCfg {
         ActorCfg {
             name: String::new(),
             stream_id: None,
+            bind: None,
             vicon_subject: None,
             natnet_asset: None,
             livelink_subject: None,
@@ -823,11 +829,23 @@ impl Config {
         if o.targets.is_empty() {
             return err("output.targets", "no targets".into());
         }
-        // A target that is this daemon's own input would feed its output back in.
-        let bind = self.input.bind;
+        // A target that is this daemon's own input (or an actor's own port) would feed its
+        // output back in.
+        let binds: Vec<(String, SocketAddr)> =
+            std::iter::once(("input.bind".to_string(), self.input.bind))
+                .chain(
+                    self.actors
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(i, a)| a.bind.map(|b| (format!("actor[{i}].bind"), b))),
+                )
+                .collect();
         let own = |t: &SocketAddr| {
-            t.port() == bind.port()
-                && (t.ip() == bind.ip() || (bind.ip().is_unspecified() && t.ip().is_loopback()))
+            binds.iter().find(|(_, bind)| {
+                t.port() == bind.port()
+                    && t.port() != 0
+                    && (t.ip() == bind.ip() || (bind.ip().is_unspecified() && t.ip().is_loopback()))
+            })
         };
         let outputs = std::iter::once(("output".to_string(), o)).chain(
             self.actors.iter().enumerate().flat_map(|(i, a)| {
@@ -838,10 +856,12 @@ impl Config {
             }),
         );
         for (key, out) in outputs {
-            if let Some(t) = out.targets.iter().find(|t| own(t)) {
+            if let Some((t, (which, bind))) =
+                out.targets.iter().find_map(|t| own(t).map(|b| (t, b)))
+            {
                 return err(
                     &format!("{key}.targets"),
-                    format!("{t} is this daemon's own input (input.bind {bind}): its frames would come back in; send to another port"),
+                    format!("{t} is this daemon's own input ({which} {bind}): its frames would come back in; send to another port"),
                 );
             }
         }
@@ -936,8 +956,43 @@ impl Config {
                     ),
                 );
             }
-            match self.input.format {
-                InputFormat::Mkf1 => match a.stream_id {
+            if let Some(b) = a.bind {
+                if self.input.format == InputFormat::Vicon && self.input.server.is_some() {
+                    return err(
+                        k("bind"),
+                        format!("{b}: with input.server the frames come over the Vicon server's connection, not to a port; give the actor a vicon_subject"),
+                    );
+                }
+                let same = |x: SocketAddr| {
+                    x.port() == b.port()
+                        && b.port() != 0
+                        && (x.ip() == b.ip() || x.ip().is_unspecified() || b.ip().is_unspecified())
+                };
+                if same(self.input.bind) {
+                    return err(
+                        k("bind"),
+                        format!("{b} is input.bind's port: give the actor a port of its own"),
+                    );
+                }
+                if let Some(other) = self.actors[..i].iter().find(|o| o.bind.is_some_and(same)) {
+                    return err(
+                        k("bind"),
+                        format!(
+                            "actors {:?} and {:?} both listen on {b}",
+                            other.name, a.name
+                        ),
+                    );
+                }
+            }
+            // An actor alone on its own port: what it claims there is no other actor's.
+            let shared = if a.bind.is_some() {
+                None
+            } else {
+                Some(self.input.format)
+            };
+            match shared {
+                None => {}
+                Some(InputFormat::Mkf1) => match a.stream_id {
                     Some(id) => {
                         if let Some(other) = streams.insert(id, a.name.as_str()) {
                             return err(
@@ -955,47 +1010,40 @@ impl Config {
                         }
                     }
                 },
-                InputFormat::Vicon => {
-                    let s = a.vicon_subject.clone().unwrap_or_default();
+                // Each subject or asset name claimed once; "none" (every subject, the labeled
+                // markers, the first subject heard) is a claim too.
+                Some(format) => {
+                    let (key, name, what, none) = match format {
+                        InputFormat::Vicon => (
+                            "vicon_subject",
+                            &a.vicon_subject,
+                            "subject",
+                            "take every subject's markers",
+                        ),
+                        InputFormat::Natnet => (
+                            "natnet_asset",
+                            &a.natnet_asset,
+                            "asset",
+                            "take the labeled markers",
+                        ),
+                        _ => (
+                            "livelink_subject",
+                            &a.livelink_subject,
+                            "subject",
+                            "take the first subject heard",
+                        ),
+                    };
+                    let s = name.clone().unwrap_or_default();
                     if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
                         return err(
-                            k("vicon_subject"),
+                            k(key),
                             if s.is_empty() {
-                                format!("actors {other:?} and {:?} both take every subject's markers: give each its vicon_subject", a.name)
-                            } else {
                                 format!(
-                                    "actors {other:?} and {:?} both claim subject {s:?}",
+                                    "actors {other:?} and {:?} both {none}: give each its {key}",
                                     a.name
                                 )
-                            },
-                        );
-                    }
-                }
-                InputFormat::Natnet => {
-                    let s = a.natnet_asset.clone().unwrap_or_default();
-                    if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
-                        return err(
-                            k("natnet_asset"),
-                            if s.is_empty() {
-                                format!("actors {other:?} and {:?} both take the labeled markers: give each its natnet_asset", a.name)
                             } else {
-                                format!("actors {other:?} and {:?} both claim asset {s:?}", a.name)
-                            },
-                        );
-                    }
-                }
-                InputFormat::Livelink => {
-                    let s = a.livelink_subject.clone().unwrap_or_default();
-                    if let Some(other) = subjects.insert(s.clone(), a.name.as_str()) {
-                        return err(
-                            k("livelink_subject"),
-                            if s.is_empty() {
-                                format!("actors {other:?} and {:?} both take the first subject heard: give each its livelink_subject", a.name)
-                            } else {
-                                format!(
-                                    "actors {other:?} and {:?} both claim subject {s:?}",
-                                    a.name
-                                )
+                                format!("actors {other:?} and {:?} both claim {what} {s:?}", a.name)
                             },
                         );
                     }

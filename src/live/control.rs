@@ -202,6 +202,7 @@ pub(crate) struct Stage {
 /// Which keys of an actor a reload changes without replacing it.
 fn same_core(a: &ActorCfg, b: &ActorCfg) -> bool {
     a.stream_id == b.stream_id
+        && a.bind == b.bind
         && a.vicon_subject == b.vicon_subject
         && a.livelink_subject == b.livelink_subject
         && a.natnet_asset == b.natnet_asset
@@ -367,6 +368,7 @@ impl Stage {
                 space: v.space.clone(),
                 outputs,
                 stats: v.stats.clone(),
+                input: Default::default(),
             }));
         }
         roster.sort_by_key(|v| v.slot);

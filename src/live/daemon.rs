@@ -175,8 +175,12 @@ pub fn check(cfg: &Config) -> Result<Vec<String>> {
                 p.as_ref()
                     .map_or("built-in".to_string(), |p| p.display().to_string())
             };
+            let port = v
+                .cfg
+                .bind
+                .map_or(String::new(), |b| format!("input on {b}, "));
             format!(
-                "actor {}: model {}, rig {}: {}",
+                "actor {}: {port}model {}, rig {}: {}",
                 v.name(),
                 what(&v.cfg.model),
                 what(&v.cfg.rig),
@@ -312,6 +316,7 @@ pub async fn serve(
             .join_multicast_v4(group, iface)
             .map_err(|e| Error::Usage(format!("input.multicast {group} on {iface}: {e}")))?;
     }
+    let own_inputs = ingest::bind_own(&roster_rx.borrow())?;
     let control = match cfg.control.listen {
         None => None,
         Some(at) => Some(
@@ -452,6 +457,7 @@ pub async fn serve(
     let ingest = ingest::spawn(
         &cfg,
         input,
+        own_inputs,
         maps,
         Ingest::new(&cfg, in_prods, roster_rx.clone(), stats.clone(), start),
         stop_rx.clone(),

@@ -136,15 +136,23 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
         }
     }
 
+    /// Takes a new roster, when a reload made one (or always, with `force`); whether it did.
+    fn take_roster(&mut self, force: bool) -> bool {
+        if !force && !self.roster_rx.has_changed().unwrap_or(false) {
+            return false;
+        }
+        self.roster = self.roster_rx.borrow_and_update().clone();
+        for (slot, s) in self.seq.iter_mut().enumerate() {
+            if !self.roster.iter().any(|v| v.slot == slot) {
+                *s = None;
+            }
+        }
+        true
+    }
+
     /// Takes a new roster, when a reload made one, and tells the decoder.
     fn refresh(&mut self, dec: &mut impl Decode, first: bool) {
-        if first || self.roster_rx.has_changed().unwrap_or(false) {
-            self.roster = self.roster_rx.borrow_and_update().clone();
-            for (slot, s) in self.seq.iter_mut().enumerate() {
-                if !self.roster.iter().any(|v| v.slot == slot) {
-                    *s = None;
-                }
-            }
+        if self.take_roster(first) {
             dec.roster(&self.roster);
         }
     }
@@ -163,7 +171,6 @@ impl<R: Producer<Item = InFrame>> Ingest<R> {
 
     /// One datagram or packet from `src`, whose frame numbers run in the sequence of `origin`.
     fn packet(&mut self, dec: &mut impl Decode, d: &[u8], src: SocketAddr, origin: u64) {
-        self.refresh(dec, false);
         self.frames.ready.clear();
         if let Err((r, what)) = dec.decode(d, src, &mut self.frames, &self.stats, &mut self.once) {
             self.stats.bad[r as usize].fetch_add(1, Ordering::Relaxed);
@@ -434,16 +441,20 @@ impl Maps {
 }
 
 /// Starts the configured input on the runtime: it runs until `stop` changes (after reading
-/// what is already queued).
+/// what is already queued). `own` are the actors' own ports, bound at start ([`bind_own`]).
 pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
     cfg: &Config,
     sock: tokio::net::UdpSocket,
+    own: Vec<OwnSocket>,
     maps: Maps,
     mut ingest: Ingest<R>,
     stop: tokio::sync::watch::Receiver<bool>,
 ) -> tokio::task::JoinHandle<()> {
     use super::config::{InputFormat, UpAxis};
     let maps = Arc::new(maps);
+    let version = super::config::parse_version(&cfg.input.natnet_version)
+        .unwrap_or(super::natnet::Version(3, 0));
+    let y_up = cfg.input.up_axis == UpAxis::Y;
     match (cfg.input.format, &cfg.input.server) {
         (InputFormat::Vicon, Some(server)) => {
             let mut dec = ViconInput::new(maps);
@@ -451,30 +462,27 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
             tokio::spawn(vicon_tcp(server.clone(), dec, ingest, stop))
         }
         (InputFormat::Vicon, None) => {
-            let mut dec = ViconInput::new(maps);
-            ingest.refresh(&mut dec, true);
-            tokio::spawn(udp(sock, dec, ingest, stop))
+            let make = move || ViconInput::new(maps.clone());
+            let ports = Ports::new(sock, own, make, &mut ingest);
+            tokio::spawn(udp(ports, ingest, stop))
         }
         (InputFormat::Natnet, _) => {
-            let mut dec = NatNetInput {
-                version: super::config::parse_version(&cfg.input.natnet_version)
-                    .unwrap_or(super::natnet::Version(3, 0)),
-                y_up: cfg.input.up_axis == UpAxis::Y,
-                maps,
+            let make = move || NatNetInput {
+                version,
+                y_up,
+                maps: maps.clone(),
                 actor: None,
                 assets: Vec::new(),
                 smpte: Default::default(),
             };
-            ingest.refresh(&mut dec, true);
-            tokio::spawn(udp(sock, dec, ingest, stop))
+            tokio::spawn(udp(Ports::new(sock, own, make, &mut ingest), ingest, stop))
         }
         (InputFormat::Livelink, _) => {
-            let mut dec = LiveLinkInput::default();
-            ingest.refresh(&mut dec, true);
-            tokio::spawn(udp(sock, dec, ingest, stop))
+            let ports = Ports::new(sock, own, LiveLinkInput::default, &mut ingest);
+            tokio::spawn(udp(ports, ingest, stop))
         }
         (InputFormat::Mkf1, _) => {
-            let mut dec = Mkf1Input {
+            let make = move || Mkf1Input {
                 labels: maps.labels.clone(),
                 descs: HashMap::new(),
                 claims: HashMap::new(),
@@ -484,24 +492,213 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
                 many: false,
                 xyz: vec![0.0; MAX_MARKERS * 3],
             };
-            ingest.refresh(&mut dec, true);
-            tokio::spawn(udp(sock, dec, ingest, stop))
+            tokio::spawn(udp(Ports::new(sock, own, make, &mut ingest), ingest, stop))
         }
     }
 }
 
-/// The datagram inputs: one loop for every format.
-async fn udp<R: Producer<Item = InFrame>>(
+/// An actor's own input socket: its slot, the address configured, the socket.
+pub(crate) type OwnSocket = (usize, SocketAddr, tokio::net::UdpSocket);
+
+/// Binds the own input port of every actor that has one (`[[actor]] bind`), at start: one that
+/// cannot be bound is an error naming the actor.
+pub(crate) fn bind_own(roster: &[Arc<ActorView>]) -> Result<Vec<OwnSocket>> {
+    let mut v = Vec::new();
+    for a in roster {
+        let Some(want) = a.cfg.bind else { continue };
+        let sock = bind_port(want)
+            .map_err(|e| Error::Usage(format!("actor {}: bind {want}: {e}", a.name())))?;
+        if let Ok(at) = sock.local_addr() {
+            let _ = a.input.set(at);
+        }
+        v.push((a.slot, want, sock));
+    }
+    Ok(v)
+}
+
+fn bind_port(at: SocketAddr) -> std::io::Result<tokio::net::UdpSocket> {
+    let s = std::net::UdpSocket::bind(at)?;
+    s.set_nonblocking(true)?;
+    let s = tokio::net::UdpSocket::from_std(s)?;
+    super::grow_input_buffer(&s);
+    Ok(s)
+}
+
+/// An actor's own input port (`[[actor]] bind`): its socket, and a decoder that sees no other
+/// actor (so on its port it takes the first stream heard, or the stream or subject it names).
+struct OwnPort<D> {
+    slot: usize,
+    /// The address configured (the socket's own may differ: port 0).
+    want: SocketAddr,
     sock: tokio::net::UdpSocket,
-    mut dec: impl Decode,
+    dec: D,
+}
+
+/// The sockets of a datagram input: the shared `input.bind` one, whose decoder sees the actors
+/// without a port of their own, and the actors' own.
+struct Ports<D, F> {
+    main: tokio::net::UdpSocket,
+    dec: D,
+    own: Vec<OwnPort<D>>,
+    make: F,
+}
+
+impl<D: Decode, F: Fn() -> D> Ports<D, F> {
+    /// The input's sockets for the roster at start.
+    fn new<R: Producer<Item = InFrame>>(
+        main: tokio::net::UdpSocket,
+        own: Vec<OwnSocket>,
+        make: F,
+        ingest: &mut Ingest<R>,
+    ) -> Self {
+        let own = own
+            .into_iter()
+            .map(|(slot, want, sock)| OwnPort {
+                slot,
+                want,
+                sock,
+                dec: make(),
+            })
+            .collect();
+        let mut p = Ports {
+            main,
+            dec: make(),
+            own,
+            make,
+        };
+        ingest.take_roster(true);
+        p.follow(ingest);
+        p
+    }
+
+    /// Follows the roster (at start and after each reload): each decoder gets its actors, the
+    /// ports of new actors are bound (kept while the actor and its address stay), and the ports
+    /// of actors gone are closed. A port that cannot be bound is said; the others go on.
+    fn follow<R: Producer<Item = InFrame>>(&mut self, ingest: &Ingest<R>) {
+        let roster = ingest.roster.clone();
+        self.own.retain(|o| {
+            roster
+                .iter()
+                .any(|v| v.slot == o.slot && v.cfg.bind == Some(o.want))
+        });
+        for v in roster.iter() {
+            let Some(want) = v.cfg.bind else { continue };
+            if let Some(o) = self.own.iter_mut().find(|o| o.slot == v.slot) {
+                o.dec.roster(std::slice::from_ref(v));
+                if let Ok(at) = o.sock.local_addr() {
+                    let _ = v.input.set(at);
+                }
+                continue;
+            }
+            match bind_port(want) {
+                Ok(sock) => {
+                    let at = sock.local_addr().unwrap_or(want);
+                    let _ = v.input.set(at);
+                    tracing::info!("actor {}: input on {at}", v.name());
+                    let mut dec = (self.make)();
+                    dec.roster(std::slice::from_ref(v));
+                    self.own.push(OwnPort {
+                        slot: v.slot,
+                        want,
+                        sock,
+                        dec,
+                    });
+                }
+                Err(e) => tracing::warn!(
+                    "reload: actor {}: bind {want}: {e}; no frames reach it until its port is free and the configuration is reloaded",
+                    v.name()
+                ),
+            }
+        }
+        let shared: Vec<Arc<ActorView>> = roster
+            .iter()
+            .filter(|v| v.cfg.bind.is_none())
+            .cloned()
+            .collect();
+        self.dec.roster(&shared);
+    }
+
+    /// The next datagram on any of the sockets, into `buf`: its length, source and socket
+    /// (`None` = the shared one, else an index into `own`).
+    async fn recv(&self, buf: &mut [u8]) -> (usize, SocketAddr, Option<usize>) {
+        std::future::poll_fn(|cx| {
+            let socks = std::iter::once(&self.main).chain(self.own.iter().map(|o| &o.sock));
+            for (k, sock) in socks.enumerate() {
+                loop {
+                    let mut rb = tokio::io::ReadBuf::new(&mut *buf);
+                    match sock.poll_recv_from(cx, &mut rb) {
+                        std::task::Poll::Ready(Ok(src)) => {
+                            let n = rb.filled().len();
+                            return std::task::Poll::Ready((n, src, k.checked_sub(1)));
+                        }
+                        // An ICMP error from an earlier send, say: look again.
+                        std::task::Poll::Ready(Err(_)) => continue,
+                        std::task::Poll::Pending => break,
+                    }
+                }
+            }
+            std::task::Poll::Pending
+        })
+        .await
+    }
+
+    /// A datagram already queued on any socket (after a stop), without waiting.
+    fn try_recv(&self, buf: &mut [u8]) -> Option<(usize, SocketAddr, Option<usize>)> {
+        let socks = std::iter::once(&self.main).chain(self.own.iter().map(|o| &o.sock));
+        for (k, sock) in socks.enumerate() {
+            loop {
+                match sock.try_recv_from(buf) {
+                    Ok((n, src)) => return Some((n, src, k.checked_sub(1))),
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+                    Err(_) => {}
+                }
+            }
+        }
+        None
+    }
+}
+
+/// The datagram inputs: one loop for every format, over the shared port and the actors' own.
+async fn udp<R: Producer<Item = InFrame>, D: Decode, F: Fn() -> D>(
+    mut ports: Ports<D, F>,
     mut ingest: Ingest<R>,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     let mut buf = vec![0u8; 65_536];
-    let mut draining = None;
-    while let Some((n, src)) = next_datagram(&sock, &mut buf, &mut stop, &mut draining).await {
-        if ingest.allowed(src) {
-            ingest.packet(&mut dec, &buf[..n], src, sequence::origin_of(src));
+    let mut roster_rx = ingest.roster_rx.clone();
+    let mut roster_open = true;
+    let mut left = None;
+    loop {
+        let got = match left.as_mut() {
+            // Stopping: what the kernel had queued, up to DRAIN datagrams.
+            Some(0) => break,
+            Some(n) => {
+                *n -= 1;
+                match ports.try_recv(&mut buf) {
+                    Some(x) => Some(x),
+                    None => break,
+                }
+            }
+            None => tokio::select! {
+                x = ports.recv(&mut buf) => Some(x),
+                _ = stop.changed() => { left = Some(DRAIN); None }
+                r = roster_rx.changed(), if roster_open => {
+                    roster_open = r.is_ok();
+                    None
+                }
+            },
+        };
+        if ingest.take_roster(false) {
+            ports.follow(&ingest);
+        }
+        let Some((n, src, port)) = got else { continue };
+        if !ingest.allowed(src) {
+            continue;
+        }
+        let origin = sequence::origin_of(src);
+        match port.and_then(|k| ports.own.get_mut(k)) {
+            Some(o) => ingest.packet(&mut o.dec, &buf[..n], src, origin),
+            None => ingest.packet(&mut ports.dec, &buf[..n], src, origin),
         }
     }
 }
@@ -1218,6 +1415,7 @@ async fn vicon_tcp<R: Producer<Item = InFrame>>(
                     }
                 };
                 let p: Vec<u8> = buf.drain(..len).collect();
+                ingest.refresh(&mut dec, false);
                 ingest.packet(&mut dec, &p, peer, session);
                 streaming |= requested;
                 if !requested {

@@ -25,8 +25,24 @@ pub(crate) fn expression_text(v: &ActorView) -> String {
     t
 }
 
-/// What names an actor's stream in its status line.
+/// What names an actor's stream in its status line (with its own port, when it has one).
 fn stream_text(v: &ActorView) -> String {
+    let claim = claim_text(v);
+    match v.cfg.bind {
+        None => claim,
+        Some(b) => {
+            let at = v.input.get().copied().unwrap_or(b);
+            if claim == "first stream" {
+                format!("port {at}")
+            } else {
+                format!("port {at}, {claim}")
+            }
+        }
+    }
+}
+
+/// Which stream or subject an actor takes.
+fn claim_text(v: &ActorView) -> String {
     if let Some(a) = &v.cfg.natnet_asset {
         return format!("asset {a}");
     }
@@ -189,6 +205,10 @@ pub(crate) fn start_line(cfg: &Config, bound: &Bound, roster: &[Arc<ActorView>])
         }
     };
     if let [one] = roster {
+        let input = match one.cfg.bind {
+            Some(_) => format!("{input} (actor {}: {})", one.name(), stream_text(one)),
+            None => input,
+        };
         let expression = if one.emotions.is_empty() {
             one.space.clone()
         } else {
