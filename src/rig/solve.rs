@@ -21,6 +21,7 @@
 use super::Rig;
 use crate::geometry::Rigid;
 use crate::stabilise::Stabiliser;
+use std::sync::Arc;
 
 /// Regularisation and iteration settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -71,23 +72,16 @@ pub struct Solver {
     n: usize,
     m: usize,
     p: SolverParams,
-    /// B's nonzeros (rows are marker coordinates, columns shapes) by row, for the updates of
-    /// `B^T B` as markers come and go: row r's are
-    /// `sp_col/sp_val[sp_start[r]..sp_start[r + 1]]`.
-    sp_start: Vec<u32>,
-    sp_col: Vec<u16>,
-    sp_val: Vec<f64>,
-    /// The same nonzeros by column (shape), for `B^T d` as one running sum per shape:
-    /// column k's are `cs_row/cs_val[cs_start[k]..cs_start[k + 1]]`.
-    cs_start: Vec<u32>,
-    cs_row: Vec<u32>,
-    cs_val: Vec<f64>,
+    /// What the rig alone determines (B's nonzeros, `B^T B`, the neutral, the shape order):
+    /// one copy for every solver of the same rig, so a stage of actors on one rig keeps one
+    /// copy in cache.
+    basis: Arc<Basis>,
     /// Markers not visible in the current frame.
     hidden: usize,
-    neutral: Vec<f64>,
     /// Rig marker -> take marker index.
     idx: Vec<usize>,
-    h_full: Vec<f64>,
+    /// `B^T B` over the visible rows while a marker is hidden (with every marker visible the
+    /// basis's full product is used).
     h: Vec<f64>,
     /// Per-shape `lambda_i + mu` on the diagonal.
     diag: Vec<f64>,
@@ -124,10 +118,56 @@ pub struct Solver {
     iterations: usize,
     refactors: u64,
     pdas_converged: bool,
-    /// Internal position -> rig shape index.
-    order: Vec<usize>,
     /// The weights in rig order.
     w_rig: Vec<f64>,
+}
+
+/// The part of a solver that only the rig determines, shared by the solvers of equal rigs.
+#[derive(Debug, PartialEq)]
+struct Basis {
+    /// B's nonzeros (rows are marker coordinates, columns shapes) by row, for the updates of
+    /// `B^T B` as markers come and go: row r's are
+    /// `sp_col/sp_val[sp_start[r]..sp_start[r + 1]]`.
+    sp_start: Vec<u32>,
+    sp_col: Vec<u16>,
+    sp_val: Vec<f64>,
+    /// The same nonzeros by column (shape), for `B^T d` as one running sum per shape:
+    /// column k's are `cs_row/cs_val[cs_start[k]..cs_start[k + 1]]`.
+    cs_start: Vec<u32>,
+    cs_row: Vec<u32>,
+    cs_val: Vec<f64>,
+    neutral: Vec<f64>,
+    /// `B^T B` with every marker visible.
+    h_full: Vec<f64>,
+    /// Internal position -> rig shape index.
+    order: Vec<usize>,
+}
+
+/// The bases in use: a new solver of a rig already solved for takes the same one.
+static BASES: std::sync::Mutex<Vec<std::sync::Weak<Basis>>> = std::sync::Mutex::new(Vec::new());
+
+fn shared(b: Basis) -> Arc<Basis> {
+    let mut v = BASES.lock().unwrap_or_else(|e| e.into_inner());
+    v.retain(|w| w.strong_count() > 0);
+    if let Some(a) = v
+        .iter()
+        .filter_map(std::sync::Weak::upgrade)
+        .find(|a| **a == b)
+    {
+        return a;
+    }
+    let a = Arc::new(b);
+    v.push(Arc::downgrade(&a));
+    a
+}
+
+/// `B^T B` as it stands: the shared full product while every marker is visible.
+fn active<'a>(basis: &'a Basis, own: &'a [f64], hidden: usize) -> &'a [f64] {
+    if hidden == 0 {
+        &basis.h_full
+    } else {
+        own
+    }
 }
 
 impl Solver {
@@ -180,25 +220,30 @@ impl Solver {
                 ]);
             }
         }
-        Ok(Solver {
-            n,
-            m,
-            p,
+        let inv_hd = (0..n)
+            .map(|i| 1.0 / (h_full[i * n + i] + p.lambda + p.mu))
+            .collect();
+        let basis = shared(Basis {
             sp_start,
             sp_col,
             sp_val,
             cs_start,
             cs_row,
             cs_val,
-            hidden: 0,
             neutral: rig.neutral.clone(),
-            idx,
-            h: h_full.clone(),
-            diag: vec![p.lambda + p.mu; n],
-            inv_hd: (0..n)
-                .map(|i| 1.0 / (h_full[i * n + i] + p.lambda + p.mu))
-                .collect(),
             h_full,
+            order,
+        });
+        Ok(Solver {
+            n,
+            m,
+            p,
+            basis,
+            hidden: 0,
+            idx,
+            h: vec![0.0; n * n],
+            diag: vec![p.lambda + p.mu; n],
+            inv_hd,
             visible: vec![true; m],
             visible_gen: 0,
             stab: Stabiliser::new(st_idx, st_ref),
@@ -226,7 +271,6 @@ impl Solver {
             iterations: 0,
             refactors: 0,
             pdas_converged: false,
-            order,
             w_rig: vec![0.0; n],
         })
     }
@@ -288,7 +332,7 @@ impl Solver {
             if vis {
                 let q = to_face.apply(p);
                 for a in 0..3 {
-                    self.d[3 * k + a] = q[a] as f64 - self.neutral[3 * k + a];
+                    self.d[3 * k + a] = q[a] as f64 - self.basis.neutral[3 * k + a];
                 }
             } else {
                 self.d[3 * k..3 * k + 3].fill(0.0);
@@ -331,6 +375,10 @@ impl Solver {
     /// taken out (a rank update over the rows' nonzeros, not a new product).
     fn set_visible(&mut self, k: usize, vis: bool) {
         let n = self.n;
+        if self.hidden == 0 {
+            // The first marker hidden: the visible rows' product starts from the full one.
+            self.h.copy_from_slice(&self.basis.h_full);
+        }
         self.visible[k] = vis;
         if vis {
             self.hidden -= 1;
@@ -338,12 +386,13 @@ impl Solver {
             self.hidden += 1;
         }
         let sign = if vis { 1.0 } else { -1.0 };
+        let b = &*self.basis;
         for r in 3 * k..3 * k + 3 {
-            let (a, z) = (self.sp_start[r] as usize, self.sp_start[r + 1] as usize);
+            let (a, z) = (b.sp_start[r] as usize, b.sp_start[r + 1] as usize);
             for x in a..z {
-                let (i, vi) = (self.sp_col[x] as usize, sign * self.sp_val[x]);
+                let (i, vi) = (b.sp_col[x] as usize, sign * b.sp_val[x]);
                 for y in a..z {
-                    self.h[i * n + self.sp_col[y] as usize] += vi * self.sp_val[y];
+                    self.h[i * n + b.sp_col[y] as usize] += vi * b.sp_val[y];
                 }
             }
         }
@@ -352,19 +401,17 @@ impl Solver {
     /// After the visible set changed: the per-shape regularisation follows what is seen.
     fn visibility_changed(&mut self) {
         let n = self.n;
-        if self.hidden == 0 {
-            // Everything visible: the exact full product (no drift from the updates).
-            self.h.copy_from_slice(&self.h_full);
-        }
+        // Everything visible: the exact full product (no drift from the updates).
+        let h = active(&self.basis, &self.h, self.hidden);
         for i in 0..n {
-            let full = self.h_full[i * n + i];
+            let full = self.basis.h_full[i * n + i];
             let seen = if full > 0.0 {
-                (self.h[i * n + i] / full).clamp(0.0, 1.0)
+                (h[i * n + i] / full).clamp(0.0, 1.0)
             } else {
                 1.0
             };
             self.diag[i] = self.p.lambda * seen + self.p.mu;
-            self.inv_hd[i] = 1.0 / (self.h[i * n + i] + self.diag[i]);
+            self.inv_hd[i] = 1.0 / (h[i * n + i] + self.diag[i]);
         }
         self.visible_gen += 1;
     }
@@ -378,8 +425,9 @@ impl Solver {
         let d = &self.d[..];
         let at = |r: u32| d.get(r as usize).copied().unwrap_or(0.0);
         for (k, g) in self.g.iter_mut().enumerate() {
-            let (a, z) = (self.cs_start[k] as usize, self.cs_start[k + 1] as usize);
-            let (rows, vals) = (&self.cs_row[a..z], &self.cs_val[a..z]);
+            let b = &*self.basis;
+            let (a, z) = (b.cs_start[k] as usize, b.cs_start[k + 1] as usize);
+            let (rows, vals) = (&b.cs_row[a..z], &b.cs_val[a..z]);
             let mut s = [0.0f64; 4];
             let (rc, vc) = (rows.chunks_exact(4), vals.chunks_exact(4));
             let (rr, vr) = (rc.remainder(), vc.remainder());
@@ -512,7 +560,7 @@ impl Solver {
     }
 
     fn publish(&mut self) {
-        for (k, &s) in self.order.iter().enumerate() {
+        for (k, &s) in self.basis.order.iter().enumerate() {
             self.w_rig[s] = self.w[k];
         }
     }
@@ -576,6 +624,7 @@ impl Solver {
     /// Right-hand side of the free-block system: `g_F - H_FU * 1`.
     fn free_rhs(&mut self) {
         let n = self.n;
+        let h = active(&self.basis, &self.h, self.hidden);
         for (a, &i) in self.free.iter().enumerate() {
             self.rhs[a] = self.g[i];
         }
@@ -584,7 +633,7 @@ impl Solver {
                 continue;
             }
             for (a, &i) in self.free.iter().enumerate() {
-                self.rhs[a] -= self.h[i * n + j];
+                self.rhs[a] -= h[i * n + j];
             }
         }
     }
@@ -594,12 +643,13 @@ impl Solver {
     /// zero there).
     fn bound_gradient(&mut self) {
         let n = self.n;
+        let h = active(&self.basis, &self.h, self.hidden);
         for i in 0..n {
             self.grad[i] = if self.state[i] == FREE {
                 0.0
             } else {
                 // H is symmetric: row i is column i.
-                dot(&self.h[i * n..(i + 1) * n], &self.w) + self.diag[i] * self.w[i] - self.g[i]
+                dot(&h[i * n..(i + 1) * n], &self.w) + self.diag[i] * self.w[i] - self.g[i]
             };
         }
     }
@@ -607,11 +657,12 @@ impl Solver {
     /// `grad = H w - g` with the regularised diagonal.
     fn gradient(&mut self) {
         let n = self.n;
+        let h = active(&self.basis, &self.h, self.hidden);
         for i in 0..n {
             self.grad[i] = self.diag[i] * self.w[i] - self.g[i];
         }
         // H is symmetric: add w_j times row j for the (few) nonzero weights.
-        for (j, row) in self.h.chunks_exact(n).enumerate() {
+        for (j, row) in h.chunks_exact(n).enumerate() {
             let wj = self.w[j];
             if wj == 0.0 {
                 continue;
@@ -703,11 +754,12 @@ impl Solver {
     /// Factors rows `keep..` of the free block in `free`'s order, keeping the rows before.
     fn refactor_from(&mut self, keep: usize) {
         let n = self.n;
+        let h = active(&self.basis, &self.h, self.hidden);
         let f = self.free.len();
         for a in keep..f {
             let ha = self.free[a] * n;
             for c in 0..=a {
-                let mut v = self.h[ha + self.free[c]];
+                let mut v = h[ha + self.free[c]];
                 if a == c {
                     v += self.diag[self.free[a]];
                 }
@@ -776,6 +828,7 @@ impl Solver {
     /// downdate of the trailing block. False when the downdate is not positive definite.
     fn chol_insert(&mut self, pos: usize, v: usize) -> bool {
         let n = self.n;
+        let h = active(&self.basis, &self.h, self.hidden);
         let f = self.chol_free.len();
         // Rows pos.. move down one, opening column pos.
         for a in (pos..f).rev() {
@@ -787,19 +840,19 @@ impl Solver {
         // The new row: L[pos][c] for c < pos, then its diagonal.
         let hv = v * n;
         for c in 0..pos {
-            let val = self.h[hv + self.chol_free[c]]
+            let val = h[hv + self.chol_free[c]]
                 - dot(
                     &self.chol[pos * n..pos * n + c],
                     &self.chol[c * n..c * n + c],
                 );
             self.chol[pos * n + c] = val * self.chol_inv[c];
         }
-        let d2 = self.h[hv + v] + self.diag[v]
+        let d2 = h[hv + v] + self.diag[v]
             - dot(
                 &self.chol[pos * n..pos * n + pos],
                 &self.chol[pos * n..pos * n + pos],
             );
-        if d2.is_nan() || d2 <= 1e-12 * (self.h[hv + v] + self.diag[v]) {
+        if d2.is_nan() || d2 <= 1e-12 * (h[hv + v] + self.diag[v]) {
             self.chol_valid = false;
             return false;
         }
@@ -811,7 +864,7 @@ impl Solver {
         for i in 0..m {
             let a = pos + 1 + i;
             let u = self.chol_free[pos + i];
-            let val = self.h[u * n + v]
+            let val = h[u * n + v]
                 - dot(
                     &self.chol[a * n..a * n + pos],
                     &self.chol[pos * n..pos * n + pos],
@@ -980,6 +1033,27 @@ mod tests {
             stable_markers: markers[..3].to_vec(),
         };
         Solver::new(&rig, &markers, SolverParams::default()).unwrap()
+    }
+
+    #[test]
+    fn solvers_of_one_rig_share_its_basis() {
+        let (a, b, c) = (
+            random_solver(10, 12, 3),
+            random_solver(10, 12, 3),
+            random_solver(10, 12, 4),
+        );
+        assert!(Arc::ptr_eq(&a.basis, &b.basis), "the same rig: one basis");
+        assert!(!Arc::ptr_eq(&a.basis, &c.basis), "another rig: its own");
+        // Hiding a marker works on the solver's own product; the shared one is untouched.
+        let mut a = a;
+        let full = b.basis.h_full.clone();
+        a.set_visible(4, false);
+        a.visibility_changed();
+        assert_ne!(a.h, full);
+        assert_eq!(b.basis.h_full, full);
+        a.set_visible(4, true);
+        a.visibility_changed();
+        assert_eq!(active(&a.basis, &a.h, a.hidden), &full[..]);
     }
 
     /// The factor after deletions and insertions equals a fresh factorisation of the same
