@@ -353,10 +353,48 @@ fn an_independent_decoder_agrees_on_every_frame() {
             assert!(close(a.residual, &b["residual"]));
         }
         assert_eq!(o.other_markers.len(), t["other"].as_array().unwrap().len());
+        let stamps: Vec<u64> = t["stamps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_u64().unwrap())
+            .collect();
+        assert_eq!(o.clocks.to_vec(), stamps, "frame {}", o.frame);
     }
     eprintln!(
         "the PyPI natnet decoder agrees with expressd on all {} frames",
         ours.len()
+    );
+}
+
+/// The real session's server-info message gives the clock its frames' stamps count in, and
+/// with it Motive's own capture-to-send time (cameras' mid-exposure to transmit): 5.4 ms, as
+/// OptiTrack states for its cameras (5.56 ms to 180 Hz).
+#[test]
+fn the_real_server_gives_its_clock_and_its_frames_motives_latency() {
+    let Some(dir) = common::shared("natnet") else {
+        return;
+    };
+    let info =
+        decode_server_info(&std::fs::read(dir.join("serverinfo_packet_v3.bin")).unwrap()).unwrap();
+    assert_eq!(info.clock_hz, Some(3_312_787));
+    let mut ms: Vec<f64> = pcapng_udp(&std::fs::read(dir.join("traffic.pcapng")).unwrap())
+        .into_iter()
+        .filter(|(_, d)| d.len() >= 2 && u16::from_le_bytes([d[0], d[1]]) == NAT_FRAMEOFDATA)
+        .map(|(_, d)| {
+            let f = decode_frame(&d, Version(3, 0)).unwrap();
+            expressd::live::natnet::capture_latency_s(&f, 3_312_787).unwrap() * 1e3
+        })
+        .collect();
+    ms.sort_by(f64::total_cmp);
+    let (p50, lo, hi) = (ms[ms.len() / 2], ms[0], ms[ms.len() - 1]);
+    eprintln!(
+        "Motive's capture-to-send over {} frames: p50 {p50:.3} ms ({lo:.3} to {hi:.3})",
+        ms.len()
+    );
+    assert!(
+        (5.35..5.45).contains(&p50) && lo > 5.0 && hi < 6.0,
+        "{p50} {lo} {hi}"
     );
 }
 

@@ -459,3 +459,78 @@ fn natnet_capture_times_are_motives_own_clock_so_the_age_is_receive_based_and_sa
         "{log}"
     );
 }
+
+/// With a NatNet server that answers the connect message (a stand-in for Motive's command
+/// port, replying with the real session's server-info message, its clock set to the one
+/// `expressd replay` stamps at): the daemon asks once, learns the clock, and reports
+/// capture-to-send age from the cameras' mid-exposure, not receive-based.
+#[test]
+fn natnet_capture_age_counts_from_the_cameras_once_the_server_describes_its_clock() {
+    let _one = common::serial();
+    let Some(dir) = common::shared("natnet") else {
+        return;
+    };
+    let a = StageAssets::get();
+    let script = r#"
+import socket, struct, sys
+info = bytearray(open(sys.argv[1], "rb").read())
+struct.pack_into("<Q", info, 4 + 256 + 8, int(sys.argv[2]))
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", 0))
+print(s.getsockname()[1], flush=True)
+s.settimeout(float(sys.argv[3]))
+n = 0
+try:
+    while True:
+        d, at = s.recvfrom(2048)
+        if len(d) >= 264 and struct.unpack_from("<H", d, 0)[0] == 0 and d[4:12] == b"expressd":
+            n += 1
+            s.sendto(bytes(info), at)
+except socket.timeout:
+    pass
+print(n, flush=True)
+"#;
+    let mut motive = std::process::Command::new("python3")
+        .args(["-c", script])
+        .arg(dir.join("serverinfo_packet_v3.bin"))
+        .arg(expressd::live::natnet::REPLAY_CLOCK_HZ.to_string())
+        .arg("6")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut out = std::io::BufReader::new(motive.stdout.take().unwrap());
+    let mut port = String::new();
+    std::io::BufRead::read_line(&mut out, &mut port).unwrap();
+    let port: u16 = port.trim().parse().unwrap();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let input = format!("format = \"natnet\"\nnatnet_server = \"127.0.0.1:{port}\"");
+    let mut d = Served::start(
+        a,
+        &osc,
+        60.0,
+        &[("input", &input), ("resample", "delay = \"fixed\"")],
+    );
+    let sender = replay(&a.take, d.input, &["--format", "natnet"]);
+    let said = d
+        .wait_line(
+            |l| l.contains("NatNet server Motive 2.1.0 speaks NatNet 3.0; its frames' clocks count at 10000000 Hz"),
+            Duration::from_secs(10),
+        )
+        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    eprintln!("{said}");
+    let _ = collect(&osc, Instant::now() + Duration::from_secs(2), &a.shapes);
+    drop(sender);
+    let log = d.stop();
+    let (p50, p99) = capture_to_send(&log).unwrap_or_else(|| panic!("{log}"));
+    eprintln!("capture to send p50 {p50} p99 {p99} ms");
+    // The fixed 10 ms delay, plus the replay's and the daemon's own sending lateness.
+    assert!((10.0..12.0).contains(&p50), "{log}");
+    let mut connects = String::new();
+    std::io::BufRead::read_line(&mut out, &mut connects).unwrap();
+    let _ = motive.wait();
+    assert_eq!(
+        connects.trim(),
+        "1",
+        "asked once, answered: not asked again"
+    );
+}

@@ -30,6 +30,7 @@ def main():
             "rigid_bodies": [{"id": b.id_num, "pos": list(b.pos), "rot": list(b.rot), "tracked": bool(b.tracking_valid)} for b in f.rigid_bodies],
             "labeled_markers": [{"id": m.id_num, "pos": list(m.pos), "param": m.param, "residual": m.residual} for m in f.labeled_markers],
             "other": [list(p) for p in f.unlabeled_marker_pos],
+            "stamps": [f.suffix.stamp_camera_mid_exposure, f.suffix.stamp_data_received, f.suffix.stamp_transmit],
         })
     json.dump(out, sys.stdout)
 

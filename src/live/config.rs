@@ -326,6 +326,11 @@ pub struct Input {
     pub stream_id: Option<u32>,
     /// NatNet version of the frames until the server's info message says otherwise ("3.0").
     pub natnet_version: String,
+    /// Where Motive takes commands ("192.168.0.106:1510"): the daemon asks it once for its
+    /// server-info message (its NatNet version and the clock its frames' capture times count
+    /// in); none = the frames' sender, port 1510.
+    #[serde(with = "text_or_none")]
+    pub natnet_server: Option<SocketAddr>,
     /// NatNet marker table: lines `model_id,marker_id,label`; empty = model 1, marker k is the
     /// rig's k-th marker (as `expressd replay --format natnet` sends).
     #[serde(with = "path_or_none")]
@@ -356,6 +361,7 @@ impl Default for Input {
             labels: None,
             stream_id: None,
             natnet_version: "3.0".into(),
+            natnet_server: None,
             natnet_map: None,
             up_axis: UpAxis::Z,
             multicast: None,

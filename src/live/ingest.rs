@@ -94,6 +94,12 @@ pub(crate) trait Decode {
         stats: &Stats,
         once: &mut Once<Note>,
     ) -> std::result::Result<(), (Reject, String)>;
+
+    /// A datagram the input sends back after a decode (NatNet asks its server for its
+    /// description), written into `out`, and where to.
+    fn reply(&mut self, _out: &mut Vec<u8>) -> Option<SocketAddr> {
+        None
+    }
 }
 
 /// Everything the inputs share: where frames go, the order they must come in, what has been
@@ -467,6 +473,7 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
             tokio::spawn(udp(ports, ingest, stop))
         }
         (InputFormat::Natnet, _) => {
+            let server = cfg.input.natnet_server;
             let make = move || NatNetInput {
                 version,
                 y_up,
@@ -474,6 +481,10 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
                 actor: None,
                 assets: Vec::new(),
                 smpte: Default::default(),
+                server,
+                clock_hz: None,
+                asked: None,
+                ask: None,
             };
             tokio::spawn(udp(Ports::new(sock, own, make, &mut ingest), ingest, stop))
         }
@@ -667,6 +678,7 @@ async fn udp<R: Producer<Item = InFrame>, D: Decode, F: Fn() -> D>(
     let mut buf = vec![0u8; 65_536];
     let mut roster_rx = ingest.roster_rx.clone();
     let mut roster_open = true;
+    let mut reply = Vec::new();
     let mut left = None;
     loop {
         let got = match left.as_mut() {
@@ -696,9 +708,14 @@ async fn udp<R: Producer<Item = InFrame>, D: Decode, F: Fn() -> D>(
             continue;
         }
         let origin = sequence::origin_of(src);
-        match port.and_then(|k| ports.own.get_mut(k)) {
-            Some(o) => ingest.packet(&mut o.dec, &buf[..n], src, origin),
-            None => ingest.packet(&mut ports.dec, &buf[..n], src, origin),
+        let (sock, dec) = match port.and_then(|k| ports.own.get_mut(k)) {
+            Some(o) => (&o.sock, &mut o.dec),
+            None => (&ports.main, &mut ports.dec),
+        };
+        ingest.packet(dec, &buf[..n], src, origin);
+        if let Some(to) = dec.reply(&mut reply) {
+            // A datagram that cannot go now is asked again later.
+            let _ = sock.try_send_to(&reply, to);
         }
     }
 }
@@ -933,9 +950,27 @@ struct NatNetInput {
     assets: Vec<(String, usize, usize)>,
     /// The stream's timecode, its rate learnt.
     smpte: super::natnet::SmpteClock,
+    /// Motive's command address (`input.natnet_server`); none = the frames' sender, port 1510.
+    server: Option<SocketAddr>,
+    /// The frequency of the frames' clocks, from the server-info message.
+    clock_hz: Option<u64>,
+    /// When the server was last asked for its server-info message.
+    asked: Option<Instant>,
+    /// Where to ask it now.
+    ask: Option<SocketAddr>,
 }
 
+/// How often a NatNet server that has not answered is asked again for its server-info message.
+const NATNET_ASK_EVERY: Duration = Duration::from_secs(5);
+
 impl Decode for NatNetInput {
+    fn reply(&mut self, out: &mut Vec<u8>) -> Option<SocketAddr> {
+        let to = self.ask.take()?;
+        out.clear();
+        out.extend_from_slice(&super::natnet::encode_connect());
+        Some(to)
+    }
+
     fn roster(&mut self, roster: &[Arc<ActorView>]) {
         self.actor = roster
             .iter()
@@ -950,7 +985,7 @@ impl Decode for NatNetInput {
     fn decode(
         &mut self,
         d: &[u8],
-        _src: SocketAddr,
+        src: SocketAddr,
         out: &mut Frames,
         stats: &Stats,
         once: &mut Once<Note>,
@@ -963,9 +998,21 @@ impl Decode for NatNetInput {
         if id == natnet::NAT_SERVERINFO {
             if let Ok(info) = natnet::decode_server_info(d) {
                 self.version = info.version();
+                let first = self.clock_hz.is_none();
+                self.clock_hz = info.clock_hz.or(self.clock_hz);
+                let v = info.app_version;
+                let clock = match self.clock_hz {
+                    Some(hz) if first => format!(
+                        "; its frames' clocks count at {hz} Hz: capture-to-send age from the cameras' mid-exposure on"
+                    ),
+                    _ => String::new(),
+                };
                 tracing::info!(
-                    "NatNet server {} speaks NatNet {}.{}",
+                    "NatNet server {} {}.{}.{} speaks NatNet {}.{}{clock}",
                     info.app,
+                    v[0],
+                    v[1],
+                    v[2],
                     self.version.0,
                     self.version.1
                 );
@@ -978,6 +1025,20 @@ impl Decode for NatNetInput {
         }
         let f = natnet::decode_frame(d, self.version)
             .map_err(|e| ((&e).into(), format!("a NatNet frame: {e}")))?;
+        // Until the server has described itself, ask it (as Motive's own clients do).
+        if self.clock_hz.is_none() && self.asked.is_none_or(|t| t.elapsed() >= NATNET_ASK_EVERY) {
+            self.asked = Some(Instant::now());
+            self.ask = Some(
+                self.server
+                    .unwrap_or(SocketAddr::new(src.ip(), natnet::COMMAND_PORT)),
+            );
+        }
+        // Motive's own capture-to-send time (the network hop after it is not in it).
+        let latency = self
+            .clock_hz
+            .and_then(|hz| natnet::capture_latency_s(&f, hz))
+            .filter(|l| *l < 10.0)
+            .unwrap_or(f64::NAN);
         // 0 means "unknown" to the pipeline: a stream whose clock starts at 0 starts at 1 us.
         let capture_us = ((f.timestamp.max(0.0) * 1e6) as u64).max(1);
         let timecode = self.smpte.read(f.timecode);
@@ -1012,7 +1073,7 @@ impl Decode for NatNetInput {
                 }
             }
             taken = true;
-            finish(frame, capture_us, timecode);
+            finish(frame, capture_us, timecode, latency);
             out.done(*slot, f.frame as u32);
         }
         for (name, slot, markers) in &self.assets {
@@ -1041,7 +1102,7 @@ impl Decode for NatNetInput {
                 }
             }
             taken = true;
-            finish(frame, capture_us, timecode);
+            finish(frame, capture_us, timecode, latency);
             out.done(*slot, f.frame as u32);
         }
         if !taken {
@@ -1058,11 +1119,17 @@ impl Decode for NatNetInput {
     }
 }
 
-/// The capture time and timecode of a NatNet frame. Motive's clocks count in a frequency only
-/// its server description gives: the age is receive-based.
-fn finish(frame: &mut InFrame, capture_us: u64, timecode: Option<super::pipeline::Timecode>) {
+/// The capture time, timecode and Motive's own capture-to-send time of a NatNet frame (NaN
+/// until the server's info message has given its clocks' frequency: then the age is
+/// receive-based).
+fn finish(
+    frame: &mut InFrame,
+    capture_us: u64,
+    timecode: Option<super::pipeline::Timecode>,
+    latency_s: f64,
+) {
     frame.capture_us = capture_us;
-    frame.transit_s = f64::NAN;
+    frame.transit_s = latency_s;
     if let Some((tc, rate)) = timecode {
         frame.timecode = tc;
         frame.timecode_rate = rate;

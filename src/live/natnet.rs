@@ -16,6 +16,10 @@
 pub const NAT_FRAMEOFDATA: u16 = 7;
 /// Server-info message id.
 pub const NAT_SERVERINFO: u16 = 1;
+/// Connect message id (a client asks the server for its server-info message).
+pub const NAT_CONNECT: u16 = 0;
+/// The port Motive takes commands on.
+pub const COMMAND_PORT: u16 = 1510;
 
 /// A NatNet protocol version.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -370,6 +374,8 @@ pub struct ServerInfo {
     pub app_version: [u8; 4],
     /// NatNet version.
     pub natnet: [u8; 4],
+    /// The frequency of the frames' camera and transmit clocks, Hz (NatNet 3.0 and later).
+    pub clock_hz: Option<u64>,
 }
 
 impl ServerInfo {
@@ -392,11 +398,37 @@ pub fn decode_server_info(d: &[u8]) -> Result<ServerInfo, NatNetError> {
     let app = String::from_utf8_lossy(&name[..end]).into_owned();
     let av = r.take(4, "the application version")?;
     let nv = r.take(4, "the NatNet version")?;
+    let clock_hz = if nv[0] >= 3 {
+        r.u64("the clock frequency").ok().filter(|&hz| hz > 0)
+    } else {
+        None
+    };
     Ok(ServerInfo {
         app,
         app_version: [av[0], av[1], av[2], av[3]],
         natnet: [nv[0], nv[1], nv[2], nv[3]],
+        clock_hz,
     })
+}
+
+/// The connect message a NatNet client sends to the server's command port (1510): the server
+/// answers with its server-info message. Says it is NatNet 3.0, as Motive's own client does.
+pub fn encode_connect() -> Vec<u8> {
+    let mut d = Vec::with_capacity(268);
+    d.extend_from_slice(&NAT_CONNECT.to_le_bytes());
+    d.extend_from_slice(&264u16.to_le_bytes());
+    let mut name = [0u8; 256];
+    name[..8].copy_from_slice(b"expressd");
+    d.extend_from_slice(&name);
+    d.extend_from_slice(&[3, 0, 0, 0, 3, 0, 0, 0]);
+    d
+}
+
+/// Motive's own capture-to-send time of a frame: from the cameras' mid-exposure to its
+/// transmit, on the clock whose frequency the server-info message gives (NatNet 3.0 and later).
+pub fn capture_latency_s(f: &Frame, clock_hz: u64) -> Option<f64> {
+    let [mid, _, sent] = f.clocks;
+    (mid > 0 && sent >= mid && clock_hz > 0).then(|| (sent - mid) as f64 / clock_hz as f64)
 }
 
 /// Reads NatNet's SMPTE timecode (hours, minutes, seconds and frames packed a byte each, and
@@ -501,6 +533,21 @@ pub fn encode_frame_v3(
     out.extend_from_slice(&0i32.to_le_bytes()); // end of data
     let len = (out.len() - 4) as u16;
     out[2..4].copy_from_slice(&len.to_le_bytes());
+}
+
+/// The clock `expressd replay --format natnet` stamps its frames' camera and transmit clocks
+/// with, Hz (Motive's is the capture PC's performance counter, e.g. 3,312,787 Hz).
+pub const REPLAY_CLOCK_HZ: u64 = 10_000_000;
+
+/// Sets the camera mid-exposure, data received and transmit clocks of a frame made by
+/// [`encode_frame_v3`] (they are its last fields but the params and the end marker).
+pub fn stamp_clocks(frame: &mut [u8], clocks: [u64; 3]) {
+    let Some(at) = frame.len().checked_sub(30) else {
+        return;
+    };
+    for (k, c) in clocks.iter().enumerate() {
+        frame[at + 8 * k..at + 8 * k + 8].copy_from_slice(&c.to_le_bytes());
+    }
 }
 
 #[cfg(test)]

@@ -155,6 +155,11 @@ pub fn replay(take: &Take, opts: &ReplayOptions, stop: &AtomicBool) -> Result<u6
                 take.frame(f),
                 &mut buf,
             );
+            // The cameras exposed at the frame's instant; it goes out now (ticks since start).
+            let hz = super::natnet::REPLAY_CLOCK_HZ as f64;
+            let now = (start.elapsed().as_secs_f64() * hz) as u64;
+            let mid = ((k as f64 * period * hz) as u64).max(1).min(now.max(1));
+            super::natnet::stamp_clocks(&mut buf, [mid, now, now]);
         } else {
             mkf1::encode_frame(&h, take.frame(f), &mut buf);
         }
