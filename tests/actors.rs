@@ -185,9 +185,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
-    let socks: Vec<UdpSocket> = (0..4)
-        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
-        .collect();
+    let socks = sinks(4);
     let port = |k: usize| socks[k].local_addr().unwrap().port();
     let three = vec![
         actor("ana", 1, "happy", 0.4, port(0)),
@@ -196,12 +194,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
     ];
     // Two synthesis threads: ana and cy on one, bob on the other.
     let mut d = Served::start_text(&config(a, 2, &three), &[]);
-    let start = d
-        .log
-        .iter()
-        .find(|l| l.contains("listening"))
-        .unwrap()
-        .clone();
+    let start = start_line(&d);
     assert!(
         start.contains("3 actors on 2 synthesis threads (2, 1 actors each)")
             && start.contains("ana (stream 1, happy 0.40 in marker space, to 127.0.0.1:")
@@ -515,9 +508,7 @@ fn bad_stages_are_refused_at_check_naming_the_actor() {
 fn vicon_subjects_pick_their_actors() {
     let a = StageAssets::get();
     let (_server, at) = common::vicon_server(&a.take, &["--loop", "--subject", "Ana"]);
-    let socks: Vec<UdpSocket> = (0..2)
-        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
-        .collect();
+    let socks = sinks(2);
     let vicon = |actors: &[(&str, &str, u16)]| {
         let mut t = config(a, 1, &[]).replace(
             "[input]\nbind = \"127.0.0.1:0\"\n",
@@ -772,9 +763,7 @@ fn natnet_assets_pick_their_actors() {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
-    let socks: Vec<UdpSocket> = (0..3)
-        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
-        .collect();
+    let socks = sinks(3);
     let port = |k: usize| socks[k].local_addr().unwrap().port();
     let natnet = |actors: &[(&str, &str, u16)]| {
         let mut t = config(a, 1, &[]).replace(
@@ -915,6 +904,22 @@ fn natnet_stages_are_checked() {
     }
 }
 
+/// `n` sockets for the actors' outputs.
+fn sinks(n: usize) -> Vec<UdpSocket> {
+    (0..n)
+        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
+        .collect()
+}
+
+/// The daemon's start line.
+fn start_line(d: &Served) -> String {
+    d.log
+        .iter()
+        .find(|l| l.contains("listening"))
+        .expect("a start line")
+        .clone()
+}
+
 /// The port an actor listens on, from the start line ("ana (port 127.0.0.1:PORT, ...").
 fn actor_port(line: &str, name: &str) -> std::net::SocketAddr {
     line.split(&format!("{name} (port "))
@@ -933,9 +938,7 @@ fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
-    let socks: Vec<UdpSocket> = (0..4)
-        .map(|_| UdpSocket::bind("127.0.0.1:0").unwrap())
-        .collect();
+    let socks = sinks(4);
     let port = |k: usize| socks[k].local_addr().unwrap().port();
     let own = |name: &str, k: usize| {
         format!(
@@ -949,12 +952,7 @@ fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
     );
     let three = vec![own("ana", 0), own("bob", 1), shared];
     let mut d = Served::start_text(&config(a, 1, &three), &[]);
-    let start = d
-        .log
-        .iter()
-        .find(|l| l.contains("listening"))
-        .unwrap()
-        .clone();
+    let start = start_line(&d);
     let (ana, bob) = (actor_port(&start, "ana"), actor_port(&start, "bob"));
     assert!(
         ana != bob && ana != d.input && bob != d.input && start.contains("cy (first stream"),

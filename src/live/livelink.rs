@@ -72,6 +72,13 @@ pub fn head_angles(q: [f32; 4]) -> [f32; 3] {
         }
     }
     let pitch = (-rel[1][2]).clamp(-1.0, 1.0).asin();
+    // Face straight up or down (pitch ±90 degrees): yaw and roll turn about one axis, and
+    // their row and column above are zero; the turn is all yaw.
+    if rel[1][0].hypot(rel[1][1]) < 1e-9 {
+        let sb = -rel[1][2].signum();
+        let yaw = (sb * rel[0][1]).atan2(rel[0][0]);
+        return [yaw as f32, pitch as f32, 0.0];
+    }
     let yaw = rel[0][2].atan2(rel[2][2]);
     let roll = rel[1][0].atan2(rel[1][1]);
     [yaw as f32, pitch as f32, roll as f32]
@@ -411,6 +418,28 @@ mod tests {
             for (g, w) in back.iter().zip(a) {
                 assert!((g - w).abs() < 1e-5, "{back:?} vs {a:?}");
             }
+        }
+    }
+
+    /// A face turned straight up or down (pitch ±90 degrees, where yaw and roll turn about one
+    /// axis) still reads as angles that compose back to its rotation: the stage's own axes (a
+    /// head quaternion of identity) are such a pose.
+    #[test]
+    fn a_face_turned_straight_up_or_down_reads_back_as_its_rotation() {
+        let same = |a: [f32; 4], b: [f32; 4]| {
+            let d: f32 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+            d.abs() > 1.0 - 1e-6
+        };
+        let identity = [0.0, 0.0, 0.0, 1.0];
+        let angles = head_angles(identity);
+        assert!(
+            same(head_rotation(angles), identity),
+            "identity read as {angles:?}"
+        );
+        for (yaw, pitch) in [(0.4f32, 1.0f32), (-2.0, -1.0), (3.0, 1.0)] {
+            let q = head_rotation([yaw, pitch * std::f32::consts::FRAC_PI_2, 0.3]);
+            let back = head_rotation(head_angles(q));
+            assert!(same(back, q), "{q:?} read back as {back:?}");
         }
     }
 
