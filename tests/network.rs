@@ -169,9 +169,15 @@ fn reordered_and_duplicated_frames_are_each_used_once_in_their_place() {
         duplicate: 0.05,
         ..Default::default()
     };
-    // A fixed 10 ms: each frame the relay holds back must still come in time for its instant.
-    let (out, rep, log) = impaired(imp, &[("resample", "delay = \"fixed\"")], 4.0);
-    assert!(log.contains("; delay 10.00 ms"), "{log}");
+    // A fixed delay: each frame the relay holds back (until after the next, a period later)
+    // must still come in time for its instant. 15 ms, not the default 10: at 10 the margin is
+    // 1.7 ms, which the relay's thread overran once on CI's loaded machine.
+    let (out, rep, log) = impaired(
+        imp,
+        &[("resample", "delay = \"fixed\"\ndelay_ms = 15.0")],
+        4.0,
+    );
+    assert!(log.contains("; delay 15.00 ms"), "{log}");
     let (reordered, duplicates, late) = (
         stopped(&log, "reordered"),
         stopped(&log, "duplicates"),
