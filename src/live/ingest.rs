@@ -552,6 +552,8 @@ struct Ports<D, F> {
     dec: D,
     own: Vec<OwnPort<D>>,
     make: F,
+    /// The socket to look at first next time (the one after the last read).
+    turn: usize,
 }
 
 impl<D: Decode, F: Fn() -> D> Ports<D, F> {
@@ -576,6 +578,7 @@ impl<D: Decode, F: Fn() -> D> Ports<D, F> {
             dec: make(),
             own,
             make,
+            turn: 0,
         };
         ingest.take_roster(true);
         p.follow(ingest);
@@ -631,15 +634,23 @@ impl<D: Decode, F: Fn() -> D> Ports<D, F> {
 
     /// The next datagram on any of the sockets, into `buf`: its length, source and socket
     /// (`None` = the shared one, else an index into `own`).
-    async fn recv(&self, buf: &mut [u8]) -> (usize, SocketAddr, Option<usize>) {
+    async fn recv(&mut self, buf: &mut [u8]) -> (usize, SocketAddr, Option<usize>) {
         std::future::poll_fn(|cx| {
-            let socks = std::iter::once(&self.main).chain(self.own.iter().map(|o| &o.sock));
-            for (k, sock) in socks.enumerate() {
+            // Starting after the socket read last, so a busy one cannot keep the others waiting.
+            let count = 1 + self.own.len();
+            for j in 0..count {
+                let k = (self.turn + j) % count;
+                let sock = if k == 0 {
+                    &self.main
+                } else {
+                    &self.own[k - 1].sock
+                };
                 loop {
                     let mut rb = tokio::io::ReadBuf::new(&mut *buf);
                     match sock.poll_recv_from(cx, &mut rb) {
                         std::task::Poll::Ready(Ok(src)) => {
                             let n = rb.filled().len();
+                            self.turn = k + 1;
                             return std::task::Poll::Ready((n, src, k.checked_sub(1)));
                         }
                         // An ICMP error from an earlier send, say: look again.
@@ -700,22 +711,22 @@ async fn udp<R: Producer<Item = InFrame>, D: Decode, F: Fn() -> D>(
                 }
             },
         };
+        // The datagram first, by the decoder of the socket it came to (a reload may reorder
+        // the actors' ports), then the new roster.
+        if let Some((n, src, port)) = got.filter(|&(_, src, _)| ingest.allowed(src)) {
+            let origin = sequence::origin_of(src);
+            let (sock, dec) = match port.and_then(|k| ports.own.get_mut(k)) {
+                Some(o) => (&o.sock, &mut o.dec),
+                None => (&ports.main, &mut ports.dec),
+            };
+            ingest.packet(dec, &buf[..n], src, origin);
+            if let Some(to) = dec.reply(&mut reply) {
+                // A datagram that cannot go now is asked again later.
+                let _ = sock.try_send_to(&reply, to);
+            }
+        }
         if ingest.take_roster(false) {
             ports.follow(&ingest);
-        }
-        let Some((n, src, port)) = got else { continue };
-        if !ingest.allowed(src) {
-            continue;
-        }
-        let origin = sequence::origin_of(src);
-        let (sock, dec) = match port.and_then(|k| ports.own.get_mut(k)) {
-            Some(o) => (&o.sock, &mut o.dec),
-            None => (&ports.main, &mut ports.dec),
-        };
-        ingest.packet(dec, &buf[..n], src, origin);
-        if let Some(to) = dec.reply(&mut reply) {
-            // A datagram that cannot go now is asked again later.
-            let _ = sock.try_send_to(&reply, to);
         }
     }
 }
