@@ -85,11 +85,12 @@ fn the_weights_csv_is_what_was_sent_and_survives_kill_9() {
     assert!(sent.len() > 150, "{} frames sent", sent.len());
 
     let body = std::fs::read_to_string(&csv).unwrap();
-    assert!(
-        body.ends_with('\n'),
-        "a line cut short: {:?}",
-        &body[body.len().saturating_sub(80)..]
-    );
+    // The kill can land inside the operating system's write of a flush, which the kernel stops
+    // at a page boundary: then the file's last line is cut short, and only the last line.
+    let (body, cut) = match body.rfind('\n') {
+        Some(i) if i + 1 < body.len() => (&body[..=i], Some(&body[i + 1..])),
+        _ => (&body[..], None),
+    };
     let mut lines = body.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(&header[..3], ["time_s", "timecode", "actor"]);
@@ -116,6 +117,19 @@ fn the_weights_csv_is_what_was_sent_and_survives_kill_9() {
             assert_eq!(&vals, *v, "the recorded frame at {t} is not the one sent");
         }
         rows.push(t);
+    }
+    if let Some(cut) = cut {
+        // What the cut line holds is the start of a row the recorder writes: whole fields,
+        // the last perhaps partly, no more of them than the header has.
+        let f: Vec<&str> = cut.split(',').collect();
+        assert!(f.len() <= header.len(), "cut line {cut:?}");
+        assert!(
+            f[..f.len() - 1]
+                .iter()
+                .enumerate()
+                .all(|(i, v)| (1..=2).contains(&i) || v.parse::<f64>().is_ok()),
+            "cut line {cut:?}"
+        );
     }
     // Every frame sent more than a second before the kill is in the file.
     let last = sent.last().unwrap().0;

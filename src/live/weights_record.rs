@@ -2,7 +2,8 @@
 //! performance is kept as the engine received it. The sender hands each actor's first
 //! output's frames (as sent: after response and names) through an SPSC ring to this thread,
 //! which writes them and pushes them to the operating system at least every half second:
-//! after `kill -9` the file holds every frame but the last half second's, each line whole.
+//! after `kill -9` the file holds every frame but the last half second's, each line whole but
+//! perhaps the last (a kill inside the kernel's write of a flush stops it at a page boundary).
 //!
 //! Two layouts: `csv` (`time_s,timecode,actor,` then the output's names) and `livelinkface`,
 //! the CSV Epic's Live Link Face app exports and Unreal imports (`Timecode,BlendShapeCount,`
