@@ -328,10 +328,8 @@ fn loop_wakes(d: &Served) -> u64 {
 fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
     let _one = common::serial();
     let a = StageAssets::get();
-    let text = config(a, "listen = \"127.0.0.1:0\"").replace(
-        "status_interval_s = 0.3",
-        "status_interval_s = 0.0",
-    );
+    let text = config(a, "listen = \"127.0.0.1:0\"")
+        .replace("status_interval_s = 0.3", "status_interval_s = 0.0");
     let mut d = Served::start_text(&text, &[]);
     let at = monitor_addr(&mut d);
     // Twice: before any page, and after a page has come and gone.
@@ -340,7 +338,10 @@ fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
         let w0 = loop_wakes(&d);
         std::thread::sleep(Duration::from_secs(1));
         let idle = loop_wakes(&d) - w0;
-        assert!(idle < 10, "round {round}: {idle} wake-ups in a second with no page");
+        assert!(
+            idle < 10,
+            "round {round}: {idle} wake-ups in a second with no page"
+        );
         // A page: frames at about 30 a second from the first.
         let mut ws = common::ws::connect(at, "/ws").expect("/ws upgrades");
         assert!(ws.recv_type("layout").is_some());
@@ -350,7 +351,10 @@ fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
             ws.recv_type("frame").expect("a frame");
             n += 1;
         }
-        assert!((10..=18).contains(&n), "round {round}: {n} frames in half a second");
+        assert!(
+            (10..=18).contains(&n),
+            "round {round}: {n} frames in half a second"
+        );
         drop(ws);
         // The session ends when its next frame finds the page gone.
         let t0 = Instant::now();
@@ -367,6 +371,56 @@ fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
         }
     }
     d.stop();
+}
+
+/// Voluntary context switches (sleeps ended by a wake-up) of the daemon's thread `name`.
+fn thread_wakes(d: &Served, name: &str) -> u64 {
+    let pid = d.child.id();
+    for e in std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .flatten()
+    {
+        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+        if comm.trim() == name {
+            let status = std::fs::read_to_string(e.path().join("status")).unwrap();
+            return status
+                .lines()
+                .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse().ok())
+                .unwrap();
+        }
+    }
+    panic!("no thread {name}");
+}
+
+#[test]
+fn the_synthesis_thread_wakes_for_the_ticks_an_output_sends() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    // 120 Hz synthesis: at 60 Hz out (the default) a wake-up computes two ticks; at 120 Hz
+    // out, one.
+    for (rate, low, high) in [("60.0", 45, 80), ("120.0", 100, 140)] {
+        let text = config(a, "").replace(
+            "targets = [\"127.0.0.1:9\"]",
+            &format!("targets = [\"127.0.0.1:9\"]\nrate_hz = {rate}"),
+        );
+        let mut d = Served::start_text(&text, &[]);
+        let _replay = d.replay_loop(&a.take);
+        d.wait_line(
+            |l| l.starts_with("expressd: in ") && !l.starts_with("expressd: in 0/s"),
+            Duration::from_secs(10),
+        )
+        .unwrap_or_else(|| panic!("no frames: {}", d.log.join("\n")));
+        let w0 = thread_wakes(&d, "expressd-synth");
+        std::thread::sleep(Duration::from_secs(2));
+        let per_s = (thread_wakes(&d, "expressd-synth") - w0) / 2;
+        assert!(
+            (low..=high).contains(&per_s),
+            "output at {rate} Hz: the synthesis thread woke {per_s} times a second"
+        );
+        let log = d.stop();
+        assert!(log.contains(" 0 dropped"), "{log}");
+    }
 }
 
 #[test]
