@@ -313,22 +313,7 @@ pub(crate) fn make(
         stats: stats.clone(),
         input: Default::default(),
     });
-    let mut steps: Vec<u64> = view
-        .outputs
-        .iter()
-        .map(|o| o.cfg.step(cfg.resample.rate_hz))
-        .collect();
-    steps.sort_unstable();
-    steps.dedup();
-    Ok((
-        Box::new(Actor {
-            slot,
-            core,
-            stats,
-            steps,
-        }),
-        view,
-    ))
+    Ok((Box::new(Actor { slot, core, stats }), view))
 }
 
 /// The first free slot (none in use by `taken`).
