@@ -135,8 +135,21 @@ fn main() {
             })
         })
         .collect();
+    // A sleeper paced as the synthesis thread is, beside the daemon for the whole run: how
+    // often this machine wakes a thread over 2 ms late, for reading "sent over 2 ms late".
+    let beside_done = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let beside = {
+        let done = beside_done.clone();
+        let spin = wait == "spin";
+        std::thread::spawn(move || {
+            common::paced_floor(floor_us, spin, |_| {
+                done.load(std::sync::atomic::Ordering::Relaxed)
+            })
+        })
+    };
     let t0 = Instant::now();
     let cpu0 = common::process_cpu_s(pid);
+    let threads0 = common::thread_cpu_s(pid);
     let mut replay = Command::new(bin)
         .arg("replay")
         .arg(&take_path)
@@ -156,6 +169,9 @@ fn main() {
     }
     let wall = t0.elapsed().as_secs_f64();
     let streaming_cpu = common::process_cpu_s(pid) - cpu0;
+    let threads1 = common::thread_cpu_s(pid);
+    beside_done.store(true, std::sync::atomic::Ordering::Relaxed);
+    let beside = beside.join().unwrap();
     pages_done.store(true, std::sync::atomic::Ordering::Relaxed);
     std::thread::sleep(Duration::from_millis(300));
     peak = peak.max(status_kb(pid, "VmHWM:"));
@@ -210,6 +226,29 @@ fn main() {
         100.0 * streaming_cpu / wall
     );
     println!("  peak RSS of the daemon: {:.1} MB", peak as f64 / 1024.0);
+    println!(
+        "  a 120 Hz sleeper beside the daemon during the run woke over 2 ms after its deadline {} times in {} (p99 {:.1} us late)",
+        beside.woke_over_2ms, beside.waits, beside.woke_p99
+    );
+    // Where the whole daemon's CPU went while the take streamed, by thread name.
+    let mut by_name: Vec<(String, f64)> = Vec::new();
+    for (name, end) in &threads1 {
+        let was: f64 = threads0.iter().filter(|t| &t.0 == name).map(|t| t.1).sum();
+        let now: f64 = threads1.iter().filter(|t| &t.0 == name).map(|t| t.1).sum();
+        if !by_name.iter().any(|b| &b.0 == name) {
+            let _ = end;
+            by_name.push((name.clone(), now - was));
+        }
+    }
+    by_name.sort_by(|x, y| y.1.total_cmp(&x.1));
+    println!(
+        "  CPU of the daemon's threads while the take streamed: {}",
+        by_name
+            .iter()
+            .map(|(n, c)| format!("{n} {:.2}%", 100.0 * c / wall))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
     for (name, cpu) in threads
         .iter()
         .filter(|(n, _)| n == "expressd-synth" || n == "expressd-osc")

@@ -312,6 +312,117 @@ fn the_page_and_its_stream_carry_what_the_daemon_does() {
     );
 }
 
+/// How many times the daemon's event loop (its main thread) went to sleep and was woken,
+/// from /proc: voluntary context switches.
+fn loop_wakes(d: &Served) -> u64 {
+    let pid = d.child.id();
+    let status = std::fs::read_to_string(format!("/proc/{pid}/task/{pid}/status")).unwrap();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap()
+}
+
+#[test]
+fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let text = config(a, "listen = \"127.0.0.1:0\"")
+        .replace("status_interval_s = 0.3", "status_interval_s = 0.0");
+    let mut d = Served::start_text(&text, &[]);
+    let at = monitor_addr(&mut d);
+    // Twice: before any page, and after a page has come and gone.
+    for round in 0..2 {
+        // No page: the event loop sleeps (it woke 30 times a second for a feed nobody read).
+        let w0 = loop_wakes(&d);
+        std::thread::sleep(Duration::from_secs(1));
+        let idle = loop_wakes(&d) - w0;
+        assert!(
+            idle < 10,
+            "round {round}: {idle} wake-ups in a second with no page"
+        );
+        // A page: frames at about 30 a second from the first.
+        let mut ws = common::ws::connect(at, "/ws").expect("/ws upgrades");
+        assert!(ws.recv_type("layout").is_some());
+        let t0 = Instant::now();
+        let mut n = 0;
+        while t0.elapsed() < Duration::from_millis(500) {
+            ws.recv_type("frame").expect("a frame");
+            n += 1;
+        }
+        assert!(
+            (10..=18).contains(&n),
+            "round {round}: {n} frames in half a second"
+        );
+        drop(ws);
+        // The session ends when its next frame finds the page gone.
+        let t0 = Instant::now();
+        loop {
+            let w0 = loop_wakes(&d);
+            std::thread::sleep(Duration::from_millis(300));
+            if loop_wakes(&d) - w0 < 3 {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(5),
+                "round {round}: the feed goes on with its page gone"
+            );
+        }
+    }
+    d.stop();
+}
+
+/// Voluntary context switches (sleeps ended by a wake-up) of the daemon's thread `name`.
+fn thread_wakes(d: &Served, name: &str) -> u64 {
+    let pid = d.child.id();
+    for e in std::fs::read_dir(format!("/proc/{pid}/task"))
+        .unwrap()
+        .flatten()
+    {
+        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+        if comm.trim() == name {
+            let status = std::fs::read_to_string(e.path().join("status")).unwrap();
+            return status
+                .lines()
+                .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+                .and_then(|v| v.trim().parse().ok())
+                .unwrap();
+        }
+    }
+    panic!("no thread {name}");
+}
+
+#[test]
+fn the_synthesis_thread_wakes_for_the_ticks_an_output_sends() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    // 120 Hz synthesis: at 60 Hz out (the default) a wake-up computes two ticks; at 120 Hz
+    // out, one.
+    for (rate, low, high) in [("60.0", 45, 80), ("120.0", 100, 140)] {
+        let text = config(a, "").replace(
+            "targets = [\"127.0.0.1:9\"]",
+            &format!("targets = [\"127.0.0.1:9\"]\nrate_hz = {rate}"),
+        );
+        let mut d = Served::start_text(&text, &[]);
+        let _replay = d.replay_loop(&a.take);
+        d.wait_line(
+            |l| l.starts_with("expressd: in ") && !l.starts_with("expressd: in 0/s"),
+            Duration::from_secs(10),
+        )
+        .unwrap_or_else(|| panic!("no frames: {}", d.log.join("\n")));
+        let w0 = thread_wakes(&d, "expressd-synth");
+        std::thread::sleep(Duration::from_secs(2));
+        let per_s = (thread_wakes(&d, "expressd-synth") - w0) / 2;
+        assert!(
+            (low..=high).contains(&per_s),
+            "output at {rate} Hz: the synthesis thread woke {per_s} times a second"
+        );
+        let log = d.stop();
+        assert!(log.contains(" 0 dropped"), "{log}");
+    }
+}
+
 #[test]
 fn the_page_and_its_stream_need_the_token_off_loopback() {
     // One at a time: the browser test beside them takes most of the machine.

@@ -343,7 +343,15 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
             core.intensities(),
             core.calibration(),
         ));
-        Box::new(Actor { slot, core, stats })
+        // Outputs at 60 Hz and, for the actor added, 40 Hz: the thread computes two or
+        // three ticks a wake-up.
+        let steps = if slot == 2 { vec![2, 3] } else { vec![2] };
+        Box::new(Actor {
+            slot,
+            core,
+            stats,
+            steps,
+        })
     };
     for wait in [Wait::Sleep, Wait::Spin] {
         let cast = Cast::new(vec![actor(0), actor(1)]);

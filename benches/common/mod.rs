@@ -173,6 +173,26 @@ fn fixed_work(rounds: u64, buf: &mut [f64; 512]) -> f64 {
 /// everything above its fastest time is the machine: caches and processors the wait gave to
 /// others, interrupts, the host.
 pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> ((f64, f64, f64), f64) {
+    let f = paced_floor(target_us, spin, |k| k as f64 >= seconds * 120.0);
+    ((f.work_us, f.cpu_p50, f.cpu_p99), f.woke_p99)
+}
+
+/// What [`paced_floor`] measured.
+pub struct Floor {
+    pub work_us: f64,
+    pub cpu_p50: f64,
+    pub cpu_p99: f64,
+    /// How late the waits ended, p99, µs.
+    pub woke_p99: f64,
+    /// Waits that ended over 2 ms after their deadline (a frame the daemon sends that late is
+    /// counted "sent over 2 ms late"), and the waits.
+    pub woke_over_2ms: usize,
+    pub waits: usize,
+}
+
+/// The noise floor's loop, until `done(waits so far)`: for [`noise_floor`], and beside a live
+/// run (a sleeper paced as the synthesis thread is, on the same machine at the same time).
+pub fn paced_floor(target_us: f64, spin: bool, done: impl Fn(usize) -> bool) -> Floor {
     use expressd::live::pipeline::thread_cpu_ns;
     use std::time::{Duration, Instant};
     let mut buf = [0.0f64; 512];
@@ -192,11 +212,11 @@ pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> ((f64, f64, f64)
     let ns = fastest(probe, &mut buf, &mut sink);
     let rounds = ((probe as f64) * target_us * 1e3 / ns as f64).max(1.0) as u64;
     let work_us = fastest(rounds, &mut buf, &mut sink) as f64 / 1e3;
-    let n = (seconds * 120.0).max(1.0) as usize;
-    let mut v = Vec::with_capacity(n);
-    let mut woke = Vec::with_capacity(n);
+    let mut v = Vec::with_capacity(1 << 16);
+    let mut woke = Vec::with_capacity(1 << 16);
     let start = Instant::now();
-    for k in 0..n {
+    let mut k = 0;
+    while k == 0 || !done(k) {
         let deadline = start + Duration::from_secs_f64((k + 1) as f64 / 120.0);
         if spin {
             while Instant::now() < deadline {
@@ -213,10 +233,18 @@ pub fn noise_floor(target_us: f64, seconds: f64, spin: bool) -> ((f64, f64, f64)
         let c0 = thread_cpu_ns();
         sink += fixed_work(std::hint::black_box(rounds), &mut buf);
         v.push(thread_cpu_ns() - c0);
+        k += 1;
     }
     std::hint::black_box(sink);
     v.sort_unstable();
     woke.sort_unstable();
     let at = |v: &[u64], q: f64| v[((v.len() - 1) as f64 * q).round() as usize] as f64 / 1e3;
-    ((work_us, at(&v, 0.5), at(&v, 0.99)), at(&woke, 0.99))
+    Floor {
+        work_us,
+        cpu_p50: at(&v, 0.5),
+        cpu_p99: at(&v, 0.99),
+        woke_p99: at(&woke, 0.99),
+        woke_over_2ms: woke.iter().filter(|&&w| w > 2_000_000).count(),
+        waits: woke.len(),
+    }
 }

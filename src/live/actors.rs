@@ -313,7 +313,22 @@ pub(crate) fn make(
         stats: stats.clone(),
         input: Default::default(),
     });
-    Ok((Box::new(Actor { slot, core, stats }), view))
+    let mut steps: Vec<u64> = view
+        .outputs
+        .iter()
+        .map(|o| o.cfg.step(cfg.resample.rate_hz))
+        .collect();
+    steps.sort_unstable();
+    steps.dedup();
+    Ok((
+        Box::new(Actor {
+            slot,
+            core,
+            stats,
+            steps,
+        }),
+        view,
+    ))
 }
 
 /// The first free slot (none in use by `taken`).

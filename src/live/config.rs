@@ -578,6 +578,14 @@ pub struct Output {
     pub filter: Vec<super::response::FilterRule>,
 }
 
+impl Output {
+    /// It sends every `step`th tick of synthesis at `synthesis_hz` (which `--check` has seen
+    /// it divides).
+    pub fn step(&self, synthesis_hz: f64) -> u64 {
+        (synthesis_hz / self.rate_hz).round().max(1.0) as u64
+    }
+}
+
 impl Default for Output {
     fn default() -> Self {
         Output {

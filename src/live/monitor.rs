@@ -39,15 +39,20 @@ pub(crate) struct Monitor {
     pub feed: Feed,
 }
 
-/// The newest frame of the page's data, shared by every `/ws` session.
+/// The newest frame of the page's data, shared by every `/ws` session, and the wake-up a
+/// session gives the feed when it starts watching (with no page watching, the feed sleeps).
 #[derive(Clone)]
-pub(crate) struct Feed(Arc<tokio::sync::watch::Sender<Utf8Bytes>>);
+pub(crate) struct Feed(
+    Arc<tokio::sync::watch::Sender<Utf8Bytes>>,
+    Arc<tokio::sync::Notify>,
+);
 
 impl Default for Feed {
     fn default() -> Self {
-        Feed(Arc::new(tokio::sync::watch::Sender::new(
-            Utf8Bytes::from_static(""),
-        )))
+        Feed(
+            Arc::new(tokio::sync::watch::Sender::new(Utf8Bytes::from_static(""))),
+            Default::default(),
+        )
     }
 }
 
@@ -693,7 +698,8 @@ fn frame_json(m: &Monitor, r: &Roster, w: &mut Window) -> String {
 }
 
 /// Builds a frame of the page's data every [`WS_EVERY`] while any page watches (once for
-/// all of them), until the daemon stops.
+/// all of them), until the daemon stops. With no page watching it sleeps until one starts
+/// (a daemon nobody looks at wakes for nothing: 30 wake-ups a second were a tenth of its CPU).
 async fn feed_loop(m: Monitor) {
     let mut stop = m.stop.clone();
     let mut roster_rx = m.roster.clone();
@@ -701,6 +707,16 @@ async fn feed_loop(m: Monitor) {
     let mut tick = tokio::time::interval(WS_EVERY);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     loop {
+        if m.feed.0.receiver_count() == 0 {
+            tokio::select! {
+                _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
+                _ = m.feed.1.notified() => {}
+            }
+            // The latency window starts again with the page.
+            window = Window::new();
+            tick.reset_immediately();
+            continue;
+        }
         tokio::select! {
             _ = async { let _ = stop.wait_for(|s| *s).await; } => break,
             _ = tick.tick() => {
@@ -728,6 +744,7 @@ async fn session(m: Monitor, mut sock: WebSocket) {
     let roster = roster_rx.borrow_and_update().clone();
     let mut feed = m.feed.0.subscribe();
     feed.mark_unchanged();
+    m.feed.1.notify_one();
     if sock
         .send(Message::Text(layout_json(&roster).to_string().into()))
         .await

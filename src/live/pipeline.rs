@@ -784,7 +784,22 @@ pub struct Actor {
     pub core: Core,
     /// What it publishes.
     pub stats: Arc<ActorStats>,
+    /// Its outputs' steps: an output sends every `step`th tick (the synthesis rate over the
+    /// output's). The thread wakes for the ticks some output sends and ticks the ones between
+    /// with them (empty: every tick).
+    pub steps: Vec<u64>,
 }
+
+/// The first tick at or after `k` that an output sending every `step`th tick sends (`step - 1`,
+/// `2 step - 1`, ...).
+pub fn sent_from(k: u64, step: u64) -> u64 {
+    let step = step.max(1);
+    k + (step - 1 - k % step) % step
+}
+
+/// The most ticks one wake-up computes (with an output at 10 Hz, a wake-up every fourth tick
+/// rather than every twelfth: the rings hold a batch with room to spare).
+pub const MAX_BATCH: u64 = 4;
 
 impl Actor {
     /// Publishes the emotion and every emotion's intensity (after control), and marks the
@@ -859,6 +874,13 @@ impl Cast {
 /// Runs a synthesis thread until `stop` is set: ticks every actor, in slot order, on absolute
 /// deadlines of one grid at `rate_hz`, reading input and control without waiting and writing
 /// output without waiting.
+///
+/// It wakes only for the ticks an output sends (with the default 60 Hz output at 120 Hz
+/// synthesis, every second tick) and computes the ticks since its last wake-up then, oldest
+/// first: the sender reads them together anyway (it averages them into the frame it sends),
+/// so what is sent and when are the same, for half the wake-ups (on the machines in
+/// BENCHMARKS.md a wake-up cost as much again as a tick). A frame that arrives between two
+/// ticks of a batch is in time for both.
 pub fn run(
     wait: Wait,
     rate_hz: f64,
@@ -875,21 +897,29 @@ pub fn run(
     let period = Duration::from_secs_f64(1.0 / rate_hz);
     let mut out = OutFrame::empty();
     let mut pacer = Pacer::new(wait);
-    let mut k: u64 = 0;
     let first = Instant::now().duration_since(start).as_secs_f64();
-    let k0 = (first * rate_hz).ceil() as u64;
+    // The next tick to compute.
+    let mut next = (first * rate_hz).ceil() as u64;
     while !stop.load(Ordering::Relaxed) {
-        let tick = k0 + k;
-        let t = tick as f64 / rate_hz;
-        let deadline = start + period.mul_f64(tick as f64);
+        // This wake-up's last tick: the first that some output sends.
+        let last = order
+            .iter()
+            .filter_map(|&s| table[s].as_ref())
+            .flat_map(|a| a.steps.iter().map(|&st| sent_from(next, st)))
+            .min()
+            .unwrap_or(next)
+            .min(next + MAX_BATCH - 1);
+        let deadline = start + period.mul_f64(last as f64);
         let now = Instant::now();
         if deadline > now {
             pacer.wait_until(deadline);
         } else if now - deadline > period * 4 {
             // Far behind (the machine stalled us): skip to the present rather than burst.
             let behind = ((now - deadline).as_secs_f64() * rate_hz) as u64;
-            stats.overruns.fetch_add(behind, Ordering::Relaxed);
-            k += behind;
+            stats
+                .overruns
+                .fetch_add(last - next + behind, Ordering::Relaxed);
+            next = last + behind;
             continue;
         }
         let t0 = Instant::now();
@@ -943,34 +973,39 @@ pub fn run(
         if n_in > 0 {
             pacer.input_arrived(t0);
         }
-        for &slot in &order {
-            let Some(a) = table[slot].as_mut() else {
-                continue;
-            };
-            a.core.tick(tick, t, &mut out);
-            if out.state == State::Stalled {
-                // Sent from the newest frame held: the next one had not come in time.
-                stats.held.fetch_add(1, Ordering::Relaxed);
-                a.stats.held.fetch_add(1, Ordering::Relaxed);
+        let (mut t0, mut c0) = (t0, c0);
+        for tick in next..=last {
+            let t = tick as f64 / rate_hz;
+            for &slot in &order {
+                let Some(a) = table[slot].as_mut() else {
+                    continue;
+                };
+                a.core.tick(tick, t, &mut out);
+                if out.state == State::Stalled {
+                    // Sent from the newest frame held: the next one had not come in time.
+                    stats.held.fetch_add(1, Ordering::Relaxed);
+                    a.stats.held.fetch_add(1, Ordering::Relaxed);
+                }
+                a.stats
+                    .delay_us
+                    .store((out.delay_s * 1e6) as u64, Ordering::Relaxed);
+                if a.core.take_calibrated() {
+                    a.publish_calibration();
+                }
+                out.actor = slot as u32;
+                if links.output.try_push(out).is_err() {
+                    stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
+                }
             }
-            a.stats
-                .delay_us
-                .store((out.delay_s * 1e6) as u64, Ordering::Relaxed);
-            if a.core.take_calibrated() {
-                a.publish_calibration();
-            }
-            out.actor = slot as u32;
-            if links.output.try_push(out).is_err() {
-                stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
-            }
+            // Each tick's cost (the first's with the batch's control and input). Both clocks
+            // are read before either figure is recorded (recording is not the tick's).
+            let (t1, c1) = (Instant::now(), thread_cpu_ns());
+            stats.record_synth((t1 - t0).as_nanos() as u64);
+            stats.synth_cpu.record(c1.saturating_sub(c0));
+            stats.ticks.fetch_add(1, Ordering::Relaxed);
+            (t0, c0) = (t1, c1);
         }
-        // Both clocks are read before either figure is recorded (recording is not the tick's).
-        let cost = t0.elapsed();
-        let cpu = thread_cpu_ns().saturating_sub(c0);
-        stats.record_synth(cost.as_nanos() as u64);
-        stats.synth_cpu.record(cpu);
-        stats.ticks.fetch_add(1, Ordering::Relaxed);
-        k += 1;
+        next = last + 1;
     }
 }
 

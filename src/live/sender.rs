@@ -78,7 +78,7 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
                     o.cfg.max_datagram,
                 )),
             },
-            step: (rate_hz / o.cfg.rate_hz).round().max(1.0) as u64,
+            step: o.cfg.step(rate_hz),
             per_second: o.cfg.rate_hz.round().max(1.0) as u64,
             acc: [0.0; pipeline::MAX_SHAPES],
             count: 0,
@@ -117,8 +117,8 @@ pub(crate) fn send_loop(
     let mut said_down = super::reject::Once::new();
     // The newest tick each ring has given.
     let mut last_tick: Vec<Option<u64>> = vec![None; rings.len()];
-    // The coarsest output step (for when to wake).
-    let mut step = 1u64;
+    // The outputs' steps, each once (for when to wake).
+    let mut steps = vec![1u64];
     let mut first = true;
     loop {
         if first || roster_rx.has_changed().unwrap_or(false) {
@@ -156,12 +156,13 @@ pub(crate) fn send_loop(
                     }
                 }
             }
-            step = slots
+            steps = slots
                 .iter()
                 .flatten()
                 .flat_map(|s| s.outs.iter().map(|o| o.step))
-                .min()
-                .unwrap_or(1);
+                .collect();
+            steps.sort_unstable();
+            steps.dedup();
         }
         let mut any = false;
         for (ring, last) in rings.iter_mut().zip(last_tick.iter_mut()) {
@@ -321,7 +322,7 @@ pub(crate) fn send_loop(
         // yet its last ones'): look again shortly, not at the next tick, or those actors' frames
         // would go out a whole output period late.
         let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
-        let due = next_wake(Instant::now(), start, tick, step, actors, &last_tick);
+        let due = next_wake(Instant::now(), start, tick, &steps, actors, &last_tick);
         if due > Instant::now() {
             realtime::sleep_until(due);
         } else {
@@ -338,7 +339,7 @@ fn next_wake(
     now: Instant,
     start: Instant,
     tick: Duration,
-    step: u64,
+    steps: &[u64],
     mut actors: impl Iterator<Item = (Option<u64>, usize)>,
     last_tick: &[Option<u64>],
 ) -> Instant {
@@ -348,16 +349,19 @@ fn next_wake(
     });
     match last_tick.iter().flatten().min() {
         Some(_) if partial => now + SEND_POLL,
-        Some(&last) => start + tick.mul_f64(next_sent(last, step) as f64) + SEND_MARGIN,
+        Some(&last) => start + tick.mul_f64(next_sent(last, steps) as f64) + SEND_MARGIN,
         None => now + SEND_POLL,
     }
 }
 
-/// The first tick after `last` whose frame is sent when every `step`th is (`step - 1`,
-/// `2 step - 1`, ...).
-fn next_sent(last: u64, step: u64) -> u64 {
-    let k = last + 1;
-    k + (step - 1 - k % step) % step
+/// The first tick after `last` whose frame some output sends, each output sending every
+/// `step`th (`step - 1`, `2 step - 1`, ...).
+fn next_sent(last: u64, steps: &[u64]) -> u64 {
+    steps
+        .iter()
+        .map(|&s| pipeline::sent_from(last + 1, s))
+        .min()
+        .unwrap_or(last + 1)
 }
 
 /// How long after a tick's deadline the sender wakes for its frame: more than the tick takes
@@ -380,14 +384,14 @@ mod tests {
         let done = [(Some(10), 0), (Some(10), 0), (Some(10), 1)];
         let rings = [Some(10), Some(10)];
         assert_eq!(
-            next_wake(now, start, tick, 1, done.into_iter(), &rings),
+            next_wake(now, start, tick, &[1], done.into_iter(), &rings),
             at_11
         );
         // Thread 0 has written tick 10 for its first actor, not yet for its second: look again
         // in SEND_POLL (waking at tick 11 would send that actor's frame a period late).
         let midway = [(Some(10), 0), (Some(9), 0), (Some(10), 1)];
         assert_eq!(
-            next_wake(now, start, tick, 1, midway.into_iter(), &rings),
+            next_wake(now, start, tick, &[1], midway.into_iter(), &rings),
             now + SEND_POLL
         );
         // An actor whose thread is behind the other thread is not midway: wait for the tick.
@@ -397,7 +401,7 @@ mod tests {
                 now,
                 start,
                 tick,
-                1,
+                &[1],
                 behind.into_iter(),
                 &[Some(10), Some(9)]
             ),
@@ -405,7 +409,7 @@ mod tests {
         );
         // Nothing read yet.
         assert_eq!(
-            next_wake(now, start, tick, 1, [(None, 0)].into_iter(), &[None]),
+            next_wake(now, start, tick, &[1], [(None, 0)].into_iter(), &[None]),
             now + SEND_POLL
         );
     }
@@ -413,22 +417,27 @@ mod tests {
     #[test]
     fn the_sender_wakes_for_the_next_frame_it_sends() {
         // Every frame at 120 Hz out.
-        assert_eq!(next_sent(0, 1), 1);
-        assert_eq!(next_sent(41, 1), 42);
+        assert_eq!(next_sent(0, &[1]), 1);
+        assert_eq!(next_sent(41, &[1]), 42);
         // 60 Hz: ticks 1, 3, 5, ... are sent; the ones between are read with them.
-        assert_eq!(next_sent(0, 2), 1);
-        assert_eq!(next_sent(1, 2), 3);
-        assert_eq!(next_sent(2, 2), 3);
+        assert_eq!(next_sent(0, &[2]), 1);
+        assert_eq!(next_sent(1, &[2]), 3);
+        assert_eq!(next_sent(2, &[2]), 3);
         // 30 Hz: ticks 3, 7, 11, ...
-        assert_eq!(next_sent(3, 4), 7);
-        assert_eq!(next_sent(4, 4), 7);
-        assert_eq!(next_sent(6, 4), 7);
-        assert_eq!(next_sent(7, 4), 11);
+        assert_eq!(next_sent(3, &[4]), 7);
+        assert_eq!(next_sent(4, &[4]), 7);
+        assert_eq!(next_sent(6, &[4]), 7);
+        assert_eq!(next_sent(7, &[4]), 11);
         for step in 1..=4u64 {
             for last in 0..40u64 {
-                let k = next_sent(last, step);
+                let k = next_sent(last, &[step]);
                 assert!(k > last && k - last <= step && k % step == step - 1);
             }
         }
+        // 60 Hz and 40 Hz outputs: the 40 Hz one's tick 2 is not left for tick 3.
+        assert_eq!(next_sent(0, &[2, 3]), 1);
+        assert_eq!(next_sent(1, &[2, 3]), 2);
+        assert_eq!(next_sent(2, &[2, 3]), 3);
+        assert_eq!(next_sent(3, &[2, 3]), 5);
     }
 }
