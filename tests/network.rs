@@ -155,7 +155,16 @@ fn a_bandwidth_cap_drops_what_it_cannot_carry_and_the_output_goes_on() {
     );
     assert!(rep.capped > 50, "{rep}");
     assert_eq!(missing(&out, 60.0), 0);
-    assert!(stopped(&log, "held") > 0, "{log}");
+    // The loss is shown where a user reads it: the stop line counts the frames that came
+    // through the link (the relay's datagrams on, less the few marker descriptions among
+    // them), about half of what the sender sent. Whether a tick is then held depends on
+    // where the surviving frames fall against the ticks, so that is not asserted.
+    let came = stopped(&log, "frames in");
+    assert!(
+        came <= rep.sent && came + 10 >= rep.sent,
+        "{came} frames in vs {rep}\n{log}"
+    );
+    assert!(came * 10 < rep.received * 7, "{came} frames in vs {rep}");
 }
 
 #[test]
