@@ -7,6 +7,9 @@ use expressd::live::mkf1::{self, FrameHeader};
 use expressd::live::osc::{Encoder, FrameInfo};
 use std::hint::black_box;
 
+#[path = "../tests/common/stage.rs"]
+mod stage;
+
 fn bench(c: &mut Criterion) {
     let labels: Vec<String> = (0..102).map(|i| format!("M{i:03}")).collect();
     let xyz: Vec<f32> = (0..306).map(|i| (i as f32 * 0.37).sin() * 90.0).collect();
@@ -72,36 +75,8 @@ fn bench(c: &mut Criterion) {
     });
     // A target's response stage: a One Euro filter on the 14 eye shapes, a gain on the smile,
     // a curve on jawOpen, then VRM 1.0 names.
-    use expressd::live::response::{FilterRule, Located, NameMap, Names, ResponseRule, Stage};
     let dir = tempfile::tempdir().unwrap();
-    let curve = dir.path().join("c.csv");
-    std::fs::write(&curve, "0,0\n0.5,0.25\n1,1\n").unwrap();
-    let rule = |shapes: &str, gain: f64, curve: Option<std::path::PathBuf>| ResponseRule {
-        shapes: Located::new(shapes.into()),
-        gain,
-        offset: 0.0,
-        min: 0.0,
-        max: 1.0,
-        curve,
-    };
-    let filter = FilterRule {
-        shapes: Located::new("eye*".into()),
-        min_cutoff_hz: Located::new(1.0),
-        beta: Located::new(0.5),
-        d_cutoff_hz: Located::new(1.0),
-    };
-    let mut stage = Stage::new(
-        &[
-            rule("mouthSmile*", 2.0, None),
-            rule("jawOpen", 1.0, Some(curve)),
-        ],
-        &[filter],
-        &names,
-        60.0,
-    )
-    .unwrap()
-    .unwrap();
-    let vrm = NameMap::new(&Located::new(Names::Preset("vrm1".into())), &names, &names).unwrap();
+    let (mut stage, vrm) = stage::example_stage(&names, dir.path());
     let mut named = vec![0f32; vrm.names.len()];
     let mut w = weights.clone();
     c.bench_function("response_stage_52", |b| {

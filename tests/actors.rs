@@ -136,23 +136,6 @@ fn config(a: &StageAssets, threads: usize, actors: &[String]) -> String {
     )
 }
 
-/// The control address from the start line ("OSC control on 127.0.0.1:PORT").
-fn control_addr(d: &Served) -> std::net::SocketAddr {
-    let l = d
-        .log
-        .iter()
-        .find(|l| l.contains("OSC control on "))
-        .expect("a start line");
-    l.split("OSC control on ")
-        .nth(1)
-        .unwrap()
-        .split([';', ',', ' '])
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap()
-}
-
 fn send_control(to: std::net::SocketAddr, addr: &str, args: Vec<rosc::OscType>) {
     let m = rosc::OscPacket::Message(rosc::OscMessage {
         addr: addr.into(),
@@ -202,7 +185,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
             && start.contains("cy (stream 3, angry 0.20"),
         "{start}"
     );
-    let ctl = control_addr(&d);
+    let ctl = common::control_addr(&d);
     let solved: Vec<Vec<Vec<f32>>> = (0..3).map(|k| solve(a, &takes[k].0, dir.path())).collect();
     let players: Vec<Kill> = (0..3)
         .map(|k| replay(d.input, &takes[k].0, k as u32 + 1))
@@ -367,7 +350,7 @@ fn an_actors_calibration_and_intensity_survive_a_sigkill() {
     };
     // Before: the still face at intensity 1, uncalibrated.
     let mut d = Served::start_text(&text, &[]);
-    let ctl = control_addr(&d);
+    let ctl = common::control_addr(&d);
     let before = first_frames(&d);
     assert!(!before.is_empty());
     // Intensity 0 and a calibration on the still face: the output goes to zero.
@@ -585,22 +568,7 @@ fn a_named_fader_line_moves_its_actor_only() {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let (dev, feed) = (dir.path().join("ttyFader"), dir.path().join("ttyFeed"));
-    let _socat = Kill(
-        std::process::Command::new("socat")
-            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
-            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let t0 = Instant::now();
-    while !(dev.exists() && feed.exists()) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "socat made no pty pair"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    let _socat = common::pty_pair(&dev, &feed);
     let actors = [
         format!(
             "{}fader = \"ana\"\n",
@@ -693,7 +661,7 @@ fn an_actor_removed_on_sighup_keeps_its_last_state() {
         )
     };
     let mut d = Served::start_text(&text(&both), &[]);
-    let ctl = control_addr(&d);
+    let ctl = common::control_addr(&d);
     let mon = common::monitor_addr(&mut d);
     let bob_file = state.join("bob.json");
     for (round, value) in [(1, 0.77f32), (2, 0.31)] {

@@ -26,21 +26,7 @@ fn a_sender_control_allow_does_not_list_changes_nothing_and_is_counted() {
         a.rig.to_str().unwrap(),
     );
     let mut d = Served::start_text(&text, &[]);
-    let l = d
-        .log
-        .iter()
-        .find(|l| l.contains("OSC control on "))
-        .unwrap()
-        .clone();
-    let to: std::net::SocketAddr = l
-        .split("OSC control on ")
-        .nth(1)
-        .unwrap()
-        .split([';', ',', ' '])
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap();
+    let to = common::control_addr(&d);
     intensity(to, "127.0.0.1:0", 0.9);
     d.wait_line(
         |l| l.contains("control: ignoring 127.0.0.1:") && l.contains("control.allow does not list"),

@@ -7,47 +7,9 @@
 
 mod common;
 
-use common::{Kill, Served, StageAssets};
+use common::{Served, StageAssets};
 use std::io::Write;
-use std::path::Path;
-use std::time::{Duration, Instant};
-
-fn socat(dev: &Path, feed: &Path) -> Kill {
-    let k = Kill(
-        std::process::Command::new("socat")
-            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
-            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let t0 = Instant::now();
-    while !(dev.exists() && feed.exists()) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "socat made no pty pair"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
-    k
-}
-
-/// The control address from the start line ("OSC control on 127.0.0.1:PORT").
-fn control_addr(d: &Served) -> std::net::SocketAddr {
-    let l = d
-        .log
-        .iter()
-        .find(|l| l.contains("OSC control on "))
-        .unwrap();
-    l.split("OSC control on ")
-        .nth(1)
-        .unwrap()
-        .split([';', ',', ' '])
-        .next()
-        .unwrap()
-        .parse()
-        .unwrap()
-}
+use std::time::Duration;
 
 /// Waits for the next status line of each actor and checks how each ends.
 fn expect(d: &mut Served, after: &str, want: &[(&str, &str)]) {
@@ -76,7 +38,7 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let (dev, feed) = (dir.path().join("midi"), dir.path().join("feed"));
-    let mut link = socat(&dev, &feed);
+    let mut link = common::pty_pair(&dev, &feed);
     let map = dir.path().join("midi.map");
     std::fs::write(
         &map,
@@ -167,8 +129,11 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
         args: vec![rosc::OscType::Float(0.9)],
     });
     let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    s.send_to(&rosc::encoder::encode(&m).unwrap(), control_addr(&d))
-        .unwrap();
+    s.send_to(
+        &rosc::encoder::encode(&m).unwrap(),
+        common::control_addr(&d),
+    )
+    .unwrap();
     d.drain();
     d.wait_line(
         |l| l.starts_with("expressd: actor ana ") && l.contains("| expression sad 0.90"),
@@ -208,7 +173,7 @@ fn midi_moves_the_actors_as_mapped_with_soft_takeover_and_survives_an_unplug() {
     )
     .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
     midi_state("unplugged");
-    link = socat(&dev, &feed);
+    link = common::pty_pair(&dev, &feed);
     d.wait_line(
         |l| l.contains("midi") && l.contains("is back, open"),
         Duration::from_secs(10),

@@ -5,6 +5,8 @@ use expressd::synthesis::{Engine, PatchParams};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+#[path = "common/stage.rs"]
+mod stage;
 #[path = "common/ws.rs"]
 mod ws;
 
@@ -143,36 +145,8 @@ fn output_encoders_and_the_response_stage_allocate_nothing() {
     let id = expressd::live::livelink::device_id("ana");
     let mut llf = expressd::live::livelink::Encoder::new(&id, "ana", &names, 60.0);
     // The response stage and names of a target: a filter, a gain, a curve, VRM names.
-    use expressd::live::response::{FilterRule, Located, NameMap, Names, ResponseRule, Stage};
     let dir = tempfile::tempdir().unwrap();
-    let curve = dir.path().join("c.csv");
-    std::fs::write(&curve, "0,0\n0.5,0.25\n1,1\n").unwrap();
-    let rule = |shapes: &str, gain: f64, curve: Option<std::path::PathBuf>| ResponseRule {
-        shapes: Located::new(shapes.into()),
-        gain,
-        offset: 0.0,
-        min: 0.0,
-        max: 1.0,
-        curve,
-    };
-    let filter = FilterRule {
-        shapes: Located::new("eye*".into()),
-        min_cutoff_hz: Located::new(1.0),
-        beta: Located::new(0.5),
-        d_cutoff_hz: Located::new(1.0),
-    };
-    let mut stage = Stage::new(
-        &[
-            rule("mouthSmile*", 2.0, None),
-            rule("jawOpen", 1.0, Some(curve)),
-        ],
-        &[filter],
-        &names,
-        60.0,
-    )
-    .unwrap()
-    .unwrap();
-    let vrm = NameMap::new(&Located::new(Names::Preset("vrm1".into())), &names, &names).unwrap();
+    let (mut stage, vrm) = stage::example_stage(&names, dir.path());
     let mut named = vec![0f32; vrm.names.len()];
     let mut sink = 0usize;
     let before = allocations();

@@ -12,6 +12,11 @@ fn expressd(dir: &Path, args: &[&str]) -> (Option<i32>, String, String) {
     common::run_in(dir, args)
 }
 
+/// `expressd` with the words of `line` as its arguments.
+fn cli(dir: &Path, line: &str) -> (Option<i32>, String, String) {
+    common::run_in(dir, &line.split_whitespace().collect::<Vec<_>>())
+}
+
 #[test]
 fn a_cue_sheet_a_performed_rom_and_a_fit_through_the_binary() {
     let d = tempfile::tempdir().unwrap();
@@ -21,20 +26,9 @@ fn a_cue_sheet_a_performed_rom_and_a_fit_through_the_binary() {
         "# the mouth and brows\njawOpen, mouthSmileLeft\nmouthSmileRight\nbrowInnerUp\nmouthPucker\n",
     )
     .unwrap();
-    let (code, out, err) = expressd(
+    let (code, out, err) = cli(
         dir,
-        &[
-            "rig",
-            "rom",
-            "--shapes",
-            "shapes.txt",
-            "--hold",
-            "2",
-            "--rest",
-            "1.2",
-            "-o",
-            "cues.csv",
-        ],
+        "rig rom --shapes shapes.txt --hold 2 --rest 1.2 -o cues.csv",
     );
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("5 shapes held 2 s with 1.2 s rests"), "{out}");
@@ -57,20 +51,9 @@ fn a_cue_sheet_a_performed_rom_and_a_fit_through_the_binary() {
     assert!((cues[2].start_s - 7.4).abs() < 1e-9);
 
     // The performer misses one cue.
-    let (code, out, err) = expressd(
+    let (code, out, err) = cli(
         dir,
-        &[
-            "corpus",
-            "-o",
-            "c",
-            "--utterances",
-            "0",
-            "--rom",
-            "--rom-cues",
-            "cues.csv",
-            "--skip-cue",
-            "mouthSmileRight",
-        ],
+        "corpus -o c --utterances 0 --rom --rom-cues cues.csv --skip-cue mouthSmileRight",
     );
     assert_eq!(code, Some(0), "{out}{err}");
     assert!(out.contains("range of motion of 5 cues"), "{out}");
@@ -83,18 +66,9 @@ fn a_cue_sheet_a_performed_rom_and_a_fit_through_the_binary() {
     ] {
         assert!(dir.join("c").join(f).exists(), "{f}");
     }
-    let (code, out, err) = expressd(
+    let (code, out, err) = cli(
         dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "c/rom/rom.c3d",
-            "--cues",
-            "cues.csv",
-            "-o",
-            "rom_rig.json",
-        ],
+        "rig fit --rom c/rom/rom.c3d --cues cues.csv -o rom_rig.json",
     );
     assert_eq!(code, Some(0), "{out}{err}");
     eprintln!("{out}{err}");
@@ -121,17 +95,7 @@ fn a_cue_sheet_a_performed_rom_and_a_fit_through_the_binary() {
     assert_eq!(code, Some(0));
     assert!(out.contains("5 shapes (4 move markers)"), "{out}");
     // The rig solves a take of the same face.
-    let (code, out, err) = expressd(
-        dir,
-        &[
-            "solve",
-            "--rig",
-            "rom_rig.json",
-            "c/rom/rom.c3d",
-            "-o",
-            "w.csv",
-        ],
-    );
+    let (code, out, err) = cli(dir, "solve --rig rom_rig.json c/rom/rom.c3d -o w.csv");
     assert_eq!(code, Some(0), "{out}{err}");
     let (shapes, w) =
         expressd::rig::fit::read_weights_csv(&std::fs::read_to_string(dir.join("w.csv")).unwrap())
@@ -151,35 +115,11 @@ fn bad_rom_input_is_named() {
         Some(0)
     );
     assert_eq!(expressd(dir, &["rig", "rom", "-o", "all.csv"]).0, Some(0));
-    let (code, out, err) = expressd(
-        dir,
-        &[
-            "corpus",
-            "-o",
-            "c",
-            "--utterances",
-            "0",
-            "--rom",
-            "--rom-cues",
-            "few.csv",
-        ],
-    );
+    let (code, out, err) = cli(dir, "corpus -o c --utterances 0 --rom --rom-cues few.csv");
     assert_eq!(code, Some(0), "{out}{err}");
 
     // A take shorter than its cue sheet.
-    let (code, _, err) = expressd(
-        dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "c/rom/rom.c3d",
-            "--cues",
-            "all.csv",
-            "-o",
-            "r.json",
-        ],
-    );
+    let (code, _, err) = cli(dir, "rig fit --rom c/rom/rom.c3d --cues all.csv -o r.json");
     assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("rom.c3d")
@@ -195,19 +135,7 @@ fn bad_rom_input_is_named() {
         "start_s,end_s,shape,weight\n0,3,neutral,0\n4,5.5,jawOpen,1\n6.5,8,mouthSmile_L,1\n",
     )
     .unwrap();
-    let (code, _, err) = expressd(
-        dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "c/rom/rom.c3d",
-            "--cues",
-            "typo.csv",
-            "-o",
-            "r.json",
-        ],
-    );
+    let (code, _, err) = cli(dir, "rig fit --rom c/rom/rom.c3d --cues typo.csv -o r.json");
     assert_eq!(code, Some(2), "{err}");
     assert!(
         err.contains("typo.csv") && err.contains("line 4") && err.contains("mouthSmile_L"),
@@ -228,35 +156,14 @@ fn bad_rom_input_is_named() {
     assert!(err.contains("--hold"), "{err}");
 
     // A take in which the actor held nothing: every cue is named, and no rig is written.
-    let (code, out, err) = expressd(
+    let (code, out, err) = cli(
         dir,
-        &[
-            "corpus",
-            "-o",
-            "idle",
-            "--utterances",
-            "0",
-            "--rom",
-            "--rom-cues",
-            "few.csv",
-            "--skip-cue",
-            "jawOpen",
-            "browInnerUp",
-        ],
+        "corpus -o idle --utterances 0 --rom --rom-cues few.csv --skip-cue jawOpen browInnerUp",
     );
     assert_eq!(code, Some(0), "{out}{err}");
-    let (code, out, err) = expressd(
+    let (code, out, err) = cli(
         dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "idle/rom/rom.c3d",
-            "--cues",
-            "few.csv",
-            "-o",
-            "r.json",
-        ],
+        "rig fit --rom idle/rom/rom.c3d --cues few.csv -o r.json",
     );
     assert_eq!(code, Some(2), "{out}{err}");
     assert!(
@@ -276,19 +183,7 @@ fn record_cues_the_actor_as_the_take_comes_and_the_recording_fits() {
         expressd(dir, &["rig", "rom", "--shapes", "s.txt", "-o", "cues.csv"]).0,
         Some(0)
     );
-    let (code, out, err) = expressd(
-        dir,
-        &[
-            "corpus",
-            "-o",
-            "c",
-            "--utterances",
-            "0",
-            "--rom",
-            "--rom-cues",
-            "cues.csv",
-        ],
-    );
+    let (code, out, err) = cli(dir, "corpus -o c --utterances 0 --rom --rom-cues cues.csv");
     assert_eq!(code, Some(0), "{out}{err}");
 
     let mut rec = Command::new(env!("CARGO_BIN_EXE_expressd"))

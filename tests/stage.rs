@@ -28,22 +28,7 @@ fn a_single_fader_line_reaches_its_value() {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let (dev, feed) = (dir.path().join("ttyFader"), dir.path().join("ttyFeed"));
-    let _socat = common::Kill(
-        std::process::Command::new("socat")
-            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
-            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .unwrap(),
-    );
-    let t0 = Instant::now();
-    while !(dev.exists() && feed.exists()) {
-        assert!(
-            t0.elapsed() < Duration::from_secs(5),
-            "socat made no pty pair"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    let _socat = common::pty_pair(&dev, &feed);
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let fader = format!("device = {:?}\ndeadband = 0.01", dev.to_str().unwrap());
     let mut d = Served::start(
@@ -402,19 +387,7 @@ fn ignored_control_is_named_and_counted_and_the_mix_is_shown() {
     let a = StageAssets::get();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
     let mut d = Served::start(a, &osc, 0.1, &[("control", "listen = \"127.0.0.1:0\"")]);
-    let line = d
-        .log
-        .iter()
-        .find(|l| l.contains("OSC control on"))
-        .unwrap()
-        .clone();
-    let ctl: std::net::SocketAddr = line
-        .split("OSC control on ")
-        .nth(1)
-        .and_then(|r| r.split([';', ' ']).next())
-        .unwrap()
-        .parse()
-        .unwrap();
+    let ctl = common::control_addr(&d);
     let tx = UdpSocket::bind("127.0.0.1:0").unwrap();
     for _ in 0..3 {
         tx.send_to(

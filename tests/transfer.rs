@@ -199,6 +199,11 @@ fn expressd(dir: &Path, args: &[&str]) -> String {
     format!("{out}{err}")
 }
 
+/// `expressd` with the words of `line` as its arguments, which must succeed.
+fn cli(dir: &Path, line: &str) -> String {
+    expressd(dir, &line.split_whitespace().collect::<Vec<_>>())
+}
+
 #[test]
 fn the_real_facial_capture_gets_expression_in_weight_space_through_serve() {
     let Some(capture) = common::shared("facial/AnimFace_JawMoCap.c3d") else {
@@ -207,31 +212,10 @@ fn the_real_facial_capture_gets_expression_in_weight_space_through_serve() {
     let d = tempfile::tempdir().unwrap();
     let dir = d.path();
     // A rig for the capture's markers: the performer wearing them performs a ROM.
-    expressd(
+    cli(dir, "corpus -o c --layout animface --utterances 0 --rom");
+    let fit = cli(
         dir,
-        &[
-            "corpus",
-            "-o",
-            "c",
-            "--layout",
-            "animface",
-            "--utterances",
-            "0",
-            "--rom",
-        ],
-    );
-    let fit = expressd(
-        dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "c/rom/rom.c3d",
-            "--cues",
-            "c/rom/cues.csv",
-            "-o",
-            "rig.json",
-        ],
+        "rig fit --rom c/rom/rom.c3d --cues c/rom/cues.csv -o rig.json",
     );
     assert!(fit.contains("cues in c/rom/rom.c3d"), "{fit}");
     let rig = Rig::load(&dir.join("rig.json")).unwrap();
@@ -317,31 +301,10 @@ fn a_model_the_rig_cannot_carry_is_named() {
     )
     .unwrap();
     expressd(dir, &["rig", "rom", "--shapes", "few.txt", "-o", "few.csv"]);
-    expressd(
+    cli(dir, "corpus -o c --utterances 3 --rom --rom-cues few.csv");
+    cli(
         dir,
-        &[
-            "corpus",
-            "-o",
-            "c",
-            "--utterances",
-            "3",
-            "--rom",
-            "--rom-cues",
-            "few.csv",
-        ],
-    );
-    expressd(
-        dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "c/rom/rom.c3d",
-            "--cues",
-            "few.csv",
-            "-o",
-            "few.json",
-        ],
+        "rig fit --rom c/rom/rom.c3d --cues few.csv -o few.json",
     );
     expressd(dir, &["analyze", "c", "--space", "weights", "-o", "w.json"]);
     expressd(dir, &["analyze", "c", "-o", "m.json"]);
@@ -359,22 +322,7 @@ fn a_model_the_rig_cannot_carry_is_named() {
     assert!(std::fs::read_to_string(dir.join("w.svg"))
         .unwrap()
         .contains("<svg"));
-    let out = expressd(
-        dir,
-        &[
-            "synth",
-            "--model",
-            "w.json",
-            "--neutral",
-            "c/neutral/utt001.c3d",
-            "--expression",
-            "happy",
-            "--rig",
-            "few.json",
-            "--weights",
-            "out.csv",
-        ],
-    );
+    let out = cli(dir, "synth --model w.json --neutral c/neutral/utt001.c3d --expression happy --rig few.json --weights out.csv");
     let named: Vec<&str> = out
         .lines()
         .filter(|l| l.contains("of the model's shapes"))
@@ -426,31 +374,10 @@ fn a_model_the_rig_cannot_carry_is_named() {
     );
 
     // A marker-space model on a rig without its markers: refused, by name, with exit 2.
-    expressd(
+    cli(dir, "corpus -o a --layout animface --utterances 0 --rom");
+    cli(
         dir,
-        &[
-            "corpus",
-            "-o",
-            "a",
-            "--layout",
-            "animface",
-            "--utterances",
-            "0",
-            "--rom",
-        ],
-    );
-    expressd(
-        dir,
-        &[
-            "rig",
-            "fit",
-            "--rom",
-            "a/rom/rom.c3d",
-            "--cues",
-            "a/rom/cues.csv",
-            "-o",
-            "animface.json",
-        ],
+        "rig fit --rom a/rom/rom.c3d --cues a/rom/cues.csv -o animface.json",
     );
     std::fs::write(dir.join("bad.toml"), cfg("m.json", "animface.json")).unwrap();
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_expressd"))

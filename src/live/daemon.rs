@@ -113,19 +113,6 @@ pub struct Summary {
     pub recorded: Option<(u64, u64, u64)>,
 }
 
-/// Loads the configured model and rig, or the built-in ones.
-pub fn load_assets(cfg: &Config) -> Result<(Option<Model>, Rig)> {
-    let rig = match &cfg.rig.path {
-        None => crate::live::builtin::assets(true)?.1,
-        Some(p) => Rig::load(p)?,
-    };
-    let model = match &cfg.model.path {
-        None => Some(crate::live::builtin::assets(true)?.0),
-        Some(p) => Some(Model::load(p)?),
-    };
-    Ok((model, rig))
-}
-
 /// Actors made for the synthesis threads, and their views.
 type Made = (Vec<Box<Actor>>, Vec<Arc<ActorView>>);
 

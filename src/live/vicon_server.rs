@@ -92,13 +92,6 @@ pub fn object_enums(types: &[u32]) -> Vec<u8> {
     packet(&o)
 }
 
-/// A RequestFrame packet (1 = push every frame).
-pub fn request_frame(push: bool) -> Vec<u8> {
-    let mut o = Vec::new();
-    obj(&mut o, ids::REQUEST_FRAME, &[push as u8]);
-    packet(&o)
-}
-
 /// A Ping packet.
 pub fn ping(v: u64) -> Vec<u8> {
     let mut o = Vec::new();

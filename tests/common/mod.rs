@@ -609,3 +609,39 @@ pub fn monitor_addr(d: &mut Served) -> std::net::SocketAddr {
         .parse()
         .unwrap()
 }
+
+/// The control address from the start line ("OSC control on 127.0.0.1:PORT").
+pub fn control_addr(d: &Served) -> std::net::SocketAddr {
+    let l = d
+        .log
+        .iter()
+        .find(|l| l.contains("OSC control on "))
+        .unwrap_or_else(|| panic!("no control line: {}", d.log.join("\n")));
+    l.split("OSC control on ")
+        .nth(1)
+        .and_then(|r| r.split([';', ',', ' ']).next())
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("no control address in {l}"))
+}
+
+/// A socat pty pair linked at `dev` (the daemon's serial device) and `feed` (the test's end),
+/// once both links exist.
+pub fn pty_pair(dev: &std::path::Path, feed: &std::path::Path) -> Kill {
+    let k = Kill(
+        std::process::Command::new("socat")
+            .arg(format!("pty,raw,echo=0,link={}", dev.display()))
+            .arg(format!("pty,raw,echo=0,link={}", feed.display()))
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let t0 = std::time::Instant::now();
+    while !(dev.exists() && feed.exists()) {
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(5),
+            "socat made no pty pair"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    k
+}
