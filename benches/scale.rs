@@ -10,7 +10,15 @@
 //! after 10 s of arrivals (about 14 s to settle on a clean stream), longer than a trial, and the
 //! question here is how many actors the processors carry, not the delay.
 //!
+//! The streams run at 120.1 Hz, not 120 (EXPRESSD_SCALE_RATE_HZ): a stage's capture clock is
+//! never the daemon's, and whether a count passes turns on where the input frames fall against
+//! the daemon's ticks (a frame that completes an output just before its tick leaves the least
+//! time). At 120.1 Hz the frames slide through every phase of the tick grid once every 10 s,
+//! so a trial of 10 s or more meets the worst phase, every time, instead of the one its start
+//! happened to draw.
+//!
 //! Run: `cargo bench --bench scale` (EXPRESSD_SCALE_SECONDS per trial, default 20;
+//! EXPRESSD_SCALE_RATE_HZ, the streams' rate, default 120.1;
 //! EXPRESSD_SCALE_MAX, default 512; EXPRESSD_SCALE_START, the first trial's count, default 1:
 //! with EXPRESSD_SCALE_MAX the same, one trial at that count; EXPRESSD_SCALE_LATENCY_US, each
 //! daemon's `[realtime] cpu_dma_latency_us`, default -1: leave the idle states alone).
@@ -33,6 +41,8 @@ struct Outcome {
     rss_mb: f64,
     /// CPU of every daemon while the streams ran, % of one processor.
     cpu_pct: f64,
+    /// Output frames the daemons sent over 2 ms after their grid instant, of those sent.
+    sent_late: (f64, f64),
     /// How late this bench began each tick's sends, p99 and worst, ms (the load generator
     /// shares the processors: frames it sends late reach the daemons late).
     send_late_ms: (f64, f64),
@@ -70,6 +80,7 @@ fn trial(
     model: &std::path::Path,
     rig: &std::path::Path,
     take: &expressd::formats::Take,
+    rate_hz: f64,
 ) -> Outcome {
     let recv = UdpSocket::bind("127.0.0.1:0").unwrap();
     let out = recv.local_addr().unwrap();
@@ -131,7 +142,7 @@ fn trial(
     // Every actor's stream at 120 Hz on absolute deadlines, descriptions every second.
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let set = mkf1::marker_set_id(&take.labels);
-    let frames = (seconds * 120.0) as u64;
+    let frames = (seconds * rate_hz) as u64;
     let wall0 = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .unwrap()
@@ -145,7 +156,7 @@ fn trial(
     let mut rss_peak = 0u64;
     let mut late = Vec::with_capacity(frames as usize);
     for k in 0..frames {
-        let due = Duration::from_secs_f64(k as f64 / 120.0);
+        let due = Duration::from_secs_f64(k as f64 / rate_hz);
         if let Some(w) = due.checked_sub(start.elapsed()) {
             std::thread::sleep(w);
         }
@@ -160,7 +171,7 @@ fn trial(
                 let h = FrameHeader {
                     stream_id: a as u32,
                     frame_number: k as u32,
-                    capture_time_us: wall0 + k * 1_000_000 / 120,
+                    capture_time_us: wall0 + (k as f64 * 1e6 / rate_hz) as u64,
                     marker_set_id: set,
                     marker_count: take.markers(),
                 };
@@ -185,6 +196,7 @@ fn trial(
         late.last().copied().unwrap_or(0.0),
     );
     let mut o = Outcome {
+        sent_late: (0.0, 0.0),
         send_late_ms,
         ok: true,
         worst_latency_ms: 0.0,
@@ -203,6 +215,8 @@ fn trial(
         let text = std::fs::read_to_string(&log).unwrap_or_default();
         let s = summary_line(&text);
         o.worst_synth_us = o.worst_synth_us.max(after(&s, "synth per tick CPU p50", 2));
+        o.sent_late.0 += field(&s, "sent over 2 ms late");
+        o.sent_late.1 += after(&s, "frames in,", 0);
         // Each actor's figures: its own stop line with several actors, else the daemon's.
         let lines: Vec<(usize, String)> = if streams.len() > 1 {
             streams
@@ -258,6 +272,7 @@ fn main() {
         return;
     }
     let seconds: f64 = common::env_or("EXPRESSD_SCALE_SECONDS", 20.0);
+    let rate_hz: f64 = common::env_or("EXPRESSD_SCALE_RATE_HZ", 120.1);
     let max: usize = common::env_or("EXPRESSD_SCALE_MAX", 512);
     let bin = env!("CARGO_BIN_EXE_expressd");
     let a = common::assets(6);
@@ -272,7 +287,7 @@ fn main() {
         },
     };
     println!(
-        "scale: 120 Hz actors, {}, {seconds} s per trial, {cores} cores{}",
+        "scale: 120 Hz actors (streams at {rate_hz} Hz), {}, {seconds} s per trial, {cores} cores{}",
         match mode {
             Mode::One { threads } =>
                 format!("one daemon ([[actor]] each, {threads} synthesis threads)"),
@@ -287,9 +302,9 @@ fn main() {
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
     loop {
-        let o = trial(n, mode, seconds, bin, dir.path(), model, rig, &take);
+        let o = trial(n, mode, seconds, bin, dir.path(), model, rig, &take, rate_hz);
         println!(
-            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor); this bench's sends began p99 {:.2} ms, at worst {:.2} ms late",
+            "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor); {:.0} of {:.0} frames sent over 2 ms late; this bench's sends began p99 {:.2} ms, at worst {:.2} ms late",
             if o.ok { "sustained" } else { "NOT sustained" },
             o.worst_latency_ms,
             o.worst_synth_us,
@@ -297,6 +312,8 @@ fn main() {
             o.rss_mb / n as f64,
             o.cpu_pct,
             o.cpu_pct / n as f64,
+            o.sent_late.0,
+            o.sent_late.1,
             o.send_late_ms.0,
             o.send_late_ms.1
         );

@@ -305,13 +305,16 @@ fn on_a_clean_stream_the_auto_delay_comes_down_to_one_period_and_a_little() {
             &[("resample", "delay_max_ms = 12.0")],
         );
         let s = replay(&a.take, d.input, &["--speed", speed]);
-        // It starts at delay_max_ms and shrinks once it has seen 10 s of arrivals.
+        // It starts at delay_max_ms and shrinks once it has seen 10 s of arrivals, to cover
+        // the latest arrivals of the last 10 s: a few frames made 3+ ms late by the machine
+        // hold it up until they leave that window (CI's loaded machine once held it at 12 ms
+        // for the 10 s a 20 s wait left), so it has 30 s to get there.
         let line = d.wait_line(
             |l| {
                 l.starts_with("expressd: in ")
                     && status_value(&[l.to_string()], "| delay ") <= limit
             },
-            Duration::from_secs(20),
+            Duration::from_secs(40),
         );
         let reached = status_value(&d.log, "| delay ");
         // Where it stays for the next 2 s.
