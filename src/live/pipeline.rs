@@ -450,6 +450,20 @@ impl Core {
         self.delay_s
     }
 
+    /// Whether the tick at `t` can be computed now, before its deadline: the frames either side
+    /// of its instant are held and no frame can still arrive between them (see
+    /// [`Resampler::ready`]; with the automatic delay, also at the instant the delay could
+    /// shrink to by then).
+    pub fn ready(&self, t: f64) -> bool {
+        let ts = t - self.delay_s;
+        let shrink = if self.auto.is_some() {
+            super::resample::AUTO_SHRINK / self.timing.rate_hz
+        } else {
+            0.0
+        };
+        self.resampler.ready(ts) && (shrink == 0.0 || self.resampler.ready(ts + shrink))
+    }
+
     /// Takes an input frame (markers already in rig order); false when it came too late
     /// to be used (its instant has been sampled already, or it repeats one held).
     pub fn push(&mut self, f: &InFrame) -> bool {
@@ -797,6 +811,11 @@ pub fn sent_from(k: u64, step: u64) -> u64 {
     k + (step - 1 - k % step) % step
 }
 
+/// A wake-up's work below this is done at the deadline: it is over before the sender looks
+/// for the frames (0.3 ms after the deadline), and waking early would mean a second wake-up
+/// for an actor whose frame is not in yet.
+pub const EARLY_FROM: Duration = Duration::from_micros(250);
+
 /// The most ticks one wake-up computes (with an output at 10 Hz, a wake-up every fourth tick
 /// rather than every twelfth: the rings hold a batch with room to spare).
 pub const MAX_BATCH: u64 = 4;
@@ -852,6 +871,8 @@ pub struct Cast {
     table: Vec<Option<Box<Actor>>>,
     /// The slots in use, in order.
     order: Vec<usize>,
+    /// By slot, the first tick its actor has not computed.
+    done: Vec<u64>,
 }
 
 impl Cast {
@@ -867,63 +888,22 @@ impl Cast {
             }
         }
         order.sort_unstable();
-        Cast { table, order }
-    }
-}
-
-/// Runs a synthesis thread until `stop` is set: ticks every actor, in slot order, on absolute
-/// deadlines of one grid at `rate_hz`, reading input and control without waiting and writing
-/// output without waiting.
-///
-/// It wakes only for the ticks an output sends (with the default 60 Hz output at 120 Hz
-/// synthesis, every second tick) and computes the ticks since its last wake-up then, oldest
-/// first: the sender reads them together anyway (it averages them into the frame it sends),
-/// so what is sent and when are the same, for half the wake-ups (on the machines in
-/// BENCHMARKS.md a wake-up cost as much again as a tick). A frame that arrives between two
-/// ticks of a batch is in time for both.
-pub fn run(
-    wait: Wait,
-    rate_hz: f64,
-    cast: Cast,
-    mut links: Links<impl Consumer<Item = InFrame>, impl Producer<Item = OutFrame>>,
-    stats: Arc<Stats>,
-    start: Instant,
-    stop: Arc<AtomicBool>,
-) {
-    let Cast {
-        mut table,
-        mut order,
-    } = cast;
-    let period = Duration::from_secs_f64(1.0 / rate_hz);
-    let mut out = OutFrame::empty();
-    let mut pacer = Pacer::new(wait);
-    let first = Instant::now().duration_since(start).as_secs_f64();
-    // The next tick to compute.
-    let mut next = (first * rate_hz).ceil() as u64;
-    while !stop.load(Ordering::Relaxed) {
-        // This wake-up's last tick: the first that some output sends.
-        let last = order
-            .iter()
-            .filter_map(|&s| table[s].as_ref())
-            .flat_map(|a| a.steps.iter().map(|&st| sent_from(next, st)))
-            .min()
-            .unwrap_or(next)
-            .min(next + MAX_BATCH - 1);
-        let deadline = start + period.mul_f64(last as f64);
-        let now = Instant::now();
-        if deadline > now {
-            pacer.wait_until(deadline);
-        } else if now - deadline > period * 4 {
-            // Far behind (the machine stalled us): skip to the present rather than burst.
-            let behind = ((now - deadline).as_secs_f64() * rate_hz) as u64;
-            stats
-                .overruns
-                .fetch_add(last - next + behind, Ordering::Relaxed);
-            next = last + behind;
-            continue;
+        Cast {
+            table,
+            order,
+            done: vec![0; MAX_ACTORS],
         }
-        let t0 = Instant::now();
-        let c0 = thread_cpu_ns();
+    }
+
+    /// Control, changes and input frames that have come, without waiting; `next` is the first
+    /// tick not yet computed for every actor (where an actor taken in starts).
+    fn intake<I: Consumer<Item = InFrame>, O>(
+        &mut self,
+        links: &mut Links<I, O>,
+        stats: &Stats,
+        next: u64,
+    ) -> bool {
+        let Cast { table, order, done } = self;
         // Control before changes: a command sent before an actor is removed reaches it.
         while let Ok((slot, c)) = links.control.try_recv() {
             if let Some(a) = table.get_mut(slot).and_then(Option::as_mut) {
@@ -939,6 +919,7 @@ pub fn run(
                         let at = order.partition_point(|&s| s < slot);
                         order.insert(at, slot);
                         table[slot] = Some(a);
+                        done[slot] = next;
                     } else {
                         let _ = links.retired.try_send(a);
                     }
@@ -970,17 +951,42 @@ pub fn run(
             n_in += 1;
         }
         links.input.skip(n_in);
-        if n_in > 0 {
-            pacer.input_arrived(t0);
-        }
-        let (mut t0, mut c0) = (t0, c0);
+        n_in > 0
+    }
+
+    /// Computes, oldest first, each actor's ticks up to `last` from the first it has not
+    /// computed. Before `last`'s deadline (`early`), an actor whose frames for `last` may still
+    /// come leaves that tick for the wake-up at the deadline. How many actors computed
+    /// `last`, and how many left it. `cost` gathers each tick's wall and thread time, recorded once a tick
+    /// is done.
+    fn compute<I, O: Producer<Item = OutFrame>>(
+        &mut self,
+        (next, last, rate_hz): (u64, u64, f64),
+        early: bool,
+        out: &mut OutFrame,
+        links: &mut Links<I, O>,
+        stats: &Stats,
+        cost: &mut (u64, u64),
+    ) -> (usize, usize) {
+        let Cast { table, order, done } = self;
+        let (mut computed, mut left) = (0, 0);
         for tick in next..=last {
+            let (t0, c0) = (Instant::now(), thread_cpu_ns());
             let t = tick as f64 / rate_hz;
-            for &slot in &order {
+            for &slot in order.iter() {
                 let Some(a) = table[slot].as_mut() else {
                     continue;
                 };
-                a.core.tick(tick, t, &mut out);
+                if done[slot] > tick {
+                    continue;
+                }
+                if early && tick == last && !a.core.ready(t) {
+                    left += 1;
+                    continue;
+                }
+                computed += usize::from(tick == last);
+                done[slot] = tick + 1;
+                a.core.tick(tick, t, out);
                 if out.state == State::Stalled {
                     // Sent from the newest frame held: the next one had not come in time.
                     stats.held.fetch_add(1, Ordering::Relaxed);
@@ -993,18 +999,124 @@ pub fn run(
                     a.publish_calibration();
                 }
                 out.actor = slot as u32;
-                if links.output.try_push(out).is_err() {
+                if links.output.try_push(*out).is_err() {
                     stats.drop_output_ring.fetch_add(1, Ordering::Relaxed);
                 }
             }
-            // Each tick's cost (the first's with the batch's control and input). Both clocks
-            // are read before either figure is recorded (recording is not the tick's).
+            // Both clocks are read before either figure is recorded (recording is not the
+            // tick's).
             let (t1, c1) = (Instant::now(), thread_cpu_ns());
-            stats.record_synth((t1 - t0).as_nanos() as u64);
-            stats.synth_cpu.record(c1.saturating_sub(c0));
-            stats.ticks.fetch_add(1, Ordering::Relaxed);
-            (t0, c0) = (t1, c1);
+            cost.0 += (t1 - t0).as_nanos() as u64;
+            cost.1 += c1.saturating_sub(c0);
+            if tick < last || left == 0 {
+                stats.record_synth(cost.0);
+                stats.synth_cpu.record(cost.1);
+                stats.ticks.fetch_add(1, Ordering::Relaxed);
+                *cost = (0, 0);
+            }
         }
+        (computed, left)
+    }
+}
+
+/// Runs a synthesis thread until `stop` is set: ticks every actor, in slot order, on absolute
+/// deadlines of one grid at `rate_hz`, reading input and control without waiting and writing
+/// output without waiting.
+///
+/// It wakes only for the ticks an output sends (with the default 60 Hz output at 120 Hz
+/// synthesis, every second tick) and computes the ticks since its last wake-up then, oldest
+/// first: the sender reads them together anyway (it averages them into the frame it sends),
+/// so what is sent and when are the same, for half the wake-ups (on the machines in
+/// BENCHMARKS.md a wake-up cost as much again as a tick). A frame that arrives between two
+/// ticks of a batch is in time for both.
+///
+/// A thread of many actors wakes early: as long before the deadline as its recent wake-ups'
+/// work took (their largest, fading by 1% a wake-up, and a quarter more, at most half a
+/// period), and computes each actor whose frames for the deadline's instant are all in
+/// ([`Core::ready`]), the others at the deadline. The sender sends no frame before its
+/// deadline, so what is sent and when are the same, but the work is done by the deadline
+/// rather than after it, when the last actors' frames went out a pass later than the first
+/// ones'. Work under [`EARLY_FROM`] is done at the deadline, and so is a second's work after
+/// an early wake-up for which no actor's frames were in (it would only have added a wake-up).
+pub fn run(
+    wait: Wait,
+    rate_hz: f64,
+    mut cast: Cast,
+    mut links: Links<impl Consumer<Item = InFrame>, impl Producer<Item = OutFrame>>,
+    stats: Arc<Stats>,
+    start: Instant,
+    stop: Arc<AtomicBool>,
+) {
+    let period = Duration::from_secs_f64(1.0 / rate_hz);
+    let mut out = OutFrame::empty();
+    let mut pacer = Pacer::new(wait);
+    let first = Instant::now().duration_since(start).as_secs_f64();
+    // The next tick to compute.
+    let mut next = (first * rate_hz).ceil() as u64;
+    cast.done.fill(next);
+    // The largest recent wake-up's work (fading), and how early to wake before a deadline.
+    let (mut peak, mut lead) = (Duration::ZERO, Duration::ZERO);
+    // Wake-ups left before waking early again.
+    let mut quiet = 0u32;
+    while !stop.load(Ordering::Relaxed) {
+        // This wake-up's last tick: the first that some output sends.
+        let last = cast
+            .order
+            .iter()
+            .filter_map(|&s| cast.table[s].as_ref())
+            .flat_map(|a| a.steps.iter().map(|&st| sent_from(next, st)))
+            .min()
+            .unwrap_or(next)
+            .min(next + MAX_BATCH - 1);
+        let deadline = start + period.mul_f64(last as f64);
+        let now = Instant::now();
+        let early = match quiet {
+            0 => deadline.checked_sub(lead).unwrap_or(deadline),
+            _ => deadline,
+        };
+        if early > now {
+            pacer.wait_until(early);
+        } else if now > deadline && now - deadline > period * 4 {
+            // Far behind (the machine stalled us): skip to the present rather than burst.
+            let behind = ((now - deadline).as_secs_f64() * rate_hz) as u64;
+            stats
+                .overruns
+                .fetch_add(last - next + behind, Ordering::Relaxed);
+            next = last + behind;
+            cast.done.fill(next);
+            continue;
+        }
+        let woke = Instant::now();
+        if cast.intake(&mut links, &stats, next) {
+            pacer.input_arrived(woke);
+        }
+        let mut cost = (0, 0);
+        let span = (next, last, rate_hz);
+        let before = woke < deadline && quiet == 0;
+        let (computed, left) = cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
+        let mut took = woke.elapsed();
+        // An early wake-up for which no actor was ready only added one: none for as many
+        // wake-ups as a second has ticks.
+        quiet = if before && computed == 0 && left > 0 {
+            rate_hz as u32
+        } else {
+            quiet.saturating_sub(1)
+        };
+        if left > 0 {
+            pacer.wait_until(deadline);
+            let again = Instant::now();
+            if cast.intake(&mut links, &stats, next) {
+                pacer.input_arrived(again);
+            }
+            cast.compute(span, false, &mut out, &mut links, &stats, &mut cost);
+            took += again.elapsed();
+        }
+        peak = peak.mul_f64(0.99).max(took);
+        lead = if peak > EARLY_FROM {
+            peak.mul_f64(1.25).min(period / 2)
+        } else {
+            Duration::ZERO
+        };
         next = last + 1;
     }
 }
@@ -1089,6 +1201,128 @@ mod tests {
         f.frame_number = k as u32;
         f.xyz[..take.markers() * 3].copy_from_slice(take.frame(k));
         t
+    }
+
+    /// A thread of many actors computes an actor's tick before its deadline once that actor's
+    /// frames for it are in, and computes what the deadline would have given: the weights of a
+    /// core ticked at each deadline with the frames that had come by then.
+    #[test]
+    fn many_actors_are_computed_before_the_deadline_and_the_same_as_at_it() {
+        use ringbuf::traits::Split;
+        let a = assets();
+        let timing = Timing {
+            delay_s: 0.02,
+            auto: None,
+            ..Timing::default()
+        };
+        let core = |seed| Core::new(&a.rig, Some(&a.model), "sad", 0.8, seed, timing).unwrap();
+        let (m3, frames) = (a.neutral.markers() * 3, 240usize);
+        // Enough actors for a wake-up's work of about a millisecond on this build.
+        let mut probe = core(1);
+        let (mut f, mut o) = (InFrame::empty(), OutFrame::empty());
+        let t0 = Instant::now();
+        for k in 0..60 {
+            grid_frame(&mut f, &a.neutral, k);
+            probe.push(&f);
+            probe.tick(k as u64, k as f64 / 120.0, &mut o);
+        }
+        let per = t0.elapsed().as_secs_f64() / 60.0;
+        let n = ((1.2e-3 / per).ceil() as usize).clamp(2, 40);
+        let actor = |slot: usize| {
+            let c = core(slot as u64);
+            let stats = Arc::new(ActorStats::new(
+                a.rig.markers.len(),
+                c.emotion(),
+                c.intensities(),
+                c.calibration(),
+            ));
+            Box::new(Actor {
+                slot,
+                core: c,
+                stats,
+                steps: vec![1],
+            })
+        };
+        let cast = Cast::new((0..n).map(actor).collect());
+        let (mut in_tx, in_rx) = ringbuf::HeapRb::<InFrame>::new(n * 64).split();
+        let (out_tx, mut out_rx) = ringbuf::HeapRb::<OutFrame>::new(n * 64).split();
+        let (_ctl, control) = crossbeam_channel::bounded(1);
+        let (_chg, changes) = crossbeam_channel::bounded(1);
+        let (retired, _ret) = crossbeam_channel::bounded(1);
+        let links = Links {
+            input: in_rx,
+            control,
+            changes,
+            retired,
+            output: out_tx,
+        };
+        let stats = Arc::new(Stats::default());
+        let stop = Arc::new(AtomicBool::new(false));
+        let start = Instant::now();
+        let thread = {
+            let (stats, stop) = (stats.clone(), stop.clone());
+            std::thread::spawn(move || run(Wait::Sleep, 120.0, cast, links, stats, start, stop))
+        };
+        // Every actor's frame k 1 ms after its grid instant; the outputs read as they come
+        // (when, against their deadline, and what).
+        let mut recv = vec![vec![0f64; frames]; n];
+        let mut got: Vec<(u64, usize, f64, Vec<f32>)> = Vec::new();
+        let mut f = Box::new(InFrame::empty());
+        let mut k = 0;
+        while k < frames || start.elapsed().as_secs_f64() < (frames as f64 + 4.0) / 120.0 {
+            let now = start.elapsed().as_secs_f64();
+            if k < frames && now >= k as f64 / 120.0 + 1e-3 {
+                for (slot, r) in recv.iter_mut().enumerate() {
+                    f.actor = slot as u32;
+                    f.recv_s = start.elapsed().as_secs_f64();
+                    f.capture_us = 0;
+                    f.frame_number = k as u32;
+                    f.xyz[..m3].copy_from_slice(a.neutral.frame(k));
+                    r[k] = f.recv_s;
+                    assert!(in_tx.try_push(*f).is_ok());
+                }
+                k += 1;
+            }
+            while let Some(o) = out_rx.try_pop() {
+                let late = start.elapsed().as_secs_f64() - o.tick as f64 / 120.0;
+                got.push((o.tick, o.actor as usize, late, o.weights[..o.n].to_vec()));
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+        stop.store(true, Ordering::Relaxed);
+        thread.join().unwrap();
+        // After the first half second (the wake-ups' work learnt), most frames were there
+        // before their deadline.
+        let first = got.iter().map(|g| g.0).min().unwrap();
+        let settled: Vec<_> = got.iter().filter(|g| g.0 >= first + 60).collect();
+        let early = settled.iter().filter(|g| g.2 < 0.0).count();
+        eprintln!(
+            "{n} actors ({:.0} us a tick): {early} of {} frames before their deadline",
+            per * 1e6,
+            settled.len()
+        );
+        assert!(
+            early * 2 > settled.len(),
+            "{n} actors ({:.0} us a tick): {early} of {} frames before their deadline",
+            per * 1e6,
+            settled.len()
+        );
+        // The same weights as at the deadline.
+        for slot in 0..n {
+            let mut c = core(slot as u64);
+            let mut pushed = 0;
+            for g in got.iter().filter(|g| g.1 == slot) {
+                let t = g.0 as f64 / 120.0;
+                while pushed < frames && recv[slot][pushed] <= t {
+                    f.recv_s = recv[slot][pushed];
+                    f.xyz[..m3].copy_from_slice(a.neutral.frame(pushed));
+                    c.push(&f);
+                    pushed += 1;
+                }
+                c.tick(g.0, t, &mut o);
+                assert_eq!(g.3, o.weights[..o.n], "actor {slot} tick {}", g.0);
+            }
+        }
     }
 
     /// Feeds the take to a core on the exact 120 Hz grid and collects the weights.

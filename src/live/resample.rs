@@ -131,6 +131,32 @@ impl Resampler {
         }
     }
 
+    /// Whether [`sample`](Self::sample) at `t` already has every frame it will have: a frame
+    /// later than `t` is held, it follows the frame before `t` by no more than the stream's
+    /// period (none is missing between them, so none can still arrive in place), and each of
+    /// its markers is visible or was seen in no frame held (interpolating a marker hidden in
+    /// it would need a later frame). Then the instant can be computed before its deadline.
+    pub fn ready(&self, t: f64) -> bool {
+        let Some(k) = (0..self.len).find(|&i| self.times[self.slot(i)] > t) else {
+            return false;
+        };
+        if k == 0 || self.len < 3 {
+            return false;
+        }
+        let period = (1..self.len)
+            .map(|i| self.times[self.slot(i)] - self.times[self.slot(i - 1)])
+            .fold(f64::INFINITY, f64::min);
+        let (a, b) = (self.slot(k - 1), self.slot(k));
+        if self.times[b] - self.times[a] > 1.5 * period {
+            return false;
+        }
+        let m3 = self.m3;
+        (0..m3 / 3).all(|m| {
+            self.data[b * m3 + 3 * m].is_finite()
+                || (0..self.len).all(|i| !self.data[self.slot(i) * m3 + 3 * m].is_finite())
+        })
+    }
+
     /// The frame at time `t` into `out` (`markers * 3`). Frames at or before the latest
     /// instant sampled are too late from then on.
     pub fn sample(&mut self, t: f64, out: &mut [f32]) -> Sample {
@@ -407,6 +433,36 @@ mod tests {
         assert!(matches!(r.sample(1.0, &mut out), Sample::Stalled(_)));
         assert_eq!(out[0], 18.0);
     }
+    #[test]
+    fn an_instant_is_ready_once_the_frames_either_side_are_in_and_none_can_come_between() {
+        let p = 1.0 / 120.0;
+        let mut r = Resampler::new(2, ResampleParams::default());
+        for k in 0..3 {
+            assert!(!r.ready(k as f64 * p), "{k}: nothing later held yet");
+            r.push(k as f64 * p, &[k as f32, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        }
+        assert!(r.ready(1.5 * p) && !r.ready(2.0 * p) && !r.ready(2.5 * p));
+        // Frame 4 before frame 3: until 3 comes, instants between 2 and 4 are not ready.
+        r.push(4.0 * p, &[4.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        assert!(!r.ready(2.5 * p) && !r.ready(3.5 * p));
+        r.push(3.0 * p, &[3.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        assert!(r.ready(2.5 * p) && r.ready(3.5 * p));
+        // A marker hidden in the frame after the instant: a later frame could bridge it.
+        r.push(5.0 * p, &[5.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN]);
+        assert!(!r.ready(4.5 * p));
+        r.push(6.0 * p, &[6.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        assert!(!r.ready(4.5 * p) && r.ready(5.5 * p));
+        // A marker no frame has shown does not hold an instant back.
+        let mut r = Resampler::new(2, ResampleParams::default());
+        for k in 0..3 {
+            r.push(
+                k as f64 * p,
+                &[k as f32, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN],
+            );
+        }
+        assert!(r.ready(1.5 * p));
+    }
+
     #[test]
     fn a_frame_out_of_order_is_put_in_its_place_until_its_instant_is_sampled() {
         let mut r = Resampler::new(1, ResampleParams::default());

@@ -165,8 +165,15 @@ pub(crate) fn send_loop(
             steps.dedup();
         }
         let mut any = false;
+        let now = Instant::now();
         for (ring, last) in rings.iter_mut().zip(last_tick.iter_mut()) {
-            while let Some(f) = ring.try_pop() {
+            // A frame computed before its deadline (its actor's frames were all in) waits
+            // for it: frames go out on the grid, as they would have been computed.
+            while ring
+                .try_peek()
+                .is_some_and(|f| start + tick.mul_f64(f.tick as f64) <= now)
+            {
+                let Some(f) = ring.try_pop() else { break };
                 any = true;
                 *last = Some(f.tick);
                 let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
