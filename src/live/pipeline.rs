@@ -1033,10 +1033,9 @@ impl Cast {
 /// A thread of many actors wakes early: as long before the deadline as its recent wake-ups'
 /// work took (their largest, fading by 1% a wake-up, and a quarter more, at most half a
 /// period), and computes each actor whose frames for the deadline's instant are all in
-/// ([`Core::ready`]), the others at the deadline. The sender sends no frame before its
-/// deadline, so what is sent and when are the same, but the work is done by the deadline
-/// rather than after it, when the last actors' frames went out a pass later than the first
-/// ones'. Work under [`EARLY_FROM`] is done at the deadline, and so is a second's work after
+/// ([`Core::ready`]), the others at the deadline. The sender wakes as early and sends each
+/// frame as it comes, so a stage's actors go out from the deadline's instant, less the
+/// lead, rather than its last actors a whole pass after it. Work under [`EARLY_FROM`] is done at the deadline, and so is a second's work after
 /// an early wake-up for which no actor's frames were in (it would only have added a wake-up).
 pub fn run(
     wait: Wait,
@@ -1117,6 +1116,9 @@ pub fn run(
         } else {
             Duration::ZERO
         };
+        stats
+            .early_ns
+            .store(lead.as_nanos() as u64, Ordering::Relaxed);
         next = last + 1;
     }
 }

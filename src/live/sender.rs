@@ -165,15 +165,8 @@ pub(crate) fn send_loop(
             steps.dedup();
         }
         let mut any = false;
-        let now = Instant::now();
         for (ring, last) in rings.iter_mut().zip(last_tick.iter_mut()) {
-            // A frame computed before its deadline (its actor's frames were all in) waits
-            // for it: frames go out on the grid, as they would have been computed.
-            while ring
-                .try_peek()
-                .is_some_and(|f| start + tick.mul_f64(f.tick as f64) <= now)
-            {
-                let Some(f) = ring.try_pop() else { break };
+            while let Some(f) = ring.try_pop() {
                 any = true;
                 *last = Some(f.tick);
                 let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
@@ -330,6 +323,10 @@ pub(crate) fn send_loop(
         // would go out a whole output period late.
         let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
         let due = next_wake(Instant::now(), start, tick, &steps, actors, &last_tick);
+        // A thread of many actors computes them from before the deadline: be there to send
+        // each as it comes, not all of them after the last.
+        let early = Duration::from_nanos(stats.early_ns.load(Ordering::Relaxed));
+        let due = due.checked_sub(early).unwrap_or(due);
         if due > Instant::now() {
             realtime::sleep_until(due);
         } else {
