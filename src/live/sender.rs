@@ -323,6 +323,10 @@ pub(crate) fn send_loop(
         // would go out a whole output period late.
         let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
         let due = next_wake(Instant::now(), start, tick, &steps, actors, &last_tick);
+        // A thread of many actors computes them from before the deadline: be there to send
+        // each as it comes, not all of them after the last.
+        let early = Duration::from_nanos(stats.early_ns.load(Ordering::Relaxed));
+        let due = due.checked_sub(early).unwrap_or(due);
         if due > Instant::now() {
             realtime::sleep_until(due);
         } else {
