@@ -302,7 +302,17 @@ fn main() {
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
     loop {
-        let o = trial(n, mode, seconds, bin, dir.path(), model, rig, &take, rate_hz);
+        let o = trial(
+            n,
+            mode,
+            seconds,
+            bin,
+            dir.path(),
+            model,
+            rig,
+            &take,
+            rate_hz,
+        );
         println!(
             "  {n:>4} actors: {}  worst latency beyond delay p99 {:.2} ms, worst synth p99 {:.1} us, RSS of all daemons {:.0} MB ({:.2} MB per actor), CPU {:.1}% of one processor ({:.2}% per actor); {:.0} of {:.0} frames sent over 2 ms late; this bench's sends began p99 {:.2} ms, at worst {:.2} ms late",
             if o.ok { "sustained" } else { "NOT sustained" },

@@ -811,9 +811,9 @@ pub fn sent_from(k: u64, step: u64) -> u64 {
     k + (step - 1 - k % step) % step
 }
 
-/// A wake-up's work below this is done at the deadline: it is over before the sender looks
-/// for the frames (0.3 ms after the deadline), and waking early would mean a second wake-up
-/// for an actor whose frame is not in yet.
+/// Two ticks' work below this (one wake-up's at the default 60 Hz output) is done at the
+/// deadline: it is over before the sender looks for the frames (0.3 ms after the deadline),
+/// and waking early would mean a second wake-up for an actor whose frame is not in yet.
 pub const EARLY_FROM: Duration = Duration::from_micros(250);
 
 /// The most ticks one wake-up computes (with an output at 10 Hz, a wake-up every fourth tick
@@ -1030,13 +1030,15 @@ impl Cast {
 /// BENCHMARKS.md a wake-up cost as much again as a tick). A frame that arrives between two
 /// ticks of a batch is in time for both.
 ///
-/// A thread of many actors wakes early: as long before the deadline as its recent wake-ups'
-/// work took (their largest, fading by 1% a wake-up, and a quarter more, at most half a
-/// period), and computes each actor whose frames for the deadline's instant are all in
+/// A thread of many actors wakes for every tick (the batch above would be a pass twice as
+/// long, all of it when every actor's frames arrive) and early: as long before the deadline as
+/// a tick's recent work took (its largest, fading by 1% a wake-up, and a quarter more, at most
+/// half a period), and computes each actor whose frames for the deadline's instant are all in
 /// ([`Core::ready`]), the others at the deadline. The sender wakes as early and sends each
-/// frame as it comes, so a stage's actors go out from the deadline's instant, less the
-/// lead, rather than its last actors a whole pass after it. Work under [`EARLY_FROM`] is done at the deadline, and so is a second's work after
-/// an early wake-up for which no actor's frames were in (it would only have added a wake-up).
+/// frame as it comes, so a stage's actors go out from the deadline's instant, less the lead,
+/// rather than its last actors a whole pass after it. Two ticks' work under [`EARLY_FROM`] is
+/// done in batches at the deadline, and so is a second's work after an early wake-up for
+/// which no actor's frames were in (it would only have added a wake-up).
 pub fn run(
     wait: Wait,
     rate_hz: f64,
@@ -1053,7 +1055,7 @@ pub fn run(
     // The next tick to compute.
     let mut next = (first * rate_hz).ceil() as u64;
     cast.done.fill(next);
-    // The largest recent wake-up's work (fading), and how early to wake before a deadline.
+    // The largest recent work of one tick (fading), and how early to wake before a deadline.
     let (mut peak, mut lead) = (Duration::ZERO, Duration::ZERO);
     // Wake-ups left before waking early again.
     let mut quiet = 0u32;
@@ -1067,6 +1069,10 @@ pub fn run(
             .min()
             .unwrap_or(next)
             .min(next + MAX_BATCH - 1);
+        // Many actors: every tick at its own time, not two at the second's (the ticks between
+        // sent ones were computed at the sent one's deadline: a pass twice as long, all of it
+        // when the frames of every actor arrive).
+        let last = if lead > Duration::ZERO { next } else { last };
         let deadline = start + period.mul_f64(last as f64);
         let now = Instant::now();
         let early = match quiet {
@@ -1110,8 +1116,8 @@ pub fn run(
             cast.compute(span, false, &mut out, &mut links, &stats, &mut cost);
             took += again.elapsed();
         }
-        peak = peak.mul_f64(0.99).max(took);
-        lead = if peak > EARLY_FROM {
+        peak = peak.mul_f64(0.99).max(took / (last + 1 - next) as u32);
+        lead = if peak * 2 > EARLY_FROM {
             peak.mul_f64(1.25).min(period / 2)
         } else {
             Duration::ZERO
@@ -1242,7 +1248,7 @@ mod tests {
                 slot,
                 core: c,
                 stats,
-                steps: vec![1],
+                steps: vec![2],
             })
         };
         let cast = Cast::new((0..n).map(actor).collect());
@@ -1308,6 +1314,15 @@ mod tests {
             "{n} actors ({:.0} us a tick): {early} of {} frames before their deadline",
             per * 1e6,
             settled.len()
+        );
+        // The ticks between sent ones (the default 60 Hz output sends every second) too: a
+        // thread of many actors computes each at its own time, not with the next.
+        let between: Vec<_> = settled.iter().filter(|g| g.0 % 2 == 0).collect();
+        let early_between = between.iter().filter(|g| g.2 < 0.0).count();
+        assert!(
+            early_between * 2 > between.len(),
+            "{n} actors: {early_between} of {} ticks between sent ones before their deadline",
+            between.len()
         );
         // The same weights as at the deadline.
         for slot in 0..n {
