@@ -811,8 +811,8 @@ pub fn sent_from(k: u64, step: u64) -> u64 {
     k + (step - 1 - k % step) % step
 }
 
-/// Two ticks' work below this (one wake-up's at the default 60 Hz output) is done at the
-/// deadline: it is over before the sender looks for the frames (0.3 ms after the deadline),
+/// Two ticks' typical work below this (one wake-up's at the default 60 Hz output) is done at
+/// the deadline: it is over before the sender looks for the frames (0.3 ms after the deadline),
 /// and waking early would mean a second wake-up for an actor whose frame is not in yet.
 pub const EARLY_FROM: Duration = Duration::from_micros(250);
 
@@ -1037,7 +1037,7 @@ impl Cast {
 /// ([`Core::ready`]), the others at the deadline. The sender wakes as early and sends each
 /// frame as it comes, so a stage's actors go out from the deadline's instant, less the lead,
 /// rather than its last actors a whole pass after it. Two ticks' work under [`EARLY_FROM`] is
-/// done in batches at the deadline, and so is a second's work after an early wake-up for
+/// done in batches at the deadline, and so are the next 15 ticks after an early wake-up for
 /// which no actor's frames were in (it would only have added a wake-up).
 pub fn run(
     wait: Wait,
@@ -1057,6 +1057,9 @@ pub fn run(
     cast.done.fill(next);
     // The largest recent work of one tick (fading), and how early to wake before a deadline.
     let (mut peak, mut lead) = (Duration::ZERO, Duration::ZERO);
+    // A tick's typical work (a moving average): whether the thread has many actors (one
+    // actor's slow tick, after a sleep left its caches cold, does not make it so).
+    let mut typical = 0.0f64;
     // Wake-ups left before waking early again.
     let mut quiet = 0u32;
     while !stop.load(Ordering::Relaxed) {
@@ -1100,10 +1103,12 @@ pub fn run(
         let before = woke < deadline && quiet == 0;
         let (computed, left) = cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
         let mut took = woke.elapsed();
-        // An early wake-up for which no actor was ready only added one: none for as many
-        // wake-ups as a second has ticks.
+        // An early wake-up for which no actor was ready only added one: none for the next
+        // 15 (an eighth of a second at 120 Hz; a stream's first frames, before its delay has
+        // passed, are never ready early, and a second of waiting out that start left a
+        // second of every actor at the deadline).
         quiet = if before && computed == 0 && left > 0 {
-            rate_hz as u32
+            15
         } else {
             quiet.saturating_sub(1)
         };
@@ -1116,8 +1121,10 @@ pub fn run(
             cast.compute(span, false, &mut out, &mut links, &stats, &mut cost);
             took += again.elapsed();
         }
-        peak = peak.mul_f64(0.99).max(took / (last + 1 - next) as u32);
-        lead = if peak * 2 > EARLY_FROM {
+        let per_tick = took / (last + 1 - next) as u32;
+        peak = peak.mul_f64(0.99).max(per_tick);
+        typical += (per_tick.as_secs_f64() - typical) * 0.05;
+        lead = if typical * 2.0 > EARLY_FROM.as_secs_f64() {
             peak.mul_f64(1.25).min(period / 2)
         } else {
             Duration::ZERO
