@@ -1057,3 +1057,56 @@ fn actor_ports_are_checked() {
         assert!(err.contains(says), "{actors}: {err}");
     }
 }
+
+/// A stage of many actors on one synthesis thread (twelve, a tick's work well over the 0.125 ms
+/// that switches it): the thread wakes for every tick, about 120 times a second, to compute
+/// each ahead of its deadline (one actor's thread at the default 60 Hz output wakes about 60
+/// times: tests/monitor.rs), and every actor takes every frame of its own stream.
+#[test]
+fn a_thread_of_many_actors_wakes_for_every_tick_and_every_actor_takes_its_frames() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let n = 12u32;
+    let actors: Vec<String> = (1..=n)
+        .map(|k| format!("[[actor]]\nname = \"m{k}\"\nstream_id = {k}\n"))
+        .collect();
+    let mut d = Served::start_text(&config(a, 1, &actors), &[]);
+    let players: Vec<Kill> = (1..=n)
+        .map(|k| {
+            Kill(
+                std::process::Command::new(common::bin())
+                    .arg("replay")
+                    .arg(&a.take)
+                    .args(["--to", &d.input.to_string(), "--loop"])
+                    .args(["--stream-id", &k.to_string()])
+                    .stdout(std::process::Stdio::null())
+                    .spawn()
+                    .unwrap(),
+            )
+        })
+        .collect();
+    d.wait_line(
+        |l| l.starts_with("expressd: in ") && !l.starts_with("expressd: in 0/s"),
+        Duration::from_secs(10),
+    )
+    .unwrap_or_else(|| panic!("no frames: {}", d.log.join("\n")));
+    // A second for the thread to learn its work, then two counted.
+    std::thread::sleep(Duration::from_secs(1));
+    let w0 = d.thread_wakes("expressd-synth");
+    std::thread::sleep(Duration::from_secs(2));
+    let per_s = (d.thread_wakes("expressd-synth") - w0) / 2;
+    drop(players);
+    let log = d.stop();
+    assert!(
+        (100..=250).contains(&per_s),
+        "{n} actors on one thread: it woke {per_s} times a second\n{log}"
+    );
+    for k in 1..=n {
+        let (fin, out, dropped, late) = stop_figures(&log, &format!("m{k}"));
+        assert!(
+            fin > 240 && out > 120,
+            "actor m{k}: {fin} in, {out} out\n{log}"
+        );
+        assert_eq!((dropped, late), (0, 0), "actor m{k}\n{log}");
+    }
+}

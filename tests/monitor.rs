@@ -373,26 +373,6 @@ fn a_monitor_no_page_watches_wakes_nothing_and_a_page_that_comes_back_is_fed() {
     d.stop();
 }
 
-/// Voluntary context switches (sleeps ended by a wake-up) of the daemon's thread `name`.
-fn thread_wakes(d: &Served, name: &str) -> u64 {
-    let pid = d.child.id();
-    for e in std::fs::read_dir(format!("/proc/{pid}/task"))
-        .unwrap()
-        .flatten()
-    {
-        let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
-        if comm.trim() == name {
-            let status = std::fs::read_to_string(e.path().join("status")).unwrap();
-            return status
-                .lines()
-                .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
-                .and_then(|v| v.trim().parse().ok())
-                .unwrap();
-        }
-    }
-    panic!("no thread {name}");
-}
-
 #[test]
 fn the_synthesis_thread_wakes_for_the_ticks_an_output_sends() {
     let _one = common::serial();
@@ -411,9 +391,9 @@ fn the_synthesis_thread_wakes_for_the_ticks_an_output_sends() {
             Duration::from_secs(10),
         )
         .unwrap_or_else(|| panic!("no frames: {}", d.log.join("\n")));
-        let w0 = thread_wakes(&d, "expressd-synth");
+        let w0 = d.thread_wakes("expressd-synth");
         std::thread::sleep(Duration::from_secs(2));
-        let per_s = (thread_wakes(&d, "expressd-synth") - w0) / 2;
+        let per_s = (d.thread_wakes("expressd-synth") - w0) / 2;
         assert!(
             (low..=high).contains(&per_s),
             "output at {rate} Hz: the synthesis thread woke {per_s} times a second"

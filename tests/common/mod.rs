@@ -359,6 +359,27 @@ impl Served {
         )
     }
 
+    /// How many times the daemon's thread `name` has gone to sleep and woken (its voluntary
+    /// context switches).
+    pub fn thread_wakes(&self, name: &str) -> u64 {
+        let pid = self.child.id();
+        for e in std::fs::read_dir(format!("/proc/{pid}/task"))
+            .unwrap()
+            .flatten()
+        {
+            let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
+            if comm.trim() == name {
+                let status = std::fs::read_to_string(e.path().join("status")).unwrap();
+                return status
+                    .lines()
+                    .find_map(|l| l.strip_prefix("voluntary_ctxt_switches:"))
+                    .and_then(|v| v.trim().parse().ok())
+                    .unwrap();
+            }
+        }
+        panic!("no thread {name}");
+    }
+
     /// SIGTERM, the exit status checked, and the whole log.
     pub fn stop(mut self) -> String {
         self.signal("TERM");
