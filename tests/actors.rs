@@ -165,6 +165,7 @@ fn stop_figures(log: &str, name: &str) -> (u64, u64, u64, u64) {
 
 #[test]
 fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sighup() {
+    let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
@@ -322,6 +323,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
 
 #[test]
 fn an_actors_calibration_and_intensity_survive_a_sigkill() {
+    let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let state = dir.path().join("state");
@@ -489,6 +491,7 @@ fn bad_stages_are_refused_at_check_naming_the_actor() {
 /// named once and counted as unclaimed.
 #[test]
 fn vicon_subjects_pick_their_actors() {
+    let _one = common::serial();
     let a = StageAssets::get();
     let (_server, at) = common::vicon_server(&a.take, &["--loop", "--subject", "Ana"]);
     let socks = sinks(2);
@@ -562,6 +565,7 @@ fn vicon_subjects_pick_their_actors() {
 /// that actor; a name that is no actor's fader and no emotion is named once.
 #[test]
 fn a_named_fader_line_moves_its_actor_only() {
+    let _one = common::serial();
     if !common::tool("socat") {
         return;
     }
@@ -643,6 +647,7 @@ fn a_named_fader_line_moves_its_actor_only() {
 
 #[test]
 fn an_actor_removed_on_sighup_keeps_its_last_state() {
+    let _one = common::serial();
     // Bob's intensity is set, and bob is removed by a reload well inside the second the state
     // writer waits between writes: his file holds the value he had when he left. Twice: the
     // second time he comes back (restored from that file), is set again and removed again.
@@ -728,6 +733,7 @@ fn an_actor_removed_on_sighup_keeps_its_last_state() {
 /// carrying no actor's asset are counted as unclaimed and named with the assets they carry.
 #[test]
 fn natnet_assets_pick_their_actors() {
+    let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
@@ -903,6 +909,7 @@ fn actor_port(line: &str, name: &str) -> std::net::SocketAddr {
 /// and adds a fourth actor on a port of its own, which then gets its sender's frames.
 #[test]
 fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
+    let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let takes = takes(a);
