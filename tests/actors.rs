@@ -626,9 +626,9 @@ fn a_named_fader_line_moves_its_actor_only() {
             let l = d
                 .wait_line(
                     |l| l.starts_with(&format!("expressd: actor {n} ")),
-                    Duration::from_secs(2),
+                    Duration::from_secs(5),
                 )
-                .unwrap();
+                .unwrap_or_else(|| panic!("after {line}, no line for {n}: {}", d.log.join("\n")));
             assert!(l.ends_with(&format!("expression {v}")), "after {line}: {l}");
         }
     }

@@ -895,6 +895,11 @@ impl Cast {
         }
     }
 
+    /// Whether some actor has not computed `tick` yet.
+    fn owes(&self, tick: u64) -> bool {
+        self.order.iter().any(|&s| self.done[s] <= tick)
+    }
+
     /// Control, changes and input frames that have come, without waiting; `next` is the first
     /// tick not yet computed for every actor (where an actor taken in starts).
     fn intake<I: Consumer<Item = InFrame>, O>(
@@ -972,6 +977,8 @@ impl Cast {
         let (mut computed, mut left) = (0, 0);
         for tick in next..=last {
             let (t0, c0) = (Instant::now(), thread_cpu_ns());
+            // Actors that computed this tick in this call.
+            let mut now_done = order.is_empty();
             let t = tick as f64 / rate_hz;
             for &slot in order.iter() {
                 let Some(a) = table[slot].as_mut() else {
@@ -985,6 +992,7 @@ impl Cast {
                     continue;
                 }
                 computed += usize::from(tick == last);
+                now_done = true;
                 done[slot] = tick + 1;
                 a.core.tick(tick, t, out);
                 if out.state == State::Stalled {
@@ -1008,7 +1016,9 @@ impl Cast {
             let (t1, c1) = (Instant::now(), thread_cpu_ns());
             cost.0 += (t1 - t0).as_nanos() as u64;
             cost.1 += c1.saturating_sub(c0);
-            if tick < last || left == 0 {
+            // A tick is recorded once, by the call that completes it (a tick whose actors were
+            // computed over several wake-ups is recorded as their sum).
+            if now_done && (tick < last || left == 0) {
                 stats.record_synth(cost.0);
                 stats.synth_cpu.record(cost.1);
                 stats.ticks.fetch_add(1, Ordering::Relaxed);
@@ -1062,6 +1072,10 @@ pub fn run(
     let mut typical = 0.0f64;
     // Wake-ups left before waking early again.
     let mut quiet = 0u32;
+    // A tick's figures as they gather over its wake-ups: wall and thread time recorded once
+    // it is done, and the work and actors computed for it ahead, at the previous deadline.
+    let mut cost = (0, 0);
+    let (mut ahead_took, mut ahead_computed) = (Duration::ZERO, 0);
     while !stop.load(Ordering::Relaxed) {
         // This wake-up's last tick: the first that some output sends.
         let last = cast
@@ -1078,8 +1092,9 @@ pub fn run(
         let last = if lead > Duration::ZERO { next } else { last };
         let deadline = start + period.mul_f64(last as f64);
         let now = Instant::now();
+        // Every actor computed ahead: only the deadline's wake-up, for the next tick's.
         let early = match quiet {
-            0 => deadline.checked_sub(lead).unwrap_or(deadline),
+            0 if cast.owes(last) => deadline.checked_sub(lead).unwrap_or(deadline),
             _ => deadline,
         };
         if early > now {
@@ -1092,17 +1107,18 @@ pub fn run(
                 .fetch_add(last - next + behind, Ordering::Relaxed);
             next = last + behind;
             cast.done.fill(next);
+            (cost, ahead_took, ahead_computed) = ((0, 0), Duration::ZERO, 0);
             continue;
         }
         let woke = Instant::now();
         if cast.intake(&mut links, &stats, next) {
             pacer.input_arrived(woke);
         }
-        let mut cost = (0, 0);
         let span = (next, last, rate_hz);
         let before = woke < deadline && quiet == 0;
         let (computed, left) = cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
-        let mut took = woke.elapsed();
+        let computed = computed + std::mem::take(&mut ahead_computed);
+        let mut took = woke.elapsed() + std::mem::take(&mut ahead_took);
         // An early wake-up for which no actor was ready only added one: none for the next
         // 15 (an eighth of a second at 120 Hz; a stream's first frames, before its delay has
         // passed, are never ready early, and a second of waiting out that start left a
@@ -1133,6 +1149,19 @@ pub fn run(
             .early_ns
             .store(lead.as_nanos() as u64, Ordering::Relaxed);
         next = last + 1;
+        if lead > Duration::ZERO && quiet == 0 {
+            // Many actors: the next tick's actors whose frames are in already, now. When a
+            // stream's frame that completes an instant comes just after it, that is a whole
+            // period before the deadline, and waiting for the lead would leave every actor's
+            // work to the lead's few milliseconds.
+            let t0 = Instant::now();
+            if cast.intake(&mut links, &stats, next) {
+                pacer.input_arrived(t0);
+            }
+            let span = (next, next, rate_hz);
+            let (done, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
+            (ahead_took, ahead_computed) = (t0.elapsed(), done);
+        }
     }
 }
 

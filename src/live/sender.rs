@@ -322,11 +322,18 @@ pub(crate) fn send_loop(
         // yet its last ones'): look again shortly, not at the next tick, or those actors' frames
         // would go out a whole output period late.
         let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
-        let due = next_wake(Instant::now(), start, tick, &steps, actors, &last_tick);
         // A thread of many actors computes them from before the deadline: be there to send
         // each as it comes, not all of them after the last.
         let early = Duration::from_nanos(stats.early_ns.load(Ordering::Relaxed));
-        let due = due.checked_sub(early).unwrap_or(due);
+        let due = next_wake(
+            Instant::now(),
+            start,
+            tick,
+            &steps,
+            actors,
+            &last_tick,
+            early,
+        );
         if due > Instant::now() {
             realtime::sleep_until(due);
         } else {
@@ -338,23 +345,37 @@ pub(crate) fn send_loop(
 /// When the sender looks for frames next, at `now`: `SEND_MARGIN` after the deadline of the
 /// next tick it sends, or in `SEND_POLL` while there is nothing yet or while a synthesis thread
 /// is in the middle of a tick (`actors`: each actor's newest tick read and its thread; one of
-/// them behind the newest tick read from its thread's ring `last_tick`).
+/// them behind the newest tick read from its thread's ring `last_tick`). A thread of many
+/// actors computes them from `early` before the deadline (and some a tick ahead): the wake-up
+/// comes that much sooner, and one in the middle of a tick waits for that actor's next sent
+/// tick's early time.
 fn next_wake(
     now: Instant,
     start: Instant,
     tick: Duration,
     steps: &[u64],
-    mut actors: impl Iterator<Item = (Option<u64>, usize)>,
+    actors: impl Iterator<Item = (Option<u64>, usize)>,
     last_tick: &[Option<u64>],
+    early: Duration,
 ) -> Instant {
     let n = last_tick.len().max(1);
-    let partial = actors.any(|(a, thread)| {
-        matches!((a, last_tick.get(thread % n).copied().flatten()), (Some(a), Some(b)) if a < b)
-    });
-    match last_tick.iter().flatten().min() {
-        Some(_) if partial => now + SEND_POLL,
-        Some(&last) => start + tick.mul_f64(next_sent(last, steps) as f64) + SEND_MARGIN,
-        None => now + SEND_POLL,
+    let at = |k: u64| start + tick.mul_f64(k as f64);
+    // The first sent tick that an actor behind its thread's newest tick still owes.
+    let owed = actors
+        .filter_map(
+            |(a, thread)| match (a, last_tick.get(thread % n).copied().flatten()) {
+                (Some(a), Some(b)) if a < b => Some(next_sent(a, steps)),
+                _ => None,
+            },
+        )
+        .min();
+    match (last_tick.iter().flatten().min(), owed) {
+        (Some(_), Some(o)) => (now + SEND_POLL).max(at(o).checked_sub(early).unwrap_or(now)),
+        (Some(&last), None) => {
+            let due = at(next_sent(last, steps)) + SEND_MARGIN;
+            due.checked_sub(early).unwrap_or(due)
+        }
+        (None, _) => now + SEND_POLL,
     }
 }
 
@@ -388,15 +409,47 @@ mod tests {
         let done = [(Some(10), 0), (Some(10), 0), (Some(10), 1)];
         let rings = [Some(10), Some(10)];
         assert_eq!(
-            next_wake(now, start, tick, &[1], done.into_iter(), &rings),
+            next_wake(
+                now,
+                start,
+                tick,
+                &[1],
+                done.into_iter(),
+                &rings,
+                Duration::ZERO
+            ),
             at_11
         );
         // Thread 0 has written tick 10 for its first actor, not yet for its second: look again
         // in SEND_POLL (waking at tick 11 would send that actor's frame a period late).
         let midway = [(Some(10), 0), (Some(9), 0), (Some(10), 1)];
         assert_eq!(
-            next_wake(now, start, tick, &[1], midway.into_iter(), &rings),
+            next_wake(
+                now,
+                start,
+                tick,
+                &[1],
+                midway.into_iter(),
+                &rings,
+                Duration::ZERO
+            ),
             now + SEND_POLL
+        );
+        // A thread of many actors (2 ms early) has computed tick 11 ahead for one actor, not
+        // for the other: wait for tick 11's early time, not for SEND_POLL again and again.
+        let early = Duration::from_millis(2);
+        let ahead = [(Some(11), 0), (Some(10), 0)];
+        assert_eq!(
+            next_wake(
+                now,
+                start,
+                tick,
+                &[2],
+                ahead.into_iter(),
+                &[Some(11)],
+                early
+            ),
+            start + tick.mul_f64(11.0) - early
         );
         // An actor whose thread is behind the other thread is not midway: wait for the tick.
         let behind = [(Some(10), 0), (Some(9), 1)];
@@ -407,13 +460,22 @@ mod tests {
                 tick,
                 &[1],
                 behind.into_iter(),
-                &[Some(10), Some(9)]
+                &[Some(10), Some(9)],
+                Duration::ZERO
             ),
             start + tick.mul_f64(10.0) + SEND_MARGIN
         );
         // Nothing read yet.
         assert_eq!(
-            next_wake(now, start, tick, &[1], [(None, 0)].into_iter(), &[None]),
+            next_wake(
+                now,
+                start,
+                tick,
+                &[1],
+                [(None, 0)].into_iter(),
+                &[None],
+                Duration::ZERO
+            ),
             now + SEND_POLL
         );
     }
