@@ -1,8 +1,8 @@
 //! OSC out (SPEC section 7): the `vmc` profile (VMC protocol blend shapes, Apply, time, head
 //! pose) and the `compact` profile (one message of all weights), bundled and split so no
-//! datagram exceeds `max_datagram`, or unbundled. Messages are built once; each frame only
-//! overwrites their float arguments and encodes them into reused buffers with `encode_into`,
-//! so sending a frame allocates nothing. Also OSC control in.
+//! datagram exceeds `max_datagram`, or unbundled. A frame's datagrams are encoded once; each
+//! frame only writes its numbers into their bytes, so sending a frame allocates nothing. Also
+//! OSC control in.
 
 use rosc::{OscBundle, OscMessage, OscPacket, OscTime, OscType};
 
@@ -70,17 +70,82 @@ pub struct Encoder {
     vmc: bool,
     bundle: bool,
     names: Vec<String>,
-    /// Datagram groups: each a packet (a bundle, or a single message). For VMC, `/VMC/Ext/OK`
-    /// is the first message of the first bundle (unbundled: the first packet), taken out for
-    /// the frames that do not carry it.
-    packets: Vec<OscPacket>,
-    /// For each shape, (packet, element) of its message.
-    slots: Vec<(usize, usize)>,
-    time_slot: (usize, usize),
-    /// The messages that carry the head's pose (the bone, the root).
-    head_slots: Vec<(usize, usize)>,
+    /// The frame's datagrams with `/VMC/Ext/OK` (unbundled, it is the first datagram, left out
+    /// of the frames that do not carry it; the compact profile has none).
+    with_ok: Layout,
+    /// Bundled VMC: the datagrams without it.
+    without_ok: Option<Layout>,
+    /// The head's pose last given (a frame without one sends it again).
+    head: [f32; 7],
     names_packet: OscPacket,
+}
+
+/// A frame's datagrams, encoded once, and where each value's bytes are in them: a frame
+/// writes its values there (OSC's numbers are fixed-size, so nothing else moves).
+#[derive(Debug)]
+struct Layout {
     bufs: Vec<Vec<u8>>,
+    /// (datagram, byte offset) of each shape's float (compact: its first float).
+    shapes: Vec<(usize, usize)>,
+    time: Option<(usize, usize)>,
+    /// Of each head message's seven floats.
+    heads: Vec<(usize, usize)>,
+    /// Compact: of its stream id, frame number and capture time.
+    ids: Option<(usize, usize)>,
+}
+
+impl Layout {
+    /// Encodes `packets` and finds each role's value bytes (`at`: role and (packet, element),
+    /// roles as in [`Encoder::new`]; `floats`: the compact message's float count).
+    fn new(packets: &[OscPacket], at: &[(u8, (usize, usize))], floats: usize) -> Layout {
+        let bufs: Vec<Vec<u8>> = packets
+            .iter()
+            .map(|p| rosc::encoder::encode(p).unwrap_or_default())
+            .collect();
+        // Each element's end: a bundle is "#bundle\0", a time tag, then (size, bytes) pairs.
+        let ends: Vec<Vec<usize>> = packets
+            .iter()
+            .zip(&bufs)
+            .map(|(p, b)| match p {
+                OscPacket::Bundle(_) => {
+                    let (mut pos, mut ends) = (16, Vec::new());
+                    while pos + 4 <= b.len() {
+                        let size = i32::from_be_bytes([b[pos], b[pos + 1], b[pos + 2], b[pos + 3]]);
+                        pos += 4 + size.max(0) as usize;
+                        ends.push(pos);
+                    }
+                    ends
+                }
+                OscPacket::Message(_) => vec![b.len()],
+            })
+            .collect();
+        let mut l = Layout {
+            bufs,
+            shapes: Vec::new(),
+            time: None,
+            heads: Vec::new(),
+            ids: None,
+        };
+        for &(role, (p, e)) in at {
+            let end = ends[p][e];
+            match role {
+                0 => l.shapes.push((p, end - 4)),
+                2 => l.time = Some((p, end - 4)),
+                3 => l.heads.push((p, end - 28)),
+                4 => {
+                    l.shapes
+                        .extend((0..floats).map(|k| (p, end - 4 * (floats - k))));
+                    l.ids = Some((p, end - 4 * floats - 16));
+                }
+                _ => {}
+            }
+        }
+        l
+    }
+
+    fn put(&mut self, (p, o): (usize, usize), bytes: &[u8]) {
+        self.bufs[p][o..o + bytes.len()].copy_from_slice(bytes);
+    }
 }
 
 fn msg(addr: &str, args: Vec<OscType>) -> OscPacket {
@@ -168,33 +233,31 @@ impl Encoder {
                 packets.push(m);
             }
         }
-        let mut slots = Vec::new();
-        let mut time_slot = (0, 0);
-        let mut head_slots = Vec::new();
-        for (r, p) in roles.iter().zip(&positions) {
-            match r {
-                0 | 4 => slots.push(*p),
-                2 => time_slot = *p,
-                3 => head_slots.push(*p),
-                _ => {}
+        let at: Vec<(u8, (usize, usize))> = roles.iter().copied().zip(positions).collect();
+        let with_ok = Layout::new(&packets, &at, names.len());
+        // Bundled VMC without OK: the first bundle without its first message.
+        let without_ok = match packets.first_mut() {
+            Some(OscPacket::Bundle(b)) if vmc && !b.content.is_empty() => {
+                b.content.remove(0);
+                let at: Vec<(u8, (usize, usize))> = at
+                    .iter()
+                    .filter(|(role, _)| *role != 5)
+                    .map(|&(role, (p, e))| (role, (p, if p == 0 { e - 1 } else { e })))
+                    .collect();
+                Some(Layout::new(&packets, &at, names.len()))
             }
-        }
+            _ => None,
+        };
         let mut names_args = Vec::with_capacity(names.len());
         names_args.extend(names.iter().map(|n| OscType::String(n.clone())));
-        let bufs = packets
-            .iter()
-            .map(|p| Vec::with_capacity(size(p) + 64))
-            .collect();
         Encoder {
             vmc,
             bundle,
             names: names.to_vec(),
-            packets,
-            slots,
-            time_slot,
-            head_slots,
+            with_ok,
+            without_ok,
+            head: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
             names_packet: msg("/expressd/names", names_args),
-            bufs,
         }
     }
 
@@ -213,16 +276,6 @@ impl Encoder {
         self.bundle
     }
 
-    fn message(&mut self, at: (usize, usize)) -> Option<&mut OscMessage> {
-        match &mut self.packets[at.0] {
-            OscPacket::Bundle(b) => match b.content.get_mut(at.1) {
-                Some(OscPacket::Message(m)) => Some(m),
-                _ => None,
-            },
-            OscPacket::Message(m) => Some(m),
-        }
-    }
-
     /// Encodes a frame without `/VMC/Ext/OK`; returns the datagrams (valid until the next
     /// call).
     pub fn encode(&mut self, f: &FrameInfo) -> &[Vec<u8>] {
@@ -232,61 +285,36 @@ impl Encoder {
     /// Encodes a frame, VMC's `/VMC/Ext/OK ,i 1` first when `ok` (the sender asks once a
     /// second); returns the datagrams (valid until the next call). Allocates nothing.
     pub fn encode_with(&mut self, f: &FrameInfo, ok: bool) -> &[Vec<u8>] {
-        if self.vmc {
-            for k in 0..self.slots.len().min(f.weights.len()) {
-                let at = self.slots[k];
-                if let Some(m) = self.message(at) {
-                    m.args[1] = OscType::Float(f.weights[k]);
-                }
-            }
-            let ts = self.time_slot;
-            if let Some(m) = self.message(ts) {
-                m.args[0] = OscType::Float(f.time_s);
-            }
-            if let Some(h) = f.head {
-                for k in 0..self.head_slots.len() {
-                    let hs = self.head_slots[k];
-                    if let Some(m) = self.message(hs) {
-                        for (i, v) in h.iter().enumerate() {
-                            m.args[1 + i] = OscType::Float(*v);
-                        }
-                    }
-                }
-            }
-        } else if let Some(&at) = self.slots.first() {
-            let w: &[f32] = f.weights;
-            if let Some(m) = self.message(at) {
-                m.args[0] = OscType::Int(f.stream_id as i32);
-                m.args[1] = OscType::Int(f.frame_number as i32);
-                m.args[2] = OscType::Long(f.capture_time_us as i64);
-                for (k, v) in w.iter().enumerate() {
-                    if let Some(a) = m.args.get_mut(3 + k) {
-                        *a = OscType::Float(*v);
-                    }
-                }
-            }
+        if let Some(h) = f.head {
+            self.head = h;
         }
-        // A bundled frame without OK takes it out of the first bundle for this encoding (the
-        // bundle's vector keeps its capacity, so this allocates nothing); unbundled, its
-        // datagram is left out.
-        let drop_ok = self.vmc && !ok;
-        let held = match (drop_ok && self.bundle, self.packets.first_mut()) {
-            (true, Some(OscPacket::Bundle(b))) if !b.content.is_empty() => {
-                Some(b.content.remove(0))
-            }
-            _ => None,
+        let l = match (&mut self.without_ok, ok) {
+            (Some(l), false) => l,
+            _ => &mut self.with_ok,
         };
-        for (p, buf) in self.packets.iter().zip(self.bufs.iter_mut()) {
-            buf.clear();
-            let _ = rosc::encoder::encode_into(p, buf);
+        for k in 0..l.shapes.len().min(f.weights.len()) {
+            let at = l.shapes[k];
+            l.put(at, &f.weights[k].to_be_bytes());
         }
-        if let (Some(m), Some(OscPacket::Bundle(b))) = (held, self.packets.first_mut()) {
-            b.content.insert(0, m);
+        if let Some(at) = l.time {
+            l.put(at, &f.time_s.to_be_bytes());
         }
-        if drop_ok && !self.bundle {
-            &self.bufs[1..]
+        for k in 0..l.heads.len() {
+            let (p, o) = l.heads[k];
+            for (i, v) in self.head.iter().enumerate() {
+                l.put((p, o + 4 * i), &v.to_be_bytes());
+            }
+        }
+        if let Some((p, o)) = l.ids {
+            l.put((p, o), &(f.stream_id as i32).to_be_bytes());
+            l.put((p, o + 4), &(f.frame_number as i32).to_be_bytes());
+            l.put((p, o + 8), &(f.capture_time_us as i64).to_be_bytes());
+        }
+        // Unbundled, OK is the first datagram: left out.
+        if self.vmc && !ok && !self.bundle {
+            &l.bufs[1..]
         } else {
-            &self.bufs
+            &l.bufs
         }
     }
 
@@ -468,6 +496,84 @@ mod tests {
                 if bundle && max == 1472 {
                     assert_eq!(d.len(), 2);
                 }
+            }
+        }
+    }
+
+    /// Every value of every frame lands in its bytes: a frame's datagrams decode to the
+    /// messages it gave (VMC bundled and split, unbundled, compact; with and without OK; a
+    /// frame without a head repeats the last head given), one frame after another.
+    #[test]
+    fn each_frame_carries_its_own_values() {
+        let names: Vec<String> = crate::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+        let messages = |d: &[Vec<u8>]| -> Vec<OscMessage> {
+            let mut out = Vec::new();
+            for d in d {
+                match rosc::decoder::decode_udp(d).unwrap().1 {
+                    OscPacket::Bundle(b) => out.extend(b.content.into_iter().map(|c| match c {
+                        OscPacket::Message(m) => m,
+                        OscPacket::Bundle(_) => panic!("a bundle in a bundle"),
+                    })),
+                    OscPacket::Message(m) => out.push(m),
+                }
+            }
+            out
+        };
+        for (vmc, bundle, max) in [
+            (true, true, 9000),
+            (true, true, 300),
+            (true, false, 1472),
+            (false, true, 1472),
+        ] {
+            let mut e = Encoder::new(&names, vmc, bundle, true, max);
+            let mut head = [0.0f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+            for k in 0..6u32 {
+                let w: Vec<f32> = (0..52)
+                    .map(|i| (i as f32 * 0.013 + k as f32 * 0.1) % 1.0)
+                    .collect();
+                let given = (k % 3 != 2).then(|| [0.01 * k as f32, 1.2, -0.3, 0.1, 0.2, 0.3, 0.9]);
+                if let Some(h) = given {
+                    head = h;
+                }
+                let frame = FrameInfo {
+                    weights: &w,
+                    time_s: 0.5 + k as f32,
+                    head: given,
+                    stream_id: 7 + k,
+                    frame_number: 100 + k,
+                    capture_time_us: 5_000_000_000 + k as u64,
+                };
+                let ok = k % 2 == 0;
+                let got = messages(e.encode_with(&frame, ok));
+                let case = format!("vmc {vmc} bundle {bundle} max {max} frame {k}");
+                let floats = |m: &OscMessage| -> Vec<f32> {
+                    m.args.iter().filter_map(|a| a.clone().float()).collect()
+                };
+                if !vmc {
+                    assert_eq!(got.len(), 1, "{case}");
+                    let a = &got[0].args;
+                    assert_eq!(a[0], OscType::Int(7 + k as i32), "{case}");
+                    assert_eq!(a[1], OscType::Int(100 + k as i32), "{case}");
+                    assert_eq!(a[2], OscType::Long(5_000_000_000 + k as i64), "{case}");
+                    assert_eq!(floats(&got[0]), w, "{case}");
+                    continue;
+                }
+                assert_eq!(got[0].addr == VMC_OK, ok, "{case}");
+                let rest = &got[usize::from(ok)..];
+                assert_eq!(rest[0].addr, VMC_TIME, "{case}");
+                assert_eq!(floats(&rest[0]), vec![0.5 + k as f32], "{case}");
+                let vals: Vec<(String, f32)> = rest
+                    .iter()
+                    .filter(|m| m.addr == VMC_BLEND_VAL)
+                    .map(|m| (m.args[0].clone().string().unwrap(), floats(m)[0]))
+                    .collect();
+                let want: Vec<(String, f32)> =
+                    names.iter().cloned().zip(w.iter().copied()).collect();
+                assert_eq!(vals, want, "{case}");
+                let bone = rest.iter().find(|m| m.addr == VMC_BONE_POS).unwrap();
+                assert_eq!(bone.args[0], OscType::String("Head".into()), "{case}");
+                assert_eq!(floats(bone), head.to_vec(), "{case}");
+                assert_eq!(rest.last().unwrap().addr, VMC_BLEND_APPLY, "{case}");
             }
         }
     }
