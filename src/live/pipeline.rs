@@ -1351,6 +1351,15 @@ mod tests {
             per * 1e6,
             settled.len()
         );
+        // Frames that are in a whole period early are computed then, at the deadline before
+        // (waking only by the lead, at most half a period early, would leave none of them
+        // earlier than that).
+        let ahead = settled.iter().filter(|g| g.2 < -0.5 / 120.0).count();
+        assert!(
+            ahead * 2 > settled.len(),
+            "{n} actors: {ahead} of {} frames computed over half a period before their deadline",
+            settled.len()
+        );
         // The ticks between sent ones (the default 60 Hz output sends every second) too: a
         // thread of many actors computes each at its own time, not with the next.
         let between: Vec<_> = settled.iter().filter(|g| g.0 % 2 == 0).collect();

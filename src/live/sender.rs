@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 /// How an output puts a frame on the wire.
 enum Wire {
     /// OSC (VMC or compact).
-    Osc(Encoder),
+    Osc(Box<Encoder>),
     /// Live Link Face.
     LiveLink(Box<livelink::Encoder>),
 }
@@ -67,7 +67,7 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
                     &o.names,
                     o.cfg.rate_hz,
                 ))),
-                p => Wire::Osc(Encoder::new(
+                p => Wire::Osc(Box::new(Encoder::new(
                     &o.names,
                     p == Profile::Vmc,
                     o.cfg.bundle,
@@ -76,7 +76,7 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
                         root: o.cfg.root_pose,
                     },
                     o.cfg.max_datagram,
-                )),
+                ))),
             },
             step: o.cfg.step(rate_hz),
             per_second: o.cfg.rate_hz.round().max(1.0) as u64,
