@@ -816,6 +816,10 @@ pub fn sent_from(k: u64, step: u64) -> u64 {
 /// and waking early would mean a second wake-up for an actor whose frame is not in yet.
 pub const EARLY_FROM: Duration = Duration::from_micros(250);
 
+/// How often a thread of many actors looks again whether the sender has taken its frames,
+/// before it computes the next tick's ready actors.
+const GIVE_WAY_POLL: Duration = Duration::from_micros(100);
+
 /// The most ticks one wake-up computes (with an output at 10 Hz, a wake-up every fourth tick
 /// rather than every twelfth: the rings hold a batch with room to spare).
 pub const MAX_BATCH: u64 = 4;
@@ -1154,6 +1158,27 @@ pub fn run(
             // stream's frame that completes an instant comes just after it, that is a whole
             // period before the deadline, and waiting for the lead would leave every actor's
             // work to the lead's few milliseconds.
+            // First let the sender have the processors. After a tick that an output sends,
+            // wait while it has not taken this thread's frames: the pass would hold a
+            // processor it needs. After a tick between sent ones, whose frames it takes only
+            // at the next sent tick, wait half a period. On 2 processors, the sender's
+            // wake-ups at the deadline came 0.7-1.4 ms late without this; the scale bench,
+            // with and without, in runs taken in turn: 75, 75, 70 against 60, 50, 55.
+            let sent = cast
+                .order
+                .iter()
+                .filter_map(|&s| cast.table[s].as_ref())
+                .any(|a| {
+                    a.steps.is_empty() || a.steps.iter().any(|&st| sent_from(last, st) == last)
+                });
+            let until = deadline + period / 2;
+            if sent {
+                while links.output.occupied_len() > 0 && Instant::now() < until {
+                    pacer.wait_until(Instant::now() + GIVE_WAY_POLL);
+                }
+            } else {
+                pacer.wait_until(until);
+            }
             let t0 = Instant::now();
             if cast.intake(&mut links, &stats, next) {
                 pacer.input_arrived(t0);
@@ -1351,15 +1376,22 @@ mod tests {
             per * 1e6,
             settled.len()
         );
-        // Frames that are in a whole period early are computed then, at the deadline before
-        // (waking only by the lead, at most half a period early, would leave none of them
-        // earlier than that).
-        let ahead = settled.iter().filter(|g| g.2 < -0.5 / 120.0).count();
-        assert!(
-            ahead * 2 > settled.len(),
-            "{n} actors: {ahead} of {} frames computed over half a period before their deadline",
-            settled.len()
-        );
+        // Frames that are in a whole period early are computed ahead: a tick between sent
+        // ones right after the sent tick's deadline (a period early), a sent tick half a
+        // period after the deadline before it, once the sender has had the processors (waking
+        // only by the lead, 1.25 times a tick's work, would leave most of them later).
+        for (between, before) in [(true, 0.5), (false, 0.25)] {
+            let these: Vec<_> = settled
+                .iter()
+                .filter(|g| (g.0 % 2 == 0) == between)
+                .collect();
+            let ahead = these.iter().filter(|g| g.2 < -before / 120.0).count();
+            assert!(
+                ahead * 2 > these.len(),
+                "{n} actors: {ahead} of {} frames (between sent ones: {between}) computed over {before} of a period before their deadline",
+                these.len()
+            );
+        }
         // The ticks between sent ones (the default 60 Hz output sends every second) too: a
         // thread of many actors computes each at its own time, not with the next.
         let between: Vec<_> = settled.iter().filter(|g| g.0 % 2 == 0).collect();
