@@ -461,7 +461,13 @@ impl Core {
         } else {
             0.0
         };
-        self.resampler.ready(ts) && (shrink == 0.0 || self.resampler.ready(ts + shrink))
+        self.resampler.ready(ts, t) && (shrink == 0.0 || self.resampler.ready(ts + shrink, t))
+    }
+
+    /// The soonest the stream's next frame can come, seconds since start (see
+    /// [`Resampler::next_at`]).
+    pub fn next_frame_at(&self) -> f64 {
+        self.resampler.next_at()
     }
 
     /// Takes an input frame (markers already in rig order); false when it came too late
@@ -820,6 +826,10 @@ pub const EARLY_FROM: Duration = Duration::from_micros(250);
 /// before it computes the next tick's ready actors.
 const GIVE_WAY_POLL: Duration = Duration::from_micros(100);
 
+/// How long after a frame can first come a thread waiting for it looks (its way from the
+/// socket to the thread's ring).
+const ARRIVAL_MARGIN: Duration = Duration::from_micros(150);
+
 /// The most ticks one wake-up computes (with an output at 10 Hz, a wake-up every fourth tick
 /// rather than every twelfth: the rings hold a batch with room to spare).
 pub const MAX_BATCH: u64 = 4;
@@ -965,9 +975,9 @@ impl Cast {
 
     /// Computes, oldest first, each actor's ticks up to `last` from the first it has not
     /// computed. Before `last`'s deadline (`early`), an actor whose frames for `last` may still
-    /// come leaves that tick for the wake-up at the deadline. How many actors computed
-    /// `last`, and how many left it. `cost` gathers each tick's wall and thread time, recorded once a tick
-    /// is done.
+    /// come leaves that tick for a later look. How many actors computed `last`, how many left
+    /// it, and the soonest the frames those wait for can all have come (seconds since start).
+    /// `cost` gathers each tick's wall and thread time, recorded once a tick is done.
     fn compute<I, O: Producer<Item = OutFrame>>(
         &mut self,
         (next, last, rate_hz): (u64, u64, f64),
@@ -976,9 +986,9 @@ impl Cast {
         links: &mut Links<I, O>,
         stats: &Stats,
         cost: &mut (u64, u64),
-    ) -> (usize, usize) {
+    ) -> (usize, usize, f64) {
         let Cast { table, order, done } = self;
-        let (mut computed, mut left) = (0, 0);
+        let (mut computed, mut left, mut wait_for) = (0, 0, f64::NEG_INFINITY);
         for tick in next..=last {
             let (t0, c0) = (Instant::now(), thread_cpu_ns());
             // Actors that computed this tick in this call.
@@ -993,6 +1003,7 @@ impl Cast {
                 }
                 if early && tick == last && !a.core.ready(t) {
                     left += 1;
+                    wait_for = wait_for.max(a.core.next_frame_at());
                     continue;
                 }
                 computed += usize::from(tick == last);
@@ -1029,7 +1040,7 @@ impl Cast {
                 *cost = (0, 0);
             }
         }
-        (computed, left)
+        (computed, left, wait_for)
     }
 }
 
@@ -1120,9 +1131,30 @@ pub fn run(
         }
         let span = (next, last, rate_hz);
         let before = woke < deadline && quiet == 0;
-        let (computed, left) = cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
-        let computed = computed + std::mem::take(&mut ahead_computed);
+        let (computed, mut left, wait_for) =
+            cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
+        let mut computed = computed + std::mem::take(&mut ahead_computed);
         let mut took = woke.elapsed() + std::mem::take(&mut ahead_took);
+        // The actors left wait for frames that cannot come before they are captured: when
+        // that is well before the deadline, look again just after it (a frame that bridges
+        // a hidden marker comes a period after the one that completed the instant; computing
+        // those actors at the deadline put them behind the whole tick's sending).
+        let look = start + Duration::from_secs_f64(wait_for.max(0.0)) + ARRIVAL_MARGIN;
+        if left > 0
+            && before
+            && wait_for.is_finite()
+            && look > woke
+            && look + ARRIVAL_MARGIN < deadline
+        {
+            pacer.wait_until(look);
+            let again = Instant::now();
+            if cast.intake(&mut links, &stats, next) {
+                pacer.input_arrived(again);
+            }
+            let (c, l, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
+            (computed, left) = (computed + c, l);
+            took += again.elapsed();
+        }
         // An early wake-up for which no actor was ready only added one: none for the next
         // 15 (an eighth of a second at 120 Hz; a stream's first frames, before its delay has
         // passed, are never ready early, and a second of waiting out that start left a
@@ -1184,7 +1216,7 @@ pub fn run(
                 pacer.input_arrived(t0);
             }
             let span = (next, next, rate_hz);
-            let (done, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
+            let (done, _, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
             (ahead_took, ahead_computed) = (t0.elapsed(), done);
         }
     }
@@ -1272,20 +1304,40 @@ mod tests {
         t
     }
 
-    /// A thread of many actors computes an actor's tick before its deadline once that actor's
-    /// frames for it are in, and computes what the deadline would have given: the weights of a
-    /// core ticked at each deadline with the frames that had come by then.
-    #[test]
-    fn many_actors_are_computed_before_the_deadline_and_the_same_as_at_it() {
+    /// What a thread of many actors gave: its actor count, a tick's work, each output's tick,
+    /// actor, time against its deadline (seconds) and weights.
+    struct ManyRun {
+        n: usize,
+        per: f64,
+        got: Vec<(u64, usize, f64, Vec<f32>)>,
+    }
+
+    /// Whether an actor's (slot's) frame `k` hides its first marker.
+    type Hide = fn(usize, usize) -> bool;
+
+    /// Frame `k` of the neutral take into `f`, its first marker hidden when `hide(slot, k)`.
+    fn many_frame(f: &mut InFrame, a: &Assets, slot: usize, k: usize, hide: Hide) {
+        let m3 = a.neutral.markers() * 3;
+        f.xyz[..m3].copy_from_slice(a.neutral.frame(k));
+        if hide(slot, k) {
+            f.xyz[..3].fill(f32::NAN);
+        }
+    }
+
+    /// Runs a thread of enough actors for a wake-up's work of about a millisecond, every
+    /// actor's frame `k` arriving `offset_s` after its grid instant, and reads the outputs as
+    /// they come; then checks each weight is what a core ticked at each deadline with the
+    /// frames that had come by then gives.
+    fn many_actors(delay_s: f64, offset_s: f64, hide: Hide) -> ManyRun {
         use ringbuf::traits::Split;
         let a = assets();
         let timing = Timing {
-            delay_s: 0.02,
+            delay_s,
             auto: None,
             ..Timing::default()
         };
         let core = |seed| Core::new(&a.rig, Some(&a.model), "sad", 0.8, seed, timing).unwrap();
-        let (m3, frames) = (a.neutral.markers() * 3, 240usize);
+        let frames = 240usize;
         // Enough actors for a wake-up's work of about a millisecond on this build.
         let mut probe = core(1);
         let (mut f, mut o) = (InFrame::empty(), OutFrame::empty());
@@ -1332,21 +1384,18 @@ mod tests {
             let (stats, stop) = (stats.clone(), stop.clone());
             std::thread::spawn(move || run(Wait::Sleep, 120.0, cast, links, stats, start, stop))
         };
-        // Every actor's frame k 1 ms after its grid instant; the outputs read as they come
-        // (when, against their deadline, and what).
+        // The outputs read as they come (when, against their deadline, and what).
         let mut recv = vec![vec![0f64; frames]; n];
         let mut got: Vec<(u64, usize, f64, Vec<f32>)> = Vec::new();
         let mut f = Box::new(InFrame::empty());
         let mut k = 0;
         while k < frames || start.elapsed().as_secs_f64() < (frames as f64 + 4.0) / 120.0 {
             let now = start.elapsed().as_secs_f64();
-            if k < frames && now >= k as f64 / 120.0 + 1e-3 {
+            if k < frames && now >= k as f64 / 120.0 + offset_s {
                 for (slot, r) in recv.iter_mut().enumerate() {
                     f.actor = slot as u32;
                     f.recv_s = start.elapsed().as_secs_f64();
-                    f.capture_us = 0;
-                    f.frame_number = k as u32;
-                    f.xyz[..m3].copy_from_slice(a.neutral.frame(k));
+                    many_frame(&mut f, a, slot, k, hide);
                     r[k] = f.recv_s;
                     assert!(in_tx.try_push(*f).is_ok());
                 }
@@ -1356,10 +1405,37 @@ mod tests {
                 let late = start.elapsed().as_secs_f64() - o.tick as f64 / 120.0;
                 got.push((o.tick, o.actor as usize, late, o.weights[..o.n].to_vec()));
             }
-            std::thread::sleep(Duration::from_micros(100));
+            std::thread::sleep(Duration::from_micros(20));
         }
         stop.store(true, Ordering::Relaxed);
         thread.join().unwrap();
+        // The same weights as at the deadline.
+        for slot in 0..n {
+            let mut c = core(slot as u64);
+            let mut pushed = 0;
+            for g in got.iter().filter(|g| g.1 == slot) {
+                let t = g.0 as f64 / 120.0;
+                // One computed after its deadline (the thread woke late) had the frames that
+                // came by then: by when it was read, at the latest.
+                while pushed < frames && recv[slot][pushed] <= t + g.2.max(0.0) {
+                    f.recv_s = recv[slot][pushed];
+                    many_frame(&mut f, a, slot, pushed, hide);
+                    c.push(&f);
+                    pushed += 1;
+                }
+                c.tick(g.0, t, &mut o);
+                assert_eq!(g.3, o.weights[..o.n], "actor {slot} tick {}", g.0);
+            }
+        }
+        ManyRun { n, per, got }
+    }
+
+    /// A thread of many actors computes an actor's tick before its deadline once that actor's
+    /// frames for it are in, and computes what the deadline would have given.
+    #[test]
+    fn many_actors_are_computed_before_the_deadline_and_the_same_as_at_it() {
+        // Every frame 1 ms after its grid instant, 20 ms of delay: two periods and more.
+        let ManyRun { n, per, got, .. } = many_actors(0.02, 1e-3, |_, _| false);
         // After the first half second (the wake-ups' work learnt), most frames were there
         // before their deadline.
         let first = got.iter().map(|g| g.0).min().unwrap();
@@ -1401,21 +1477,33 @@ mod tests {
             "{n} actors: {early_between} of {} ticks between sent ones before their deadline",
             between.len()
         );
-        // The same weights as at the deadline.
-        for slot in 0..n {
-            let mut c = core(slot as u64);
-            let mut pushed = 0;
-            for g in got.iter().filter(|g| g.1 == slot) {
-                let t = g.0 as f64 / 120.0;
-                while pushed < frames && recv[slot][pushed] <= t {
-                    f.recv_s = recv[slot][pushed];
-                    f.xyz[..m3].copy_from_slice(a.neutral.frame(pushed));
-                    c.push(&f);
-                    pushed += 1;
-                }
-                c.tick(g.0, t, &mut o);
-                assert_eq!(g.3, o.weights[..o.n], "actor {slot} tick {}", g.0);
-            }
+    }
+
+    /// A frame after the instant that hides a marker: a later frame could bridge it. When that
+    /// frame is captured after the deadline it cannot come in time, and the actor is computed
+    /// as soon as its frames are in; when it is captured before, the thread looks again just
+    /// after it comes, not at the deadline. Both the same as at the deadline.
+    #[test]
+    fn a_marker_hidden_after_the_instant_waits_only_for_a_frame_that_can_come() {
+        // 10 ms of delay: the frame after the instant is the one captured a period before the
+        // deadline, and the one after it is captured at the deadline.
+        for offset in [1e-3, -0.5e-3] {
+            // After the first half second, an eighth of the actors' frames, a different eighth
+            // each frame.
+            let hide: Hide = |slot, k| k >= 60 && (k + slot) % 8 == 0;
+            let ManyRun { n, got, .. } = many_actors(0.01, offset, hide);
+            let first = got.iter().map(|g| g.0).min().unwrap();
+            // Ticks whose frame after the instant (frame tick - 1) hides the marker.
+            let hid: Vec<_> = got
+                .iter()
+                .filter(|g| g.0 >= first + 62 && hide(g.1, g.0 as usize - 1))
+                .collect();
+            let early = hid.iter().filter(|g| g.2 < 0.0).count();
+            assert!(
+                early * 2 > hid.len(),
+                "frames {offset} s after their instant, {n} actors: {early} of {} ticks with the marker hidden after the instant computed before their deadline",
+                hid.len()
+            );
         }
     }
 

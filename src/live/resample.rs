@@ -83,6 +83,20 @@ impl Resampler {
         (self.len > 0).then(|| self.times[self.slot(self.len - 1)])
     }
 
+    /// The stream's period: the least spacing of the frames held.
+    fn period(&self) -> f64 {
+        (1..self.len)
+            .map(|i| self.times[self.slot(i)] - self.times[self.slot(i - 1)])
+            .fold(f64::INFINITY, f64::min)
+    }
+
+    /// The soonest the frame after the newest held can come: it is captured a period after
+    /// it, and the times held are capture instants on the receiver's clock at the stream's
+    /// least latency (infinite while fewer than two frames are held).
+    pub fn next_at(&self) -> f64 {
+        self.newest().map_or(f64::INFINITY, |n| n + self.period())
+    }
+
     fn slot(&self, k: usize) -> usize {
         (self.head + k) % HISTORY
     }
@@ -131,29 +145,37 @@ impl Resampler {
         }
     }
 
-    /// Whether [`sample`](Self::sample) at `t` already has every frame it will have: a frame
-    /// later than `t` is held, it follows the frame before `t` by no more than the stream's
-    /// period (none is missing between them, so none can still arrive in place), and each of
-    /// its markers is visible or was seen in no frame held (interpolating a marker hidden in
-    /// it would need a later frame). Then the instant can be computed before its deadline.
-    pub fn ready(&self, t: f64) -> bool {
+    /// Whether [`sample`](Self::sample) at `t` already has every frame it will have by `by`
+    /// (the same clock): a frame later than `t` is held, it follows the frame before `t` by no
+    /// more than the stream's period (none is missing between them, so none can still arrive
+    /// in place), and each of its markers is visible, or was seen in no frame held, or is
+    /// bridged: shown in a later frame held with none missing between, or hidden in every
+    /// frame since with none missing, when the next frame is captured (and so arrives) after
+    /// `by`. Then the instant can be computed before its deadline `by`.
+    pub fn ready(&self, t: f64, by: f64) -> bool {
         let Some(k) = (0..self.len).find(|&i| self.times[self.slot(i)] > t) else {
             return false;
         };
         if k == 0 || self.len < 3 {
             return false;
         }
-        let period = (1..self.len)
-            .map(|i| self.times[self.slot(i)] - self.times[self.slot(i - 1)])
-            .fold(f64::INFINITY, f64::min);
-        let (a, b) = (self.slot(k - 1), self.slot(k));
-        if self.times[b] - self.times[a] > 1.5 * period {
+        let gap = |i: usize| self.times[self.slot(i)] - self.times[self.slot(i - 1)];
+        let period = self.period();
+        if gap(k) > 1.5 * period {
             return false;
         }
+        // The frames from the one after `t` with none missing between them.
+        let run = (k + 1..self.len)
+            .find(|&i| gap(i) > 1.5 * period)
+            .unwrap_or(self.len);
+        let none_by = run == self.len && self.next_at() > by;
         let m3 = self.m3;
+        let shown = |i: usize, m: usize| self.data[self.slot(i) * m3 + 3 * m].is_finite();
         (0..m3 / 3).all(|m| {
-            self.data[b * m3 + 3 * m].is_finite()
-                || (0..self.len).all(|i| !self.data[self.slot(i) * m3 + 3 * m].is_finite())
+            shown(k, m)
+                || (0..self.len).all(|i| !shown(i, m))
+                || none_by
+                || (k + 1..run).any(|i| shown(i, m))
         })
     }
 
@@ -436,22 +458,35 @@ mod tests {
     #[test]
     fn an_instant_is_ready_once_the_frames_either_side_are_in_and_none_can_come_between() {
         let p = 1.0 / 120.0;
+        // A deadline far off: any frame could still come by then.
+        let never = f64::INFINITY;
         let mut r = Resampler::new(2, ResampleParams::default());
         for k in 0..3 {
-            assert!(!r.ready(k as f64 * p), "{k}: nothing later held yet");
+            assert!(!r.ready(k as f64 * p, never), "{k}: nothing later held yet");
             r.push(k as f64 * p, &[k as f32, 0.0, 0.0, 1.0, 1.0, 1.0]);
         }
-        assert!(r.ready(1.5 * p) && !r.ready(2.0 * p) && !r.ready(2.5 * p));
+        assert!(r.ready(1.5 * p, never) && !r.ready(2.0 * p, never) && !r.ready(2.5 * p, never));
         // Frame 4 before frame 3: until 3 comes, instants between 2 and 4 are not ready.
         r.push(4.0 * p, &[4.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
-        assert!(!r.ready(2.5 * p) && !r.ready(3.5 * p));
+        assert!(!r.ready(2.5 * p, never) && !r.ready(3.5 * p, never));
         r.push(3.0 * p, &[3.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
-        assert!(r.ready(2.5 * p) && r.ready(3.5 * p));
-        // A marker hidden in the frame after the instant: a later frame could bridge it.
+        assert!(r.ready(2.5 * p, never) && r.ready(3.5 * p, never));
+        // A marker hidden in the frame after the instant: a later frame could bridge it, if it
+        // came by the deadline (frame 6 is captured at 6p, so it cannot come before).
         r.push(5.0 * p, &[5.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN]);
-        assert!(!r.ready(4.5 * p));
+        assert!(!r.ready(4.5 * p, 6.0 * p) && r.ready(4.5 * p, 5.9 * p));
         r.push(6.0 * p, &[6.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
-        assert!(!r.ready(4.5 * p) && r.ready(5.5 * p));
+        assert!(r.ready(4.5 * p, 9.0 * p) && r.ready(5.5 * p, 9.0 * p));
+        // Hidden again, and frame 8 before frame 7: 7 could still come and show it.
+        r.push(8.0 * p, &[8.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN]);
+        r.push(7.0 * p, &[7.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN]);
+        assert!(!r.ready(6.5 * p, 9.0 * p) && r.ready(6.5 * p, 8.9 * p));
+        let mut q = r.clone();
+        q.push(10.0 * p, &[10.0, 0.0, 0.0, 1.0, 1.0, 1.0]);
+        assert!(
+            !q.ready(6.5 * p, 9.0 * p) && !q.ready(6.5 * p, 8.9 * p),
+            "9 is missing"
+        );
         // A marker no frame has shown does not hold an instant back.
         let mut r = Resampler::new(2, ResampleParams::default());
         for k in 0..3 {
@@ -460,7 +495,7 @@ mod tests {
                 &[k as f32, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN],
             );
         }
-        assert!(r.ready(1.5 * p));
+        assert!(r.ready(1.5 * p, never));
     }
 
     #[test]
