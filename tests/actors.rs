@@ -1068,37 +1068,40 @@ fn actor_ports_are_checked() {
 /// A stage of many actors on one synthesis thread (twelve, a tick's work well over the 0.125 ms
 /// that switches it): the thread wakes for every tick, about 120 times a second, to compute
 /// each ahead of its deadline (one actor's thread at the default 60 Hz output wakes about 60
-/// times: tests/monitor.rs), and every actor takes every frame of its own stream.
+/// times: tests/monitor.rs), and every actor takes every frame of its own stream, a thirteenth
+/// that joins the stage while the others stream too.
 #[test]
 fn a_thread_of_many_actors_wakes_for_every_tick_and_every_actor_takes_its_frames() {
     let _one = common::serial();
     let a = StageAssets::get();
     let n = 12u32;
-    let actors: Vec<String> = (1..=n)
+    let actors: Vec<String> = (1..=n + 1)
         .map(|k| format!("[[actor]]\nname = \"m{k}\"\nstream_id = {k}\n"))
         .collect();
     let mut d = Served::start_text(&config(a, 1, &actors), &[]);
-    let players: Vec<Kill> = (1..=n)
-        .map(|k| {
-            Kill(
-                std::process::Command::new(common::bin())
-                    .arg("replay")
-                    .arg(&a.take)
-                    .args(["--to", &d.input.to_string(), "--loop"])
-                    .args(["--stream-id", &k.to_string()])
-                    .stdout(std::process::Stdio::null())
-                    .spawn()
-                    .unwrap(),
-            )
-        })
-        .collect();
+    let input = d.input.to_string();
+    let play = |k: u32| {
+        Kill(
+            std::process::Command::new(common::bin())
+                .arg("replay")
+                .arg(&a.take)
+                .args(["--to", &input, "--loop"])
+                .args(["--stream-id", &k.to_string()])
+                .stdout(std::process::Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let mut players: Vec<Kill> = (1..=n).map(play).collect();
     d.wait_line(
         |l| l.starts_with("expressd: in ") && !l.starts_with("expressd: in 0/s"),
         Duration::from_secs(10),
     )
     .unwrap_or_else(|| panic!("no frames: {}", d.log.join("\n")));
-    // A second for the thread to learn its work, then two counted.
+    // A second for the thread to learn its work, then two counted, the thirteenth stream
+    // joining as they begin.
     std::thread::sleep(Duration::from_secs(1));
+    players.push(play(n + 1));
     let w0 = d.thread_wakes("expressd-synth");
     std::thread::sleep(Duration::from_secs(2));
     let per_s = (d.thread_wakes("expressd-synth") - w0) / 2;
@@ -1116,4 +1119,10 @@ fn a_thread_of_many_actors_wakes_for_every_tick_and_every_actor_takes_its_frames
         );
         assert_eq!((dropped, late), (0, 0), "actor m{k}\n{log}");
     }
+    let (fin, out, dropped, _) = stop_figures(&log, &format!("m{}", n + 1));
+    assert!(
+        fin > 120 && out > 60 && dropped == 0,
+        "actor m{} (joined late): {fin} in, {out} out, {dropped} dropped\n{log}",
+        n + 1
+    );
 }

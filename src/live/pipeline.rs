@@ -1003,7 +1003,12 @@ impl Cast {
                 }
                 if early && tick == last && !a.core.ready(t) {
                     left += 1;
-                    wait_for = wait_for.max(a.core.next_frame_at());
+                    // (None for an actor with fewer than two frames held, as when its stream
+                    // has just joined: it is left for the deadline.)
+                    let next = a.core.next_frame_at();
+                    if next.is_finite() {
+                        wait_for = wait_for.max(next);
+                    }
                     continue;
                 }
                 computed += usize::from(tick == last);
@@ -1139,13 +1144,11 @@ pub fn run(
         // that is well before the deadline, look again just after it (a frame that bridges
         // a hidden marker comes a period after the one that completed the instant; computing
         // those actors at the deadline put them behind the whole tick's sending).
-        let look = start + Duration::from_secs_f64(wait_for.max(0.0)) + ARRIVAL_MARGIN;
-        if left > 0
-            && before
-            && wait_for.is_finite()
-            && look > woke
-            && look + ARRIVAL_MARGIN < deadline
-        {
+        let look = Duration::try_from_secs_f64(wait_for.max(0.0))
+            .ok()
+            .map(|w| start + w + ARRIVAL_MARGIN)
+            .filter(|&l| left > 0 && before && l > woke && l + ARRIVAL_MARGIN < deadline);
+        if let Some(look) = look {
             pacer.wait_until(look);
             let again = Instant::now();
             if cast.intake(&mut links, &stats, next) {
@@ -1325,7 +1328,8 @@ mod tests {
     }
 
     /// Runs a thread of enough actors for a wake-up's work of about a millisecond, every
-    /// actor's frame `k` arriving `offset_s` after its grid instant, and reads the outputs as
+    /// actor's frame `k` arriving `offset_s` after its grid instant (the last actor's from the
+    /// second second: a stream that joins the stage late), and reads the outputs as
     /// they come; then checks each weight is what a core ticked at each deadline with the
     /// frames that had come by then gives.
     fn many_actors(delay_s: f64, offset_s: f64, hide: Hide) -> ManyRun {
@@ -1385,7 +1389,7 @@ mod tests {
             std::thread::spawn(move || run(Wait::Sleep, 120.0, cast, links, stats, start, stop))
         };
         // The outputs read as they come (when, against their deadline, and what).
-        let mut recv = vec![vec![0f64; frames]; n];
+        let mut recv = vec![vec![f64::NAN; frames]; n];
         let mut got: Vec<(u64, usize, f64, Vec<f32>)> = Vec::new();
         let mut f = Box::new(InFrame::empty());
         let mut k = 0;
@@ -1393,6 +1397,10 @@ mod tests {
             let now = start.elapsed().as_secs_f64();
             if k < frames && now >= k as f64 / 120.0 + offset_s {
                 for (slot, r) in recv.iter_mut().enumerate() {
+                    // The last actor's stream starts a second after the others'.
+                    if slot == n - 1 && k < 120 {
+                        continue;
+                    }
                     f.actor = slot as u32;
                     f.recv_s = start.elapsed().as_secs_f64();
                     many_frame(&mut f, a, slot, k, hide);
@@ -1417,10 +1425,14 @@ mod tests {
                 let t = g.0 as f64 / 120.0;
                 // One computed after its deadline (the thread woke late) had the frames that
                 // came by then: by when it was read, at the latest.
-                while pushed < frames && recv[slot][pushed] <= t + g.2.max(0.0) {
-                    f.recv_s = recv[slot][pushed];
-                    many_frame(&mut f, a, slot, pushed, hide);
-                    c.push(&f);
+                let by = t + g.2.max(0.0);
+                while pushed < frames && (recv[slot][pushed].is_nan() || recv[slot][pushed] <= by) {
+                    // (A frame never sent has no arrival.)
+                    if recv[slot][pushed].is_finite() {
+                        f.recv_s = recv[slot][pushed];
+                        many_frame(&mut f, a, slot, pushed, hide);
+                        c.push(&f);
+                    }
                     pushed += 1;
                 }
                 c.tick(g.0, t, &mut o);
