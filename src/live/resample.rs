@@ -168,7 +168,8 @@ impl Resampler {
         let run = (k + 1..self.len)
             .find(|&i| gap(i) > 1.5 * period)
             .unwrap_or(self.len);
-        let none_by = run == self.len && self.next_at() > by;
+        // (`next_at`, with the period at hand.)
+        let none_by = run == self.len && self.times[self.slot(self.len - 1)] + period > by;
         let m3 = self.m3;
         let shown = |i: usize, m: usize| self.data[self.slot(i) * m3 + 3 * m].is_finite();
         (0..m3 / 3).all(|m| {
