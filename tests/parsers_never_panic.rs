@@ -186,6 +186,18 @@ proptest! {
     }
 
     #[test]
+    fn live_link_face_sends_any_finite_weights(w in proptest::collection::vec(proptest::num::f32::ANY.prop_filter("finite", |v| v.is_finite()), 52)) {
+        // A packet read in may carry any finite weight (1e38, -3e38); sending those on gives a
+        // packet that reads back with the same weights and finite eye angles.
+        use expressd::live::livelink;
+        let names: Vec<String> = expressd::shapes::ARKIT.iter().map(|s| s.to_string()).collect();
+        let mut e = livelink::Encoder::new(&livelink::device_id("a"), "a", &names, 60.0);
+        let r = livelink::decode(e.encode(9, &w, None)).map(|r| r.values);
+        prop_assert!(r.is_ok(), "{:?} from {:?}", r, w);
+        prop_assert_eq!(&r.unwrap()[..expressd::shapes::COUNT], &w[..]);
+    }
+
+    #[test]
     fn written_cue_sheets_read_back(hold in 0.1f64..5.0, rest in 0.1f64..5.0, n in 1usize..52) {
         let shapes: Vec<String> = expressd::shapes::ARKIT[..n].iter().map(|s| s.to_string()).collect();
         let (cues, _) = expressd::rig::rom::cue_sheet(&shapes, hold, rest);

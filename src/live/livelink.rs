@@ -43,7 +43,7 @@ const HEAD_AT_REST: [[f64; 3]; 3] = [[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.
 pub fn head_angles(q: [f32; 4]) -> [f32; 3] {
     let [x, y, z, w] = q.map(|v| v as f64);
     let n = (x * x + y * y + z * z + w * w).sqrt();
-    if n.is_nan() || n <= 1e-9 {
+    if !n.is_finite() || n <= 1e-9 {
         return [0.0; 3];
     }
     let (x, y, z, w) = (x / n, y / n, z / n, w / n);
@@ -225,12 +225,15 @@ pub fn value_name(k: usize) -> &'static str {
 
 /// Each eye's yaw, pitch and roll (radians; left eye, then right) from the eyeLook shapes
 /// (ARKit order): yaw is positive toward the actor's left, pitch positive looking up, roll 0.
+/// An eye turns at most `EYE_RANGE_RAD` each way, whatever the weights (a weight past 1, or
+/// one of 3e38 that a packet carried, gives the full turn, not an infinite one).
 pub fn eye_angles(arkit: &[f32; COUNT]) -> [f32; 6] {
     // ARKit indices: 1 lookDownLeft, 2 lookInLeft, 3 lookOutLeft, 4 lookUpLeft, 8-11 the right's.
-    let left_yaw = (arkit[3] - arkit[2]) * EYE_RANGE_RAD;
-    let left_pitch = (arkit[4] - arkit[1]) * EYE_RANGE_RAD;
-    let right_yaw = (arkit[9] - arkit[10]) * EYE_RANGE_RAD;
-    let right_pitch = (arkit[11] - arkit[8]) * EYE_RANGE_RAD;
+    let turn = |to: f32, from: f32| (to - from).clamp(-1.0, 1.0) * EYE_RANGE_RAD;
+    let left_yaw = turn(arkit[3], arkit[2]);
+    let left_pitch = turn(arkit[4], arkit[1]);
+    let right_yaw = turn(arkit[9], arkit[10]);
+    let right_pitch = turn(arkit[11], arkit[8]);
     [left_yaw, left_pitch, 0.0, right_yaw, right_pitch, 0.0]
 }
 
@@ -409,6 +412,14 @@ mod tests {
         assert_eq!(e[3], 0.5 * EYE_RANGE_RAD);
         assert_eq!(e[4], 0.2 * EYE_RANGE_RAD);
         assert_eq!((e[1], e[2], e[5]), (0.0, 0.0, 0.0));
+        // Weights far past 1 (a packet may carry any finite number) turn an eye fully, and
+        // the angles stay finite (the fuzz target found 3.4e38 and -3.4e38 giving infinity).
+        w[4] = 3.4e38;
+        w[1] = -3.4e38;
+        w[8] = 2.0;
+        let e = eye_angles(&w);
+        assert_eq!((e[1], e[4]), (EYE_RANGE_RAD, -EYE_RANGE_RAD));
+        assert_eq!(head_angles([f32::INFINITY, 0.0, 0.0, 1.0]), [0.0; 3]);
     }
 
     #[test]
