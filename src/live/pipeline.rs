@@ -1308,34 +1308,37 @@ mod tests {
     }
 
     /// What a thread of many actors gave: its actor count, a tick's work, each output's tick,
-    /// actor, time against its deadline (seconds) and weights.
+    /// actor, time against its deadline when it was read (seconds), weights, and the newest
+    /// frame it had.
     struct ManyRun {
         n: usize,
         per: f64,
-        got: Vec<(u64, usize, f64, Vec<f32>)>,
+        got: Vec<Got>,
     }
+
+    type Got = (u64, usize, f64, Vec<f32>, u32);
 
     /// Whether an actor's (slot's) frame `k` hides its first marker.
     type Hide = fn(usize, usize) -> bool;
 
-    /// Frame `k` of the neutral take into `f`, its first marker hidden when `hide(slot, k)`.
+    /// Frame `k` of the neutral take into `f` (numbered `k + 1`: an output's frame number 0
+    /// is "none yet"), its first marker hidden when `hide(slot, k)`.
     fn many_frame(f: &mut InFrame, a: &Assets, slot: usize, k: usize, hide: Hide) {
         let m3 = a.neutral.markers() * 3;
+        f.frame_number = k as u32 + 1;
+        f.capture_us = (k as f64 / 120.0 * 1e6) as u64 + 1;
         f.xyz[..m3].copy_from_slice(a.neutral.frame(k));
         if hide(slot, k) {
             f.xyz[..3].fill(f32::NAN);
         }
     }
 
-    /// Runs a thread of enough actors for a wake-up's work of about a millisecond, every
-    /// actor's frame `k` arriving `offset_s` after its grid instant (the last actor's from the
-    /// second second: a stream that joins the stage late), and reads the outputs as
-    /// they come; then, with no marker hidden, checks each weight is what a core ticked at each
-    /// deadline with the frames that had come by then gives. (With markers hidden a frame
-    /// read after its deadline may have been computed before or after a frame that came in
-    /// between, and the two give different weights.)
-    fn many_actors(delay_s: f64, offset_s: f64, hide: Option<Hide>) -> ManyRun {
-        let hiding = hide.is_some();
+    /// Runs a thread of enough actors for a wake-up's work of `work_s`, every actor's frame
+    /// `k` arriving `offset_s` after its grid instant (the last actor's from the second
+    /// second: a stream that joins the stage late), and reads the outputs as they come; then
+    /// checks each weight is what a core ticked at each deadline with the frames that had come
+    /// by then gives (and any that came after it, when the thread computed the tick late).
+    fn many_actors(work_s: f64, delay_s: f64, offset_s: f64, hide: Option<Hide>) -> ManyRun {
         let hide = hide.unwrap_or(|_, _| false);
         use ringbuf::traits::Split;
         let a = assets();
@@ -1346,7 +1349,7 @@ mod tests {
         };
         let core = |seed| Core::new(&a.rig, Some(&a.model), "sad", 0.8, seed, timing).unwrap();
         let frames = 240usize;
-        // Enough actors for a wake-up's work of about a millisecond on this build.
+        // Enough actors for a wake-up's work of `work_s` on this build.
         let mut probe = core(1);
         let (mut f, mut o) = (InFrame::empty(), OutFrame::empty());
         let t0 = Instant::now();
@@ -1356,7 +1359,7 @@ mod tests {
             probe.tick(k as u64, k as f64 / 120.0, &mut o);
         }
         let per = t0.elapsed().as_secs_f64() / 60.0;
-        let n = ((1.2e-3 / per).ceil() as usize).clamp(2, 40);
+        let n = ((work_s / per).ceil() as usize).clamp(2, 40);
         let actor = |slot: usize| {
             let c = core(slot as u64);
             let stats = Arc::new(ActorStats::new(
@@ -1394,7 +1397,7 @@ mod tests {
         };
         // The outputs read as they come (when, against their deadline, and what).
         let mut recv = vec![vec![f64::NAN; frames]; n];
-        let mut got: Vec<(u64, usize, f64, Vec<f32>)> = Vec::new();
+        let mut got: Vec<Got> = Vec::new();
         let mut f = Box::new(InFrame::empty());
         let mut k = 0;
         while k < frames || start.elapsed().as_secs_f64() < (frames as f64 + 4.0) / 120.0 {
@@ -1415,25 +1418,27 @@ mod tests {
             }
             while let Some(o) = out_rx.try_pop() {
                 let late = start.elapsed().as_secs_f64() - o.tick as f64 / 120.0;
-                got.push((o.tick, o.actor as usize, late, o.weights[..o.n].to_vec()));
+                let w = o.weights[..o.n].to_vec();
+                got.push((o.tick, o.actor as usize, late, w, o.frame_number));
             }
             std::thread::sleep(Duration::from_micros(20));
         }
         stop.store(true, Ordering::Relaxed);
         thread.join().unwrap();
-        if hiding {
-            return ManyRun { n, per, got };
-        }
         // The same weights as at the deadline.
         for slot in 0..n {
             let mut c = core(slot as u64);
             let mut pushed = 0;
             for g in got.iter().filter(|g| g.1 == slot) {
                 let t = g.0 as f64 / 120.0;
-                // One computed after its deadline (the thread woke late) had the frames that
-                // came by then: by when it was read, at the latest.
-                let by = t + g.2.max(0.0);
-                while pushed < frames && (recv[slot][pushed].is_nan() || recv[slot][pushed] <= by) {
+                // Every frame that came by the deadline, and any that came after it and before
+                // the thread computed the tick (it woke late): up to the newest it had. (When
+                // it was read says nothing of when it was computed: a test thread kept off the
+                // processor reads late what was computed in time.)
+                let had = g.4 as usize;
+                while pushed < frames
+                    && (recv[slot][pushed].is_nan() || recv[slot][pushed] <= t || pushed < had)
+                {
                     // (A frame never sent has no arrival.)
                     if recv[slot][pushed].is_finite() {
                         f.recv_s = recv[slot][pushed];
@@ -1454,7 +1459,7 @@ mod tests {
     #[test]
     fn many_actors_are_computed_before_the_deadline_and_the_same_as_at_it() {
         // Every frame 1 ms after its grid instant, 20 ms of delay: two periods and more.
-        let ManyRun { n, per, got, .. } = many_actors(0.02, 1e-3, None);
+        let ManyRun { n, per, got, .. } = many_actors(1.2e-3, 0.02, 1e-3, None);
         // After the first half second (the wake-ups' work learnt), most frames were there
         // before their deadline.
         let first = got.iter().map(|g| g.0).min().unwrap();
@@ -1500,44 +1505,160 @@ mod tests {
 
     /// A frame after the instant that hides a marker: a later frame could bridge it. When that
     /// frame is captured after the deadline it cannot come in time, and the actor is computed
-    /// as soon as its frames are in; when it is captured before, the thread looks again just
-    /// after it comes, not at the deadline. (That such an instant has every frame it would
-    /// have at the deadline is the resampler's readiness test.)
+    /// as soon as its frames are in, as early as the others; when it is captured before, the
+    /// thread waits for it (looking again just after it can come, or at the deadline). Either
+    /// way each weight is what the deadline gives (`many_actors`). (When such an instant has
+    /// every frame it would have at the deadline is the resampler's readiness test; when the
+    /// thread looks again, `an_actor_left_for_a_bridging_frame_says_when_it_can_come`.)
     #[test]
     fn a_marker_hidden_after_the_instant_waits_only_for_a_frame_that_can_come() {
-        // 10 ms of delay: the frame after the instant is the one captured a period before the
-        // deadline, and the one after it is captured at the deadline.
-        for offset in [1e-3, -0.5e-3] {
+        // 14 ms of delay: the frame after the instant is the one captured a period before the
+        // deadline, and the one after it is captured at the deadline. It comes 1 ms after it,
+        // or 2.5 ms before it. (How early the ticks that wait for it are computed turns on
+        // how busy the machine is: the look leaves the lead's last part, less 0.15 ms, for
+        // their work and their reading. Under a whole test run beside it, 39-92% were read
+        // before their deadline, 34% without the look: no test.)
+        for offset in [1e-3, -2.5e-3] {
             // After the first half second, an eighth of the actors' frames, a different eighth
             // each frame.
             let hide: Hide = |slot, k| k >= 60 && (k + slot) % 8 == 0;
-            let ManyRun { n, got, .. } = many_actors(0.01, offset, Some(hide));
+            let ManyRun { n, got, .. } = many_actors(1.2e-3, 0.014, offset, Some(hide));
+            if offset < 0.0 {
+                continue;
+            }
             let first = got.iter().map(|g| g.0).min().unwrap();
             // Ticks whose frame after the instant (frame tick - 1) hides the marker, and the
             // others, once the joining actor's stream has begun.
-            let settled = |g: &&(u64, usize, f64, Vec<f32>)| g.0 >= first + 130;
+            let settled = |g: &&Got| g.0 >= first + 130;
             let (hid, shown): (Vec<_>, Vec<_>) = got
                 .iter()
                 .filter(settled)
                 .partition(|g| hide(g.1, g.0 as usize - 1));
-            let early = |v: &[&(u64, usize, f64, Vec<f32>)]| {
-                v.iter().filter(|g| g.2 < 0.0).count() as f64 / v.len().max(1) as f64
-            };
+            let early =
+                |v: &[&Got]| v.iter().filter(|g| g.2 < 0.0).count() as f64 / v.len().max(1) as f64;
             let (e_hid, e_shown) = (early(&hid), early(&shown));
-            eprintln!(
-                "frames {offset} s after their instant, {n} actors: before their deadline {:.0}% of the ticks with the marker hidden after the instant, {:.0}% of the others",
+            let what = format!(
+                "{n} actors: before their deadline {:.0}% of the ticks with the marker hidden after the instant, {:.0}% of the others",
                 100.0 * e_hid,
                 100.0 * e_shown
             );
-            // Both the last period's work: how early turns on how busy the machine is, so
-            // the ticks with a marker hidden are held to the others'.
-            assert!(
-                e_shown > 0.2 && e_hid > 0.5 * e_shown,
-                "frames {offset} s after their instant, {n} actors: before their deadline {:.0}% of the ticks with the marker hidden after the instant, {:.0}% of the others",
-                100.0 * e_hid,
-                100.0 * e_shown
-            );
+            eprintln!("{what}");
+            // Both computed at the early wake-up (without the bound: 0% against 97%).
+            assert!(e_shown > 0.2 && e_hid > 0.5 * e_shown, "{what}");
         }
+    }
+
+    /// Before its deadline, an actor whose frame after the instant hides a marker is left,
+    /// with the soonest time the frame that could bridge it can come (the newest held a period
+    /// on: what the thread looks again at); once that frame is in, it is computed, and gives
+    /// what the deadline gives. An actor with no such frame is computed at once.
+    #[test]
+    fn an_actor_left_for_a_bridging_frame_says_when_it_can_come() {
+        use ringbuf::traits::Split;
+        let a = assets();
+        let timing = Timing {
+            delay_s: 0.01,
+            auto: None,
+            ..Timing::default()
+        };
+        let core = || Core::new(&a.rig, Some(&a.model), "sad", 0.8, 3, timing).unwrap();
+        let actor = |slot: usize| {
+            let c = core();
+            let stats = Arc::new(ActorStats::new(
+                a.rig.markers.len(),
+                c.emotion(),
+                c.intensities(),
+                c.calibration(),
+            ));
+            Box::new(Actor {
+                slot,
+                core: c,
+                stats,
+                steps: vec![2],
+            })
+        };
+        let mut cast = Cast::new(vec![actor(0), actor(1)]);
+        let (mut in_tx, in_rx) = ringbuf::HeapRb::<InFrame>::new(64).split();
+        let (out_tx, mut out_rx) = ringbuf::HeapRb::<OutFrame>::new(64).split();
+        let (_ctl, control) = crossbeam_channel::bounded(1);
+        let (_chg, changes) = crossbeam_channel::bounded(1);
+        let (retired, _ret) = crossbeam_channel::bounded(1);
+        let mut links = Links {
+            input: in_rx,
+            control,
+            changes,
+            retired,
+            output: out_tx,
+        };
+        let stats = Stats::default();
+        // Actor 0's frame 29 hides a marker; frames come 0.5 ms before
+        // their grid instant on our clock.
+        let hide: Hide = |slot, k| slot == 0 && k == 29;
+        let mut f = Box::new(InFrame::empty());
+        let mut send = |slot: usize, k: usize, f: &mut InFrame| {
+            many_frame(f, a, slot, k, hide);
+            f.actor = slot as u32;
+            f.recv_s = k as f64 / 120.0 - 5e-4;
+            assert!(in_tx.try_push(*f).is_ok());
+        };
+        // Tick 30's instant (10 ms before its deadline) lies between frames 28 and 29.
+        let tick = 30u64;
+        let mut o = OutFrame::empty();
+        cast.done.fill(tick);
+        for k in 0..30 {
+            send(0, k, &mut f);
+            send(1, k, &mut f);
+        }
+        cast.intake(&mut links, &stats, tick);
+        let mut cost = (0, 0);
+        let (computed, left, wait_for) = cast.compute(
+            (tick, tick, 120.0),
+            true,
+            &mut o,
+            &mut links,
+            &stats,
+            &mut cost,
+        );
+        assert_eq!((computed, left), (1, 1));
+        let first = out_rx.try_pop().expect("actor 1 computed");
+        assert_eq!(first.actor, 1);
+        // Frame 30, captured at the deadline, can come 0.5 ms before it.
+        assert!(
+            (wait_for - (30.0 / 120.0 - 5e-4)).abs() < 1e-6,
+            "the bridging frame can come at {wait_for} s"
+        );
+        send(0, 30, &mut f);
+        cast.intake(&mut links, &stats, tick);
+        let (computed, left, _) = cast.compute(
+            (tick, tick, 120.0),
+            true,
+            &mut o,
+            &mut links,
+            &stats,
+            &mut cost,
+        );
+        assert_eq!((computed, left), (1, 0));
+        let got = out_rx.try_pop().expect("actor 0 computed");
+        assert_eq!(got.actor, 0);
+        // The same as at the deadline, with every frame then in (31, captured after it, is
+        // not).
+        let mut c = core();
+        for k in 0..=30 {
+            many_frame(&mut f, a, 0, k, hide);
+            f.recv_s = k as f64 / 120.0 - 5e-4;
+            c.push(&f);
+        }
+        c.tick(tick, tick as f64 / 120.0, &mut o);
+        assert_eq!(got.weights[..got.n], o.weights[..o.n]);
+        // Held rather than bridged, it would differ.
+        let mut c = core();
+        for k in 0..30 {
+            many_frame(&mut f, a, 0, k, hide);
+            f.recv_s = k as f64 / 120.0 - 5e-4;
+            c.push(&f);
+        }
+        c.tick(tick, tick as f64 / 120.0, &mut o);
+        assert_ne!(got.weights[..got.n], o.weights[..o.n]);
     }
 
     /// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
