@@ -225,6 +225,11 @@ fn live_link_face_carries_the_vmc_frames() {
             assert_eq!(&p.values[52..55], &[0.0; 3]);
             continue;
         };
+        // Before the first head (the first ticks, when the replay had not begun), VMC sends
+        // no rotation and Live Link Face the head at rest.
+        if [x, y, z, w] == [0.0, 0.0, 0.0, 1.0] && p.values[52..55] == [0.0; 3] {
+            continue;
+        }
         let q = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
             w as f64, x as f64, y as f64, z as f64,
         ));

@@ -273,6 +273,9 @@ pub struct Encoder {
     /// For each ARKit shape, its index among the output's shapes.
     from: [Option<usize>; COUNT],
     arkit: [f32; COUNT],
+    /// The head's angles last given (a frame without a head repeats them, as VMC's head
+    /// does: the head holds rather than snapping to rest for a frame; at rest before any).
+    head: [f32; 3],
     rate: (i32, i32),
 }
 
@@ -299,6 +302,7 @@ impl Encoder {
             time_at,
             from,
             arkit: [0.0; COUNT],
+            head: [0.0; 3],
             rate: rate(rate_hz),
         }
     }
@@ -309,8 +313,8 @@ impl Encoder {
     }
 
     /// Encodes one frame: `frame` counted at the output rate, `weights` in the output's shape
-    /// order, `head` the head's rotation (x, y, z, w) when known. The datagram is valid until
-    /// the next call.
+    /// order, `head` the head's rotation (x, y, z, w) when known (else the last head given is
+    /// sent again, at rest before any). The datagram is valid until the next call.
     pub fn encode(&mut self, frame: u32, weights: &[f32], head: Option<[f32; 4]>) -> &[u8] {
         let rate = self.rate;
         self.encode_at(frame as f64, rate, weights, head)
@@ -349,7 +353,10 @@ impl Encoder {
         for (k, f) in self.from.iter().enumerate() {
             self.arkit[k] = f.and_then(|i| weights.get(i)).copied().unwrap_or(0.0);
         }
-        let head = head.map_or([0.0; 3], head_angles);
+        if let Some(q) = head {
+            self.head = head_angles(q);
+        }
+        let head = self.head;
         let eyes = eye_angles(&self.arkit);
         let mut out = [0.0; VALUES];
         out[..COUNT].copy_from_slice(&self.arkit);
@@ -531,5 +538,25 @@ mod tests {
         assert_eq!(f(23), 0.25); // mouthSmileLeft
         assert_eq!((0..VALUES).filter(|&i| f(i) != 0.0).count(), 2);
         assert_eq!(rate(59.94), (60000, 1001));
+    }
+
+    #[test]
+    fn a_frame_without_a_head_repeats_the_last_head() {
+        let names = vec!["jawOpen".to_string()];
+        let mut e = Encoder::new(&device_id("ana"), "ana", &names, 60.0);
+        let head = |e: &mut Encoder, q| e.values(&[0.5], q)[COUNT..COUNT + 3].to_vec();
+        assert_eq!(head(&mut e, None), [0.0; 3], "at rest before any head");
+        let (a, b) = ([0.3f32, -0.2, 0.1], [-0.1f32, 0.05, 0.2]);
+        let near = |got: Vec<f32>, want: [f32; 3]| {
+            assert!(
+                got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-5),
+                "{got:?} vs {want:?}"
+            )
+        };
+        near(head(&mut e, Some(head_rotation(a))), a);
+        near(head(&mut e, None), a);
+        near(head(&mut e, None), a);
+        near(head(&mut e, Some(head_rotation(b))), b);
+        near(head(&mut e, None), b);
     }
 }
