@@ -110,11 +110,16 @@ fn assert_follows(name: &str, own: usize, c: &[f64]) {
 }
 
 fn replay(to: std::net::SocketAddr, take: &Path, stream: u32) -> Kill {
+    replay_with(to, take, stream, &[])
+}
+
+fn replay_with(to: std::net::SocketAddr, take: &Path, stream: u32, more: &[&str]) -> Kill {
     Kill(
         std::process::Command::new(common::bin())
             .arg("replay")
             .arg(take)
             .args(["--to", &to.to_string(), "--stream-id", &stream.to_string()])
+            .args(more)
             .stdout(std::process::Stdio::null())
             .spawn()
             .unwrap(),
@@ -431,6 +436,118 @@ fn an_actors_calibration_and_intensity_survive_a_sigkill() {
         "{start}"
     );
     assert!(state.join("default.json.corrupt").exists());
+    d.stop();
+}
+
+/// The state file is synced to disk, which on a disk busy with other work takes seconds. Here
+/// the write never ends until the test lets it: the state writer's temporary file is a FIFO,
+/// which cannot be opened for writing until someone reads it. Meanwhile frames still come in
+/// and the status line still comes every half second, each actor's own lines too.
+#[test]
+fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    let sinks = sinks(2);
+    let port = |k: usize| sinks[k].local_addr().unwrap().port();
+    let two = vec![
+        actor("ana", 1, "happy", 0.4, port(0)),
+        actor("bob", 2, "sad", 0.7, port(1)),
+    ];
+    let text = format!(
+        "{}[state]\ndir = {:?}\n",
+        config(a, 1, &two),
+        state.to_str().unwrap()
+    );
+    let mut d = Served::start_text(&text, &[]);
+    let ctl = common::control_addr(&d);
+    let fifo = state.join(format!(".ana.json.{}.tmp", d.child.id()));
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success(), "mkfifo");
+    let takes = takes(a);
+    let _players: Vec<Kill> = (0..2)
+        .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
+        .collect();
+    d.wait_line(
+        |l| l.starts_with("expressd: actor bob ") && !l.contains(" in 0/s"),
+        Duration::from_secs(5),
+    )
+    .expect("bob's frames come in");
+    // Ana's intensity changes: within a second the writer opens the FIFO, and stays there.
+    send_control(
+        ctl,
+        "/expressd/ana/intensity",
+        vec![rosc::OscType::Float(0.25)],
+    );
+    d.wait_line(
+        |l| l.starts_with("expressd: actor ana ") && l.ends_with("expression happy 0.25"),
+        Duration::from_secs(5),
+    )
+    .expect("ana's intensity is 0.25");
+    // Three seconds of status lines: the actors' frames come in at their rate all along.
+    let until = Instant::now() + Duration::from_secs(3);
+    let mut rounds = 0;
+    while Instant::now() < until {
+        let l = d
+            .wait_line(
+                |l| l.starts_with("expressd: actor bob "),
+                Duration::from_millis(1500),
+            )
+            .unwrap_or_else(|| {
+                panic!(
+                    "no status line for 1.5 s while the state is written: {}",
+                    d.log.join("\n")
+                )
+            });
+        let rate: f64 = l
+            .split(" in ")
+            .nth(1)
+            .and_then(|r| r.split('/').next())
+            .and_then(|r| r.parse().ok())
+            .unwrap_or_else(|| panic!("no input rate in {l}"));
+        assert!(
+            rate > 100.0,
+            "bob's frames stop while ana's state is written: {l}"
+        );
+        rounds += 1;
+    }
+    assert!(rounds >= 4, "{rounds} status rounds in 3 s");
+    // The writer was there all the while: read what it writes (it then cannot sync a FIFO, and
+    // says so).
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(&fifo)
+        .unwrap();
+    let mut got = Vec::new();
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        let mut buf = [0u8; 4096];
+        match f.read(&mut buf) {
+            Ok(0) if !got.is_empty() => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) => panic!("{e}"),
+        }
+        assert!(Instant::now() < end, "the state writer never wrote");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let saved: serde_json::Value = serde_json::from_slice(&got).unwrap();
+    assert_eq!(saved["actor"], "ana");
+    let happy = saved["mix"]["happy"].as_f64().unwrap();
+    assert!((happy - 0.25).abs() < 1e-6, "{saved}");
+    d.wait_line(
+        |l| l.contains("actor ana: cannot keep its state") && l.contains("ana.json"),
+        Duration::from_secs(5),
+    )
+    .expect("the failed write is named");
     d.stop();
 }
 

@@ -462,30 +462,97 @@ fn restore_calibration(path: &Path, core: &mut Core, markers: &[String], offset:
     }
 }
 
-/// What the state writer last wrote for each slot (its `state_gen`).
+/// Keeps each actor's state on disk, on a thread of its own: a write syncs the file and its
+/// folder, which takes as long as the disk wants (seconds, on a disk busy with other work),
+/// and the input, control and status tasks share the daemon's one runtime thread. The
+/// thread writes every actor whose state changed, once a second, and once more when the
+/// daemon stops.
 pub(crate) struct StateWriter {
-    dir: Option<PathBuf>,
-    written: Vec<u64>,
-    said: super::reject::Once<String>,
+    now: Option<crossbeam_channel::Sender<WriteNow>>,
+    thread: Option<std::thread::JoinHandle<()>>,
 }
 
+/// An actor to write at once, and whom to tell when it is written.
+type WriteNow = (Arc<ActorView>, crossbeam_channel::Sender<()>);
+
 impl StateWriter {
-    pub fn new(dir: Option<PathBuf>) -> Self {
-        StateWriter {
+    pub fn spawn(
+        dir: Option<PathBuf>,
+        roster: tokio::sync::watch::Receiver<Roster>,
+    ) -> std::io::Result<Self> {
+        let (now, jobs) = crossbeam_channel::unbounded::<WriteNow>();
+        let mut keeper = Keeper {
             dir,
-            written: vec![0; MAX_ACTORS],
             said: super::reject::Once::new(),
+        };
+        let thread = std::thread::Builder::new()
+            .name("expressd-state".into())
+            .spawn(move || {
+                let every = std::time::Duration::from_secs(1);
+                let mut next = std::time::Instant::now() + every;
+                loop {
+                    match jobs.recv_deadline(next) {
+                        Ok((v, done)) => {
+                            keeper.write_changed(std::slice::from_ref(&v));
+                            let _ = done.send(());
+                        }
+                        Err(crossbeam_channel::RecvTimeoutError::Timeout) => {
+                            keeper.write_changed(&roster.borrow().clone());
+                            next = std::time::Instant::now() + every;
+                        }
+                        Err(crossbeam_channel::RecvTimeoutError::Disconnected) => {
+                            keeper.write_changed(&roster.borrow().clone());
+                            break;
+                        }
+                    }
+                }
+            })?;
+        Ok(StateWriter {
+            now: Some(now),
+            thread: Some(thread),
+        })
+    }
+
+    /// Writes an actor's state if it changed since the last write, and waits until it is
+    /// written (an actor a reload removes or replaces: the one that follows restores it).
+    pub fn write_now(&self, v: &Arc<ActorView>) {
+        let (done, wait) = crossbeam_channel::bounded(1);
+        if let Some(now) = &self.now {
+            if now.send((v.clone(), done)).is_ok() {
+                let _ = wait.recv();
+            }
         }
     }
 
-    /// Writes the state of every actor whose state changed since the last call.
-    pub fn write_changed(&mut self, roster: &[Arc<ActorView>]) {
+    /// Writes what changed since the last write, and ends the thread.
+    pub fn finish(&mut self) {
+        self.now = None;
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for StateWriter {
+    fn drop(&mut self) {
+        self.finish();
+    }
+}
+
+/// The state writer's thread: where it writes, and what it has said.
+struct Keeper {
+    dir: Option<PathBuf>,
+    said: super::reject::Once<String>,
+}
+
+impl Keeper {
+    /// Writes the state of every actor whose state changed since its last write.
+    fn write_changed(&mut self, roster: &[Arc<ActorView>]) {
         for v in roster {
             let g = v.stats.state_gen.load(Ordering::Acquire);
-            if g == self.written[v.slot] {
+            if g == v.stats.state_written.swap(g, Ordering::Relaxed) {
                 continue;
             }
-            self.written[v.slot] = g;
             if let Err(e) = self.write(v) {
                 self.said.say(v.cfg.name.clone(), || {
                     format!(
@@ -495,12 +562,6 @@ impl StateWriter {
                 });
             }
         }
-    }
-
-    /// Starts counting an actor's state from what it has now (a new actor's state is its
-    /// start, already written or restored).
-    pub fn adopt(&mut self, v: &ActorView) {
-        self.written[v.slot] = v.stats.state_gen.load(Ordering::Acquire);
     }
 
     fn write(&self, v: &ActorView) -> std::result::Result<(), String> {

@@ -221,7 +221,6 @@ impl Stage {
         };
         match actors::make(cfg, a, slot, &mut self.assets, self.preset.as_ref()) {
             Ok((actor, view)) => {
-                self.writer.adopt(&view);
                 self.controls.change(view.thread, Change::Add(actor));
                 roster.push(view);
                 roster.sort_by_key(|v| v.slot);
@@ -237,7 +236,7 @@ impl Stage {
     /// Removes an actor, writing its state first if it changed since the last write (the
     /// writer waits a second between writes; what changed in it is not lost).
     fn remove(&mut self, v: &Arc<ActorView>) {
-        self.writer.write_changed(std::slice::from_ref(v));
+        self.writer.write_now(v);
         self.controls.change(v.thread, Change::Remove(v.slot));
     }
 

@@ -529,28 +529,22 @@ pub async fn serve(
         controls,
         assets,
         preset,
-        writer: StateWriter::new(state_dir),
+        writer: StateWriter::spawn(state_dir, roster_rx.clone())
+            .map_err(|e| Error::Other(format!("cannot start the state writer: {e}")))?,
     };
-    for v in roster_rx.borrow().iter() {
-        stage.writer.adopt(v);
-    }
     let mut last_ticks = u64::MAX;
     tokio::pin!(shutdown);
     let mut reloads = opts.reloads.take();
     let mut tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
-    // State is written at most once a second, when it changed.
-    let mut keep = tokio::time::interval(Duration::from_secs(1));
+    // Actors a reload removed are freed here rather than on their thread.
+    let mut free = tokio::time::interval(Duration::from_secs(1));
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
             Some(()) = async { match reloads.as_mut() { Some(r) => r.recv().await, None => std::future::pending().await } } => {
                 stage.reload(&opts.config_path);
             }
-            _ = keep.tick() => {
-                stage.writer.write_changed(&roster_rx.borrow());
-                // Actors a reload removed, freed here rather than on their thread.
-                while retired_rx.try_recv().is_ok() {}
-            }
+            _ = free.tick() => while retired_rx.try_recv().is_ok() {},
             _ = tick.tick() => {
                 // Alive means ticking: a synthesis thread that is stuck stops the pings, and
                 // systemd restarts the daemon.
@@ -593,8 +587,8 @@ pub async fn serve(
     if let Some(r) = recorder {
         let _ = r.join();
     }
+    stage.writer.finish();
     let roster = roster_rx.borrow().clone();
-    stage.writer.write_changed(&roster);
     let (syn, lat, cpu, age) = (
         stats.synth.snapshot(),
         stats.latency.snapshot(),

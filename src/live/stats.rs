@@ -224,6 +224,9 @@ pub struct ActorStats {
     /// Bumped (release) after each change to the emotion, the mix or the calibration; the
     /// state writer compares it with what it last wrote.
     pub state_gen: AtomicU64,
+    /// The `state_gen` the state writer last wrote (a new actor's state is its start:
+    /// restored, or the configuration's).
+    pub state_written: AtomicU64,
     /// The newest markers, as the input task last published them for the monitor (`f32`
     /// bits, rig order, 3 per marker, NaN = missing; at most about 30 times a second).
     pub scope_markers: Box<[AtomicU32]>,
@@ -255,6 +258,7 @@ impl ActorStats {
             mix: std::array::from_fn(|_| AtomicU32::new(0)),
             calibration: (0..markers * 3).map(|_| AtomicU64::new(0)).collect(),
             state_gen: AtomicU64::new(0),
+            state_written: AtomicU64::new(0),
             scope_markers: (0..markers * 3)
                 .map(|_| AtomicU32::new(f32::NAN.to_bits()))
                 .collect(),
