@@ -1333,6 +1333,58 @@ mod tests {
         }
     }
 
+    /// What a synthesis thread runs on: a cast of `n` actors (slots 0..n, each its `core`),
+    /// its rings (64 frames an actor) and channels, and the ends the test holds.
+    struct Threaded {
+        cast: Cast,
+        in_tx: ringbuf::HeapProd<InFrame>,
+        out_rx: ringbuf::HeapCons<OutFrame>,
+        links: Links<ringbuf::HeapCons<InFrame>, ringbuf::HeapProd<OutFrame>>,
+        _ctl: crossbeam_channel::Sender<(usize, Command)>,
+        _chg: crossbeam_channel::Sender<Change>,
+        _ret: crossbeam_channel::Receiver<Box<Actor>>,
+    }
+
+    fn threaded(n: usize, core: impl Fn(usize) -> Core) -> Threaded {
+        use ringbuf::traits::Split;
+        let actor = |slot: usize| {
+            let c = core(slot);
+            let stats = Arc::new(ActorStats::new(
+                c.calibration().len() / 3,
+                c.emotion(),
+                c.intensities(),
+                c.calibration(),
+            ));
+            Box::new(Actor {
+                slot,
+                core: c,
+                stats,
+                steps: vec![2],
+            })
+        };
+        let cast = Cast::new((0..n).map(actor).collect());
+        let (in_tx, input) = ringbuf::HeapRb::<InFrame>::new(n * 64).split();
+        let (output, out_rx) = ringbuf::HeapRb::<OutFrame>::new(n * 64).split();
+        let (ctl, control) = crossbeam_channel::bounded(1);
+        let (chg, changes) = crossbeam_channel::bounded(1);
+        let (retired, ret) = crossbeam_channel::bounded(1);
+        Threaded {
+            cast,
+            in_tx,
+            out_rx,
+            links: Links {
+                input,
+                control,
+                changes,
+                retired,
+                output,
+            },
+            _ctl: ctl,
+            _chg: chg,
+            _ret: ret,
+        }
+    }
+
     /// Runs a thread of enough actors for a wake-up's work of `work_s`, every actor's frame
     /// `k` arriving `offset_s` after its grid instant (the last actor's from the second
     /// second: a stream that joins the stage late), and reads the outputs as they come; then
@@ -1340,7 +1392,6 @@ mod tests {
     /// by then gives (and any that came after it, when the thread computed the tick late).
     fn many_actors(work_s: f64, delay_s: f64, offset_s: f64, hide: Option<Hide>) -> ManyRun {
         let hide = hide.unwrap_or(|_, _| false);
-        use ringbuf::traits::Split;
         let a = assets();
         let timing = Timing {
             delay_s,
@@ -1360,34 +1411,15 @@ mod tests {
         }
         let per = t0.elapsed().as_secs_f64() / 60.0;
         let n = ((work_s / per).ceil() as usize).clamp(2, 40);
-        let actor = |slot: usize| {
-            let c = core(slot as u64);
-            let stats = Arc::new(ActorStats::new(
-                a.rig.markers.len(),
-                c.emotion(),
-                c.intensities(),
-                c.calibration(),
-            ));
-            Box::new(Actor {
-                slot,
-                core: c,
-                stats,
-                steps: vec![2],
-            })
-        };
-        let cast = Cast::new((0..n).map(actor).collect());
-        let (mut in_tx, in_rx) = ringbuf::HeapRb::<InFrame>::new(n * 64).split();
-        let (out_tx, mut out_rx) = ringbuf::HeapRb::<OutFrame>::new(n * 64).split();
-        let (_ctl, control) = crossbeam_channel::bounded(1);
-        let (_chg, changes) = crossbeam_channel::bounded(1);
-        let (retired, _ret) = crossbeam_channel::bounded(1);
-        let links = Links {
-            input: in_rx,
-            control,
-            changes,
-            retired,
-            output: out_tx,
-        };
+        let Threaded {
+            cast,
+            mut in_tx,
+            mut out_rx,
+            links,
+            _ctl,
+            _chg,
+            _ret,
+        } = threaded(n, |slot| core(slot as u64));
         let stats = Arc::new(Stats::default());
         let stop = Arc::new(AtomicBool::new(false));
         let start = Instant::now();
@@ -1554,7 +1586,6 @@ mod tests {
     /// what the deadline gives. An actor with no such frame is computed at once.
     #[test]
     fn an_actor_left_for_a_bridging_frame_says_when_it_can_come() {
-        use ringbuf::traits::Split;
         let a = assets();
         let timing = Timing {
             delay_s: 0.01,
@@ -1562,34 +1593,15 @@ mod tests {
             ..Timing::default()
         };
         let core = || Core::new(&a.rig, Some(&a.model), "sad", 0.8, 3, timing).unwrap();
-        let actor = |slot: usize| {
-            let c = core();
-            let stats = Arc::new(ActorStats::new(
-                a.rig.markers.len(),
-                c.emotion(),
-                c.intensities(),
-                c.calibration(),
-            ));
-            Box::new(Actor {
-                slot,
-                core: c,
-                stats,
-                steps: vec![2],
-            })
-        };
-        let mut cast = Cast::new(vec![actor(0), actor(1)]);
-        let (mut in_tx, in_rx) = ringbuf::HeapRb::<InFrame>::new(64).split();
-        let (out_tx, mut out_rx) = ringbuf::HeapRb::<OutFrame>::new(64).split();
-        let (_ctl, control) = crossbeam_channel::bounded(1);
-        let (_chg, changes) = crossbeam_channel::bounded(1);
-        let (retired, _ret) = crossbeam_channel::bounded(1);
-        let mut links = Links {
-            input: in_rx,
-            control,
-            changes,
-            retired,
-            output: out_tx,
-        };
+        let Threaded {
+            mut cast,
+            mut in_tx,
+            mut out_rx,
+            mut links,
+            _ctl,
+            _chg,
+            _ret,
+        } = threaded(2, |_| core());
         let stats = Stats::default();
         // Actor 0's frame 29 hides a marker; frames come 0.5 ms before
         // their grid instant on our clock.
