@@ -150,6 +150,21 @@ fn send_control(to: std::net::SocketAddr, addr: &str, args: Vec<rosc::OscType>) 
     s.send_to(&rosc::encoder::encode(&m).unwrap(), to).unwrap();
 }
 
+/// Sets an actor's intensity by OSC and waits for its status line to show it.
+fn set_intensity(d: &mut Served, ctl: std::net::SocketAddr, name: &str, emotion: &str, v: f32) {
+    let addr = format!("/expressd/{name}/intensity");
+    send_control(ctl, &addr, vec![rosc::OscType::Float(v)]);
+    let (who, shows) = (
+        format!("expressd: actor {name} "),
+        format!("expression {emotion} {v:.2}"),
+    );
+    d.wait_line(
+        |l| l.starts_with(&who) && l.ends_with(&shows),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("actor {name}'s status line shows no {shows}"));
+}
+
 /// An actor's stop line: frames in, out, dropped, late.
 fn stop_figures(log: &str, name: &str) -> (u64, u64, u64, u64) {
     let l = log
@@ -270,16 +285,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
 
     // A control message to one actor changes that actor only.
     d.drain();
-    send_control(
-        ctl,
-        "/expressd/bob/intensity",
-        vec![rosc::OscType::Float(0.0)],
-    );
-    d.wait_line(
-        |l| l.starts_with("expressd: actor bob ") && l.ends_with("expression sad 0.00"),
-        Duration::from_secs(5),
-    )
-    .expect("bob's intensity is 0");
+    set_intensity(&mut d, ctl, "bob", "sad", 0.0);
     let others: Vec<String> = ["ana", "cy"]
         .iter()
         .map(|n| {
@@ -481,16 +487,7 @@ fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
     )
     .expect("bob's frames come in");
     // Ana's intensity changes: within a second the writer opens the FIFO, and stays there.
-    send_control(
-        ctl,
-        "/expressd/ana/intensity",
-        vec![rosc::OscType::Float(0.25)],
-    );
-    d.wait_line(
-        |l| l.starts_with("expressd: actor ana ") && l.ends_with("expression happy 0.25"),
-        Duration::from_secs(5),
-    )
-    .expect("ana's intensity is 0.25");
+    set_intensity(&mut d, ctl, "ana", "happy", 0.25);
     // Three seconds of status lines: the actors' frames come in at their rate all along.
     let until = Instant::now() + Duration::from_secs(3);
     let mut rounds = 0;

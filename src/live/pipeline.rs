@@ -1621,16 +1621,13 @@ mod tests {
             send(0, k, &mut f);
             send(1, k, &mut f);
         }
-        cast.intake(&mut links, &stats, tick);
         let mut cost = (0, 0);
-        let (computed, left, wait_for) = cast.compute(
-            (tick, tick, 120.0),
-            true,
-            &mut o,
-            &mut links,
-            &stats,
-            &mut cost,
-        );
+        // The thread's look before the deadline: take what came in, compute who can be.
+        let mut look = |cast: &mut Cast, o: &mut OutFrame| {
+            cast.intake(&mut links, &stats, tick);
+            cast.compute((tick, tick, 120.0), true, o, &mut links, &stats, &mut cost)
+        };
+        let (computed, left, wait_for) = look(&mut cast, &mut o);
         assert_eq!((computed, left), (1, 1));
         let first = out_rx.try_pop().expect("actor 1 computed");
         assert_eq!(first.actor, 1);
@@ -1640,37 +1637,26 @@ mod tests {
             "the bridging frame can come at {wait_for} s"
         );
         send(0, 30, &mut f);
-        cast.intake(&mut links, &stats, tick);
-        let (computed, left, _) = cast.compute(
-            (tick, tick, 120.0),
-            true,
-            &mut o,
-            &mut links,
-            &stats,
-            &mut cost,
-        );
+        let (computed, left, _) = look(&mut cast, &mut o);
         assert_eq!((computed, left), (1, 0));
         let got = out_rx.try_pop().expect("actor 0 computed");
         assert_eq!(got.actor, 0);
+        // A core given actor 0's frames up to `last`, at the tick.
+        let given = |last: usize| {
+            let (mut c, mut f) = (core(), InFrame::empty());
+            for k in 0..=last {
+                many_frame(&mut f, a, 0, k, hide);
+                f.recv_s = k as f64 / 120.0 - 5e-4;
+                c.push(&f);
+            }
+            let mut o = OutFrame::empty();
+            c.tick(tick, tick as f64 / 120.0, &mut o);
+            o.weights[..o.n].to_vec()
+        };
         // The same as at the deadline, with every frame then in (31, captured after it, is
-        // not).
-        let mut c = core();
-        for k in 0..=30 {
-            many_frame(&mut f, a, 0, k, hide);
-            f.recv_s = k as f64 / 120.0 - 5e-4;
-            c.push(&f);
-        }
-        c.tick(tick, tick as f64 / 120.0, &mut o);
-        assert_eq!(got.weights[..got.n], o.weights[..o.n]);
-        // Held rather than bridged, it would differ.
-        let mut c = core();
-        for k in 0..30 {
-            many_frame(&mut f, a, 0, k, hide);
-            f.recv_s = k as f64 / 120.0 - 5e-4;
-            c.push(&f);
-        }
-        c.tick(tick, tick as f64 / 120.0, &mut o);
-        assert_ne!(got.weights[..got.n], o.weights[..o.n]);
+        // not); held rather than bridged (without 30), it would differ.
+        assert_eq!(got.weights[..got.n], given(30)[..]);
+        assert_ne!(got.weights[..got.n], given(29)[..]);
     }
 
     /// Feeds the take to a core on the exact 120 Hz grid and collects the weights.
