@@ -818,3 +818,89 @@ fn live_link_face_frame_time_is_the_source_timecode() {
         );
     }
 }
+
+/// A Live Link Face weight outside 0..1 (no phone sends one; a hand-written sender might) is
+/// cut to 0..1 before the expression is added, every such packet is counted, and the first is
+/// named with its subject, its shape and its value.
+#[test]
+fn live_link_face_weights_outside_0_1_are_cut_counted_and_named() {
+    if !common::python_has("pylivelinkface") {
+        return;
+    }
+    let out = UdpSocket::bind("127.0.0.1:0").unwrap();
+    let text = format!(
+        "[input]\nformat = \"livelink\"\nbind = \"127.0.0.1:0\"\n[control]\nlisten = \"\"\n[log]\nstatus_interval_s = 0.5\n\
+         [[actor]]\nname = \"ana\"\nintensity = 0.0\n\
+         [[actor.output]]\ntargets = [\"{}\"]\nrate_hz = 120.0\n",
+        out.local_addr().unwrap(),
+    );
+    let d = Served::start_text(&text, &[]);
+    // 90 packets at 60 Hz: eyeBlinkLeft 1.5 and eyeBlinkRight -0.25 in the last 40 only.
+    let script = r#"
+import socket, sys, time, uuid
+from pylivelinkface import PyLiveLinkFace, FaceBlendShape
+port = int(sys.argv[1])
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+f = PyLiveLinkFace(name="PhoneA", uuid=str(uuid.uuid4()), fps=60)
+for k in range(52):
+    f.set_blendshape(FaceBlendShape(k), 0.5, no_filter=True)
+t0 = time.monotonic()
+for k in range(90):
+    if k == 50:
+        f.set_blendshape(FaceBlendShape.EyeBlinkLeft, 1.5, no_filter=True)
+        f.set_blendshape(FaceBlendShape.EyeBlinkRight, -0.25, no_filter=True)
+    sock.sendto(f.encode(), ("127.0.0.1", port))
+    time.sleep(max(0.0, t0 + (k + 1) / 60 - time.monotonic()))
+"#;
+    let port = d.input.port().to_string();
+    let reader = {
+        let out = out.try_clone().unwrap();
+        std::thread::spawn(move || datagrams(out, Instant::now() + Duration::from_secs(3)))
+    };
+    let sent = std::process::Command::new("python3")
+        .args(["-c", script, &port])
+        .output()
+        .unwrap();
+    assert!(
+        sent.status.success(),
+        "{}",
+        String::from_utf8_lossy(&sent.stderr)
+    );
+    let frames = vmc_frames(&reader.join().unwrap());
+    let log = d.stop();
+    let weight = |f: &Vmc, name: &str| {
+        f.weights
+            .iter()
+            .find(|(n, _)| n == name)
+            .map(|(_, v)| *v)
+            .unwrap_or(f32::NAN)
+    };
+    // The frames showing the phone's face (jawOpen as sent; before the first packet and as
+    // the stalled stream eases out, it is not). Cut at the input, the left eye goes from 0.5
+    // to 1 as the right goes to 0, and the frames between two packets (each the two packets
+    // mixed) keep the sum at 1; cut only at the output, 0.5 to 1.5 and 0.5 to -0.25 mixed
+    // would not.
+    let live: Vec<(f32, f32)> = frames
+        .iter()
+        .filter(|f| weight(f, "jawOpen") == 0.5)
+        .map(|f| (weight(f, "eyeBlinkLeft"), weight(f, "eyeBlinkRight")))
+        .collect();
+    for (l, r) in &live {
+        assert!((l + r - 1.0).abs() < 1e-5, "left {l}, right {r}");
+    }
+    let shut = live.iter().filter(|w| **w == (1.0, 0.0)).count();
+    let between = live.iter().filter(|(l, _)| *l > 0.55 && *l < 0.95).count();
+    assert!(
+        shut > 30 && between > 0,
+        "{shut} frames with the phone's left eye shut and {between} on the way, of {}",
+        live.len()
+    );
+    assert!(
+        log.contains(
+            "Live Link Face subject \"PhoneA\" sends eyeBlinkLeft = 1.5, outside 0..1: such weights are cut to 0..1"
+        ),
+        "{log}"
+    );
+    let stopped = log.lines().rfind(|l| l.contains("stopped:")).unwrap_or("");
+    assert!(stopped.contains("out-of-range 40"), "{stopped}");
+}

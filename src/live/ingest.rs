@@ -42,6 +42,7 @@ pub(crate) enum Note {
     NotVicon,
     MissingTypes,
     Unclaimed,
+    OutOfRange,
 }
 
 /// Where a decoder puts the frames of one datagram: one per actor it carries markers for.
@@ -1228,6 +1229,25 @@ impl Decode for LiveLinkInput {
         let frame = out.frame(slot);
         let c = crate::shapes::COUNT;
         frame.xyz[..c + 3].copy_from_slice(&p.values[..c + 3]);
+        // An ARKit weight is 0..1; the app sends no other. One past it is cut to it (added
+        // to, the expression would otherwise start from beyond a full shape), and named.
+        let mut past = None;
+        for (k, w) in frame.xyz[..c].iter_mut().enumerate() {
+            if !(0.0..=1.0).contains(w) {
+                past.get_or_insert((k, *w));
+                *w = w.clamp(0.0, 1.0);
+            }
+        }
+        if let Some((k, w)) = past {
+            stats.out_of_range.fetch_add(1, Ordering::Relaxed);
+            once.say(Note::OutOfRange, || {
+                format!(
+                    "Live Link Face subject {:?} sends {} = {w}, outside 0..1: such weights are cut to 0..1 (packets counted as out-of-range; said once)",
+                    p.subject,
+                    livelink::value_name(k)
+                )
+            });
+        }
         frame.xyz[c + 3..super::pipeline::WEIGHTS_IN].fill(0.0);
         frame.capture_us = 0;
         frame.transit_s = f64::NAN;

@@ -105,6 +105,8 @@ pub struct Stats {
     pub unclaimed: AtomicU64,
     /// Frames before their labels were known.
     pub unlabelled: AtomicU64,
+    /// Live Link Face packets with an ARKit weight outside 0..1 (clamped into it).
+    pub out_of_range: AtomicU64,
     /// Frames dropped because the input ring was full.
     pub drop_input_ring: AtomicU64,
     /// Output frames dropped because the output ring was full.
@@ -340,6 +342,7 @@ impl Stats {
             ("not-allowed", &self.not_allowed),
             ("unclaimed", &self.unclaimed),
             ("before-labels", &self.unlabelled),
+            ("out-of-range", &self.out_of_range),
             ("far-ahead", &self.far_ahead),
             ("control", &self.control_bad),
             ("control-refused", &self.control_refused),
