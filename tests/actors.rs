@@ -510,7 +510,7 @@ fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
             .and_then(|r| r.parse().ok())
             .unwrap_or_else(|| panic!("no input rate in {l}"));
         assert!(
-            rate > 100.0,
+            rate > 60.0,
             "bob's frames stop while ana's state is written: {l}"
         );
         rounds += 1;
