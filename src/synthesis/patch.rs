@@ -17,6 +17,7 @@
 
 use rand::{RngExt, SeedableRng};
 use rand_xoshiro::Xoshiro256PlusPlus;
+use std::sync::Arc;
 
 /// Patch size in frames (the paper's value, at 120 Hz).
 pub const PATCH: usize = 30;
@@ -81,8 +82,10 @@ pub struct PatchStats {
 pub struct PatchSampler {
     dims: usize,
     p: PatchParams,
-    source: Vec<f64>,
-    candidates: Vec<u32>,
+    /// Every take's frames, end to end, and every patch start: read only, and shared by
+    /// every sampler over the same takes ([`intern`]).
+    source: Arc<[f64]>,
+    candidates: Arc<[u32]>,
     cur: Vec<f64>,
     cur_start: u32,
     first: bool,
@@ -95,6 +98,36 @@ pub struct PatchSampler {
     qualified: Vec<u32>,
     rng: Xoshiro256PlusPlus,
     stats: PatchStats,
+}
+
+/// The source and candidates of the samplers alive, so the actors of one model (each a sampler
+/// per emotion, seeded apart) hold one copy rather than one each: 10,262 frames an emotion in
+/// the built-in model, 0.33 MB with the candidates, which a thread's actors each scanned from
+/// their own copy every tick. Taken when a sampler is made, never on the synthesis thread.
+type Tables = (Arc<[f64]>, Arc<[u32]>);
+
+fn intern(source: Vec<f64>, candidates: Vec<u32>) -> Tables {
+    use std::sync::{Mutex, Weak};
+    type Held = (Weak<[f64]>, Weak<[u32]>);
+    static ALIVE: Mutex<Vec<Held>> = Mutex::new(Vec::new());
+    let mut alive = ALIVE.lock().unwrap_or_else(|e| e.into_inner());
+    alive.retain(|(s, c)| s.strong_count() > 0 && c.strong_count() > 0);
+    for (s, c) in alive.iter() {
+        if let (Some(s), Some(c)) = (s.upgrade(), c.upgrade()) {
+            // Bit for bit: the same takes, the same patch length.
+            let same = s.len() == source.len()
+                && s.iter()
+                    .zip(&source)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+                && *c == *candidates;
+            if same {
+                return (s, c);
+            }
+        }
+    }
+    let t: Tables = (source.into(), candidates.into());
+    alive.push((Arc::downgrade(&t.0), Arc::downgrade(&t.1)));
+    t
 }
 
 impl PatchSampler {
@@ -129,6 +162,7 @@ impl PatchSampler {
         if candidates.is_empty() {
             return Err(PatchError::TooShort(p.patch));
         }
+        let (source, candidates) = intern(source, candidates);
         let emit = p.patch - p.boundary;
         let mut s = PatchSampler {
             dims,
@@ -303,6 +337,41 @@ mod tests {
         }
         assert_eq!(s.stats().frames, 10_000);
         assert_eq!(s.stats().patches, (10_000 - 1) / 25);
+    }
+
+    #[test]
+    fn samplers_over_the_same_takes_share_their_tables_and_not_their_stream() {
+        let takes = sine_takes();
+        let mut a = PatchSampler::new(&takes, 2, PatchParams::default(), 1).unwrap();
+        let mut b = PatchSampler::new(&takes, 2, PatchParams::default(), 2).unwrap();
+        assert!(Arc::ptr_eq(&a.source, &b.source) && Arc::ptr_eq(&a.candidates, &b.candidates));
+        // Other takes: tables of their own.
+        let mut other = takes.clone();
+        other[0][0][0] += 1.0;
+        let c = PatchSampler::new(&other, 2, PatchParams::default(), 1).unwrap();
+        assert!(!Arc::ptr_eq(&a.source, &c.source));
+        // Each its own seed's stream, as a sampler made alone gives it.
+        let alone = |seed| {
+            let mut s = PatchSampler::new(&takes, 2, PatchParams::default(), seed).unwrap();
+            let mut out = [0.0; 2];
+            (0..500)
+                .map(|_| {
+                    s.next_frame(&mut out);
+                    out
+                })
+                .collect::<Vec<_>>()
+        };
+        let (mut oa, mut ob) = ([0.0; 2], [0.0; 2]);
+        let (mut sa, mut sb) = (Vec::new(), Vec::new());
+        for _ in 0..500 {
+            a.next_frame(&mut oa);
+            b.next_frame(&mut ob);
+            sa.push(oa);
+            sb.push(ob);
+        }
+        assert_eq!(sa, alone(1));
+        assert_eq!(sb, alone(2));
+        assert_ne!(sa, sb);
     }
 
     #[test]
