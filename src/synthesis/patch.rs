@@ -350,43 +350,40 @@ mod tests {
         other[0][0][0] += 1.0;
         let c = PatchSampler::new(&other, 2, PatchParams::default(), 1).unwrap();
         assert!(!Arc::ptr_eq(&a.source, &c.source));
-        // Each its own seed's stream, as a sampler made alone gives it.
-        let alone = |seed| {
-            let mut s = PatchSampler::new(&takes, 2, PatchParams::default(), seed).unwrap();
-            let mut out = [0.0; 2];
-            (0..500)
-                .map(|_| {
-                    s.next_frame(&mut out);
-                    out
-                })
-                .collect::<Vec<_>>()
-        };
-        let (mut oa, mut ob) = ([0.0; 2], [0.0; 2]);
+        // Each its own seed's stream, as a sampler made alone gives it (frames taken in turn).
         let (mut sa, mut sb) = (Vec::new(), Vec::new());
         for _ in 0..500 {
-            a.next_frame(&mut oa);
-            b.next_frame(&mut ob);
-            sa.push(oa);
-            sb.push(ob);
+            sa.extend(frames(&mut a, 1));
+            sb.extend(frames(&mut b, 1));
         }
-        assert_eq!(sa, alone(1));
-        assert_eq!(sb, alone(2));
+        assert_eq!(sa, seeded(&takes, 1, 500));
+        assert_eq!(sb, seeded(&takes, 2, 500));
         assert_ne!(sa, sb);
+    }
+
+    /// The next `n` frames of a sampler.
+    fn frames(s: &mut PatchSampler, n: usize) -> Vec<[f64; 2]> {
+        let mut out = [0.0; 2];
+        (0..n)
+            .map(|_| {
+                s.next_frame(&mut out);
+                out
+            })
+            .collect()
+    }
+
+    /// The first `n` frames of a sampler over `takes` with this seed.
+    fn seeded(takes: &[Vec<Vec<f64>>], seed: u64, n: usize) -> Vec<[f64; 2]> {
+        frames(
+            &mut PatchSampler::new(takes, 2, PatchParams::default(), seed).unwrap(),
+            n,
+        )
     }
 
     #[test]
     fn same_seed_same_stream() {
         let takes = sine_takes();
-        let run = |seed| {
-            let mut s = PatchSampler::new(&takes, 2, PatchParams::default(), seed).unwrap();
-            let mut out = [0.0; 2];
-            (0..2000)
-                .map(|_| {
-                    s.next_frame(&mut out);
-                    out
-                })
-                .collect::<Vec<_>>()
-        };
+        let run = |seed| seeded(&takes, seed, 2000);
         assert_eq!(run(5), run(5));
         assert_ne!(run(5), run(6));
     }
