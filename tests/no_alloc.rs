@@ -470,17 +470,26 @@ fn the_whole_daemon_with_the_monitor_page_attached_allocates_nothing_on_its_synt
         };
         std::thread::spawn(move || replay(&take, &opts, &stop))
     };
-    // The synthesis thread is there, under the name counted.
-    let names: Vec<String> = std::fs::read_dir("/proc/self/task")
-        .unwrap()
-        .flatten()
-        .filter_map(|t| std::fs::read_to_string(t.path().join("comm")).ok())
-        .map(|n| n.trim().to_string())
-        .collect();
-    assert!(
-        names.iter().any(|n| n == "expressd-synth"),
-        "no synthesis thread among {names:?}"
-    );
+    // The synthesis thread is there, under the name counted. (A thread takes its name once it
+    // runs: until then it has its parent's, and under load that can be after the daemon is
+    // ready.)
+    let names = || -> Vec<String> {
+        std::fs::read_dir("/proc/self/task")
+            .unwrap()
+            .flatten()
+            .filter_map(|t| std::fs::read_to_string(t.path().join("comm")).ok())
+            .map(|n| n.trim().to_string())
+            .collect()
+    };
+    let until = Instant::now() + Duration::from_secs(10);
+    while !names().iter().any(|n| n == "expressd-synth") {
+        assert!(
+            Instant::now() < until,
+            "no synthesis thread among {:?}",
+            names()
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
     // Frames flow out; then a second to settle.
     let mut buf = [0u8; 65536];
     out.recv_from(&mut buf).expect("the daemon sends");
