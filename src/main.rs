@@ -66,8 +66,8 @@ fn run(cli: Cli) -> expressd::Result<cmd::Report> {
 }
 
 /// The library logs through `tracing`; this prints each event to standard error as one line,
-/// "expressd: ...", which journald keeps as it is.
-fn logging() {
+/// "expressd: ...", which journald keeps as it is, from a thread of its own ([`cmd::log`]).
+fn logging() -> cmd::log::Log {
     use tracing_subscriber::fmt::{format, FmtContext, FormatEvent, FormatFields};
     struct Line;
     impl<S, N> FormatEvent<S, N> for Line
@@ -86,11 +86,13 @@ fn logging() {
             writeln!(w)
         }
     }
+    let log = cmd::log::start();
     tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
+        .with_writer(log.clone())
         .with_max_level(tracing::Level::INFO)
         .event_format(Line)
         .init();
+    log
 }
 
 fn main() -> ExitCode {
@@ -107,14 +109,20 @@ fn main() -> ExitCode {
             libc::signal(libc::SIGPIPE, libc::SIG_DFL);
         }
     }
-    logging();
+    let log = logging();
+    // The closing lines go the log's way (after its lines, and never holding up the exit for
+    // more than a few seconds when standard error takes nothing).
+    let within = std::time::Duration::from_secs(3);
     match run(cli) {
         Ok(report) => {
-            report.print();
+            log.finish(&report.err, within);
+            for l in &report.out {
+                println!("{l}");
+            }
             ExitCode::SUCCESS
         }
         Err(e) => {
-            eprintln!("expressd: {e}");
+            log.finish(&[format!("expressd: {e}")], within);
             ExitCode::from(e.exit_code() as u8)
         }
     }

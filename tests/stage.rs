@@ -423,3 +423,186 @@ fn ignored_control_is_named_and_counted_and_the_mix_is_shown() {
         "{stop}"
     );
 }
+
+/// The daemon's stderr as a pipe of one page (4 KB) that the test reads only when it says so.
+struct Stuck {
+    child: std::process::Child,
+    read: std::fs::File,
+    _dir: tempfile::TempDir,
+}
+
+impl Stuck {
+    fn start(text: &str) -> (Stuck, std::net::SocketAddr) {
+        use std::io::Read;
+        use std::os::fd::{FromRawFd, OwnedFd};
+        let dir = tempfile::tempdir().unwrap();
+        let config = dir.path().join("expressd.toml");
+        std::fs::write(&config, text).unwrap();
+        let mut fds = [0; 2];
+        // SAFETY: pipe2 fills two descriptors that this test then owns.
+        assert_eq!(unsafe { libc::pipe2(fds.as_mut_ptr(), libc::O_CLOEXEC) }, 0);
+        // SAFETY: each descriptor is owned once.
+        let (read, write) = unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) };
+        // SAFETY: sets the pipe's size on a descriptor this test owns.
+        assert!(unsafe { libc::fcntl(fds[1], libc::F_SETPIPE_SZ, 4096) } >= 4096);
+        let child = std::process::Command::new(common::bin())
+            .args(["serve", "--config"])
+            .arg(&config)
+            .env("STATE_DIRECTORY", dir.path().join("state"))
+            .stderr(std::process::Stdio::from(write))
+            .spawn()
+            .unwrap();
+        let mut s = Stuck {
+            child,
+            read: std::fs::File::from(read),
+            _dir: dir,
+        };
+        // Read up to the start line (byte by byte: nothing after it is taken).
+        let mut line = Vec::new();
+        let mut b = [0u8; 1];
+        let input = loop {
+            assert_eq!(
+                s.read.read(&mut b).unwrap(),
+                1,
+                "stderr closed before the start line"
+            );
+            if b[0] != b'\n' {
+                line.push(b[0]);
+                continue;
+            }
+            let l = String::from_utf8_lossy(&std::mem::take(&mut line)).to_string();
+            if let Some(a) = l
+                .strip_prefix("expressd: listening for mkf1 on ")
+                .and_then(|r| r.split([',', ' ']).next())
+            {
+                break a.parse().unwrap();
+            }
+        };
+        (s, input)
+    }
+
+    /// Bytes written to the pipe and not read.
+    fn pending(&self) -> usize {
+        use std::os::fd::AsRawFd;
+        let mut n: libc::c_int = 0;
+        // SAFETY: FIONREAD writes one int.
+        unsafe { libc::ioctl(self.read.as_raw_fd(), libc::FIONREAD, &mut n) };
+        n as usize
+    }
+
+    /// Waits (up to 30 s) until the pipe has no room for another status line.
+    fn wait_full(&self) {
+        let end = Instant::now() + Duration::from_secs(30);
+        while self.pending() < 4096 - 512 {
+            assert!(
+                Instant::now() < end,
+                "stderr never filled: {} bytes",
+                self.pending()
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+}
+
+impl Drop for Stuck {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A terminal paused with Ctrl-S, a pager nobody reads, a journald slow to take lines: the
+/// daemon's stderr takes nothing. The daemon still reads every frame of two takes replayed one
+/// after the other (a log write used to hold up the thread that reads input), says how many
+/// lines it dropped once stderr takes lines again, and still stops at once on SIGTERM while
+/// stderr takes nothing.
+#[test]
+fn a_stderr_that_takes_nothing_holds_up_no_frame_and_no_stop() {
+    use std::io::{BufRead, BufReader};
+    let _g = common::serial();
+    let a = StageAssets::get();
+    let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // A status line every 2 ms fills the pipe at once, and the log's queue within seconds.
+    let text = common::stage_config(a, osc.local_addr().unwrap().port(), 0.002, &[]);
+    let (mut d, input) = Stuck::start(&text);
+    d.wait_full();
+    let frames = a.neutral.frames() as u64;
+    for _ in 0..2 {
+        let out = common::output_within(
+            std::process::Command::new(common::bin())
+                .arg("replay")
+                .arg(&a.take)
+                .args(["--to", &input.to_string()]),
+            60.0,
+        );
+        assert!(out.status.success(), "{out:?}");
+    }
+    assert!(d.pending() >= 4096 - 512, "stderr was read meanwhile");
+    // Now read stderr: the count of lines dropped comes first, then lines as before.
+    let read = d.read.try_clone().unwrap();
+    let (tx, lines) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for l in BufReader::new(read).lines().map_while(Result::ok) {
+            if tx.send(l).is_err() {
+                break;
+            }
+        }
+    });
+    let mut log = Vec::new();
+    let end = Instant::now() + Duration::from_secs(10);
+    let said = loop {
+        let l = lines
+            .recv_timeout(end.saturating_duration_since(Instant::now()))
+            .unwrap_or_else(|_| panic!("no line on drops: {}", log.join("\n")));
+        log.push(l.clone());
+        if l.contains("log line(s) dropped") {
+            break l;
+        }
+    };
+    let n: u64 = said
+        .strip_prefix("expressd: ")
+        .and_then(|r| r.split_whitespace().next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("{said}"));
+    assert!(n > 0, "{said}");
+    let kill = |sig: &str, pid: u32| {
+        assert!(std::process::Command::new("kill")
+            .args([&format!("-{sig}"), &pid.to_string()])
+            .status()
+            .unwrap()
+            .success());
+    };
+    kill("TERM", d.child.id());
+    assert!(d.child.wait().unwrap().success());
+    while let Ok(l) = lines.recv_timeout(Duration::from_secs(5)) {
+        log.push(l);
+    }
+    let log = log.join("\n");
+    assert_eq!(
+        common::stopped_count(&log, "frames in"),
+        2 * frames,
+        "{log}"
+    );
+    assert_eq!(common::stopped_count(&log, "late"), 0, "{log}");
+
+    // A stop asked for while stderr takes nothing: the daemon exits within a few seconds
+    // (its closing lines, with nowhere to go, are given up).
+    let (mut d, _) = Stuck::start(&text);
+    d.wait_full();
+    let asked = Instant::now();
+    kill("TERM", d.child.id());
+    let end = asked + Duration::from_secs(15);
+    let status = loop {
+        if let Some(s) = d.child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < end, "still running 15 s after SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status}");
+    eprintln!(
+        "{n} lines dropped; {} frames in; stopped {:.2} s after SIGTERM with stderr stuck",
+        2 * frames,
+        asked.elapsed().as_secs_f64()
+    );
+}

@@ -5,6 +5,7 @@ pub mod analyze;
 pub mod corpus;
 pub mod demo;
 pub mod inspect;
+pub mod log;
 pub mod plot;
 pub mod record;
 pub mod replay;
