@@ -445,14 +445,103 @@ fn an_actors_calibration_and_intensity_survive_a_sigkill() {
     d.stop();
 }
 
+/// Bob's status lines for `secs` seconds, each within 1.5 s of the last and each with his
+/// frames coming in at their rate: nothing else that happens holds up his input.
+fn bob_flows(d: &mut Served, secs: f64, while_: &str) {
+    let until = Instant::now() + Duration::from_secs_f64(secs);
+    let mut rounds = 0;
+    while Instant::now() < until {
+        let l = d
+            .wait_line(
+                |l| l.starts_with("expressd: actor bob "),
+                Duration::from_millis(1500),
+            )
+            .unwrap_or_else(|| {
+                panic!(
+                    "no status line for 1.5 s while {while_}: {}",
+                    d.log.join("\n")
+                )
+            });
+        let rate: f64 = l
+            .split(" in ")
+            .nth(1)
+            .and_then(|r| r.split('/').next())
+            .and_then(|r| r.parse().ok())
+            .unwrap_or_else(|| panic!("no input rate in {l}"));
+        assert!(rate > 60.0, "bob's frames stop while {while_}: {l}");
+        rounds += 1;
+    }
+    assert!(
+        rounds as f64 >= secs * 2.0 - 2.0,
+        "{rounds} status rounds in {secs} s"
+    );
+}
+
+/// What the state writer writes into the FIFO that stands for its temporary file (it cannot
+/// sync a FIFO, and so fails, and says so).
+fn read_fifo(fifo: &Path) -> serde_json::Value {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(fifo)
+        .unwrap();
+    let mut got = Vec::new();
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        let mut buf = [0u8; 4096];
+        match f.read(&mut buf) {
+            Ok(0) if !got.is_empty() => break,
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) => panic!("{e}"),
+        }
+        assert!(Instant::now() < end, "the state writer never wrote");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    serde_json::from_slice(&got).unwrap()
+}
+
+/// Makes the state writer's temporary file for `actor` a FIFO: its next write waits there
+/// until [`read_fifo`].
+fn fifo_for(state: &Path, d: &Served, actor: &str) -> PathBuf {
+    let fifo = state.join(format!(".{actor}.json.{}.tmp", d.child.id()));
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap();
+    assert!(made.success(), "mkfifo");
+    fifo
+}
+
+/// Waits (up to 5 s) for `actor`'s state file to have `want` as its happy intensity.
+fn saved_happy(state: &Path, actor: &str, want: f32) {
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        let v: Option<serde_json::Value> = std::fs::read(state.join(format!("{actor}.json")))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let happy = v.as_ref().and_then(|v| v["mix"]["happy"].as_f64());
+        if happy.is_some_and(|h| (h - f64::from(want)).abs() < 1e-6) {
+            return;
+        }
+        assert!(
+            Instant::now() < end,
+            "{actor}.json has {happy:?}, not {want}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 /// The state file is synced to disk, which on a disk busy with other work takes seconds. Here
 /// the write never ends until the test lets it: the state writer's temporary file is a FIFO,
 /// which cannot be opened for writing until someone reads it. Meanwhile frames still come in
-/// and the status line still comes every half second, each actor's own lines too.
+/// and the status line still comes every half second, each actor's own lines too. The write
+/// then fails (a FIFO cannot be synced), is named, and is tried again: the next one keeps the
+/// state. Twice, with a plain change between.
 #[test]
 fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
-    use std::io::Read;
-    use std::os::unix::fs::OpenOptionsExt;
     let _one = common::serial();
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
@@ -471,12 +560,6 @@ fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
     );
     let mut d = Served::start_text(&text, &[]);
     let ctl = common::control_addr(&d);
-    let fifo = state.join(format!(".ana.json.{}.tmp", d.child.id()));
-    let made = std::process::Command::new("mkfifo")
-        .arg(&fifo)
-        .status()
-        .unwrap();
-    assert!(made.success(), "mkfifo");
     let takes = takes(a);
     let _players: Vec<Kill> = (0..2)
         .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
@@ -486,65 +569,121 @@ fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
         Duration::from_secs(5),
     )
     .expect("bob's frames come in");
-    // Ana's intensity changes: within a second the writer opens the FIFO, and stays there.
-    set_intensity(&mut d, ctl, "ana", "happy", 0.25);
-    // Three seconds of status lines: the actors' frames come in at their rate all along.
-    let until = Instant::now() + Duration::from_secs(3);
-    let mut rounds = 0;
-    while Instant::now() < until {
-        let l = d
-            .wait_line(
-                |l| l.starts_with("expressd: actor bob "),
-                Duration::from_millis(1500),
-            )
-            .unwrap_or_else(|| {
-                panic!(
-                    "no status line for 1.5 s while the state is written: {}",
-                    d.log.join("\n")
-                )
-            });
-        let rate: f64 = l
-            .split(" in ")
-            .nth(1)
-            .and_then(|r| r.split('/').next())
-            .and_then(|r| r.parse().ok())
-            .unwrap_or_else(|| panic!("no input rate in {l}"));
-        assert!(
-            rate > 60.0,
-            "bob's frames stop while ana's state is written: {l}"
+    for (round, value) in [(1, 0.25), (2, 0.1)] {
+        let fifo = fifo_for(&state, &d, "ana");
+        // Ana's intensity changes: within a second the writer opens the FIFO, and stays there.
+        set_intensity(&mut d, ctl, "ana", "happy", value);
+        bob_flows(
+            &mut d,
+            3.0,
+            &format!("ana's state is written (round {round})"),
         );
-        rounds += 1;
-    }
-    assert!(rounds >= 4, "{rounds} status rounds in 3 s");
-    // The writer was there all the while: read what it writes (it then cannot sync a FIFO, and
-    // says so).
-    let mut f = std::fs::OpenOptions::new()
-        .read(true)
-        .custom_flags(libc::O_NONBLOCK)
-        .open(&fifo)
-        .unwrap();
-    let mut got = Vec::new();
-    let end = Instant::now() + Duration::from_secs(5);
-    loop {
-        let mut buf = [0u8; 4096];
-        match f.read(&mut buf) {
-            Ok(0) if !got.is_empty() => break,
-            Ok(n) => got.extend_from_slice(&buf[..n]),
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
-            Err(e) => panic!("{e}"),
+        let written = read_fifo(&fifo);
+        assert_eq!(written["actor"], "ana");
+        let happy = written["mix"]["happy"].as_f64().unwrap();
+        assert!((happy - f64::from(value)).abs() < 1e-6, "{written}");
+        d.wait_line(
+            |l| l.contains("actor ana: cannot keep its state") && l.contains("ana.json"),
+            Duration::from_secs(5),
+        )
+        .unwrap_or_else(|| panic!("the failed write is named (round {round})"));
+        // The failed write took its temporary file with it: the next try keeps the state.
+        d.wait_line(
+            |l| l.contains("actor ana: its state is kept again"),
+            Duration::from_secs(5),
+        )
+        .unwrap_or_else(|| panic!("the state is written again (round {round})"));
+        assert!(!fifo.exists());
+        saved_happy(&state, "ana", value);
+        if round == 1 {
+            // A plain change between the two: written within a second, nothing said.
+            set_intensity(&mut d, ctl, "ana", "happy", 0.6);
+            saved_happy(&state, "ana", 0.6);
         }
-        assert!(Instant::now() < end, "the state writer never wrote");
-        std::thread::sleep(Duration::from_millis(10));
     }
-    let saved: serde_json::Value = serde_json::from_slice(&got).unwrap();
-    assert_eq!(saved["actor"], "ana");
-    let happy = saved["mix"]["happy"].as_f64().unwrap();
-    assert!((happy - 0.25).abs() < 1e-6, "{saved}");
+    let log = d.stop();
+    assert_eq!(
+        log.matches("actor ana: cannot keep its state").count(),
+        2,
+        "{log}"
+    );
+}
+
+/// A reload that replaces an actor writes her state first and waits for it (her successor
+/// restores it). With that write slow, the reload waits, and the other actors do not: bob's
+/// frames keep coming and a control message to him is taken. Once the write is done, ana is
+/// replaced and starts from the state she had.
+#[test]
+fn a_reload_waiting_on_a_slow_state_write_holds_up_no_other_actor() {
+    let _one = common::serial();
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    let sinks = sinks(2);
+    let port = |k: usize| sinks[k].local_addr().unwrap().port();
+    let with = |ana_stream: u32| {
+        let two = vec![
+            actor("ana", ana_stream, "happy", 0.4, port(0)),
+            actor("bob", 2, "sad", 0.7, port(1)),
+        ];
+        format!(
+            "{}[state]\ndir = {:?}\n",
+            config(a, 1, &two),
+            state.to_str().unwrap()
+        )
+    };
+    let mut d = Served::start_text(&with(1), &[]);
+    let ctl = common::control_addr(&d);
+    let takes = takes(a);
+    let _players: Vec<Kill> = (0..2)
+        .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
+        .collect();
     d.wait_line(
-        |l| l.contains("actor ana: cannot keep its state") && l.contains("ana.json"),
+        |l| l.starts_with("expressd: actor bob ") && !l.contains(" in 0/s"),
         Duration::from_secs(5),
     )
-    .expect("the failed write is named");
+    .expect("bob's frames come in");
+    let fifo = fifo_for(&state, &d, "ana");
+    set_intensity(&mut d, ctl, "ana", "happy", 0.3);
+    // Ana moves to stream 3: a reload replaces her, and first waits for her state's write.
+    std::fs::write(&d.config, with(3)).unwrap();
+    d.signal("HUP");
+    bob_flows(&mut d, 2.0, "a reload waits on ana's state");
+    set_intensity(&mut d, ctl, "bob", "sad", 0.2);
+    bob_flows(&mut d, 1.0, "a reload waits on ana's state");
+    assert!(
+        !d.log.iter().any(|l| l.contains("actor ana replaced")),
+        "the reload did not wait for ana's state: {}",
+        d.log.join("\n")
+    );
+    let written = read_fifo(&fifo);
+    assert!((written["mix"]["happy"].as_f64().unwrap() - 0.3).abs() < 1e-6);
+    d.wait_line(
+        |l| l.contains("reloaded") && l.contains("actor ana replaced"),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("no reload line: {}", d.log.join("\n")));
+    saved_happy(&state, "ana", 0.3);
+    // The new ana (no frames on stream 3 yet) has the intensity the old one had.
+    d.wait_line(
+        |l| l.starts_with("expressd: actor ana ") && l.ends_with("expression happy 0.30"),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("ana restored: {}", d.log.join("\n")));
+    // A second reload (ana back on stream 1), with nothing slow: at once.
+    std::fs::write(&d.config, with(1)).unwrap();
+    d.signal("HUP");
+    d.wait_line(
+        |l| l.contains("reloaded") && l.contains("actor ana replaced"),
+        Duration::from_secs(5),
+    )
+    .unwrap_or_else(|| panic!("no second reload line: {}", d.log.join("\n")));
+    d.wait_line(
+        |l| l.starts_with("expressd: actor ana ") && !l.contains(" in 0/s"),
+        Duration::from_secs(5),
+    )
+    .expect("ana's frames come in on stream 1 again");
     d.stop();
 }
 
@@ -1087,11 +1226,20 @@ fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
         .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
         .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
     assert!(hup.contains("actor dee added"), "{hup}");
-    let line = d
-        .wait_line(
-            |l| l.contains("actor dee: input on "),
-            Duration::from_secs(5),
-        )
+    // (The input side may name dee's port before the reload's line: the reload runs on a
+    // thread of its own.)
+    let said = d
+        .log
+        .iter()
+        .find(|l| l.contains("actor dee: input on "))
+        .cloned();
+    let line = said
+        .or_else(|| {
+            d.wait_line(
+                |l| l.contains("actor dee: input on "),
+                Duration::from_secs(5),
+            )
+        })
         .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
     let dee: std::net::SocketAddr = line
         .rsplit("input on ")

@@ -835,7 +835,8 @@ fn live_link_face_weights_outside_0_1_are_cut_counted_and_named() {
         out.local_addr().unwrap(),
     );
     let d = Served::start_text(&text, &[]);
-    // 90 packets at 60 Hz: eyeBlinkLeft 1.5 and eyeBlinkRight -0.25 in the last 40 only.
+    // 140 packets at 60 Hz: eyeBlinkLeft 1.5 and eyeBlinkRight -0.25 in packets 50-89, back
+    // to 0.5 for 30, then a second burst (1.2 and -0.1) in the last 20.
     let script = r#"
 import socket, sys, time, uuid
 from pylivelinkface import PyLiveLinkFace, FaceBlendShape
@@ -845,17 +846,18 @@ f = PyLiveLinkFace(name="PhoneA", uuid=str(uuid.uuid4()), fps=60)
 for k in range(52):
     f.set_blendshape(FaceBlendShape(k), 0.5, no_filter=True)
 t0 = time.monotonic()
-for k in range(90):
-    if k == 50:
-        f.set_blendshape(FaceBlendShape.EyeBlinkLeft, 1.5, no_filter=True)
-        f.set_blendshape(FaceBlendShape.EyeBlinkRight, -0.25, no_filter=True)
+for k in range(140):
+    left, right = {50: (1.5, -0.25), 90: (0.5, 0.5), 120: (1.2, -0.1)}.get(k, (None, None))
+    if left is not None:
+        f.set_blendshape(FaceBlendShape.EyeBlinkLeft, left, no_filter=True)
+        f.set_blendshape(FaceBlendShape.EyeBlinkRight, right, no_filter=True)
     sock.sendto(f.encode(), ("127.0.0.1", port))
     time.sleep(max(0.0, t0 + (k + 1) / 60 - time.monotonic()))
 "#;
     let port = d.input.port().to_string();
     let reader = {
         let out = out.try_clone().unwrap();
-        std::thread::spawn(move || datagrams(out, Instant::now() + Duration::from_secs(3)))
+        std::thread::spawn(move || datagrams(out, Instant::now() + Duration::from_secs(4)))
     };
     let sent = std::process::Command::new("python3")
         .args(["-c", script, &port])
@@ -890,9 +892,21 @@ for k in range(90):
     }
     let shut = live.iter().filter(|w| **w == (1.0, 0.0)).count();
     let between = live.iter().filter(|(l, _)| *l > 0.55 && *l < 0.95).count();
+    // Both bursts are cut; between them the eyes are back at 0.5 (a cut does not stick).
+    let first = live
+        .iter()
+        .position(|w| *w == (1.0, 0.0))
+        .unwrap_or(live.len());
+    let open_again = live[first..].iter().position(|w| *w == (0.5, 0.5));
+    let shut_again = open_again.map_or(0, |k| {
+        live[first + k..]
+            .iter()
+            .filter(|w| **w == (1.0, 0.0))
+            .count()
+    });
     assert!(
-        shut > 30 && between > 0,
-        "{shut} frames with the phone's left eye shut and {between} on the way, of {}",
+        shut > 30 && between > 0 && open_again.is_some() && shut_again > 10,
+        "{shut} frames with the phone's left eye shut, {between} on the way, open again: {open_again:?}, then {shut_again} shut again, of {}",
         live.len()
     );
     assert!(
@@ -901,6 +915,8 @@ for k in range(90):
         ),
         "{log}"
     );
+    // The second burst is counted with the first, and not said again.
+    assert_eq!(log.matches("outside 0..1").count(), 1, "{log}");
     let stopped = log.lines().rfind(|l| l.contains("stopped:")).unwrap_or("");
-    assert!(stopped.contains("out-of-range 40"), "{stopped}");
+    assert!(stopped.contains("out-of-range 60"), "{stopped}");
 }

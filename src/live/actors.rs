@@ -379,11 +379,17 @@ pub(crate) fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
             .map_or("state".into(), |n| n.to_string_lossy()),
         std::process::id()
     ));
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    drop(f);
-    std::fs::rename(&tmp, path)?;
+    // A write that fails leaves no temporary file behind.
+    let written = std::fs::File::create(&tmp).and_then(|mut f| {
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        std::fs::rename(&tmp, path)
+    });
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
     if let Ok(d) = std::fs::File::open(dir) {
         let _ = d.sync_all();
     }
@@ -483,7 +489,7 @@ impl StateWriter {
         let (now, jobs) = crossbeam_channel::unbounded::<WriteNow>();
         let mut keeper = Keeper {
             dir,
-            said: super::reject::Once::new(),
+            failing: Vec::new(),
         };
         let thread = std::thread::Builder::new()
             .name("expressd-state".into())
@@ -539,27 +545,41 @@ impl Drop for StateWriter {
     }
 }
 
-/// The state writer's thread: where it writes, and what it has said.
+/// The state writer's thread: where it writes, and the actors whose last write failed.
 struct Keeper {
     dir: Option<PathBuf>,
-    said: super::reject::Once<String>,
+    failing: Vec<String>,
 }
 
 impl Keeper {
-    /// Writes the state of every actor whose state changed since its last write.
+    /// Writes the state of every actor whose state changed since its last good write. A write
+    /// that fails is tried again at the next round (a disk that was full, a folder that was
+    /// read-only, may take it then); the failure is said once, and said to be over when a
+    /// write works again, so the next failure is said too.
     fn write_changed(&mut self, roster: &[Arc<ActorView>]) {
         for v in roster {
             let g = v.stats.state_gen.load(Ordering::Acquire);
-            if g == v.stats.state_written.swap(g, Ordering::Relaxed) {
+            if g == v.stats.state_written.load(Ordering::Relaxed) {
                 continue;
             }
-            if let Err(e) = self.write(v) {
-                self.said.say(v.cfg.name.clone(), || {
-                    format!(
-                        "actor {}: cannot keep its state: {e} (the daemon goes on; said once)",
-                        v.cfg.name
-                    )
-                });
+            let name = &v.cfg.name;
+            let was = self.failing.iter().position(|n| n == name);
+            match (self.write(v), was) {
+                (Ok(()), None) => {}
+                (Ok(()), Some(i)) => {
+                    self.failing.swap_remove(i);
+                    tracing::info!("actor {name}: its state is kept again");
+                }
+                (Err(e), None) => {
+                    self.failing.push(name.clone());
+                    tracing::warn!(
+                        "actor {name}: cannot keep its state: {e} (the daemon goes on; tried again each second, and said again once a write works)"
+                    );
+                }
+                (Err(_), Some(_)) => {}
+            }
+            if self.failing.iter().all(|n| n != name) {
+                v.stats.state_written.store(g, Ordering::Relaxed);
             }
         }
     }

@@ -542,7 +542,21 @@ pub async fn serve(
         tokio::select! {
             _ = &mut shutdown => break,
             Some(()) = async { match reloads.as_mut() { Some(r) => r.recv().await, None => std::future::pending().await } } => {
-                stage.reload(&opts.config_path);
+                // Off the runtime thread: a reload reads files, and writes the state of the
+                // actors it removes or replaces and waits for that (seconds, on a busy disk),
+                // while the input, control and status tasks go on. The next reload, or the
+                // stop, waits for this one.
+                let path = opts.config_path.clone();
+                let mut s = stage;
+                stage = match tokio::task::spawn_blocking(move || {
+                    s.reload(&path);
+                    s
+                })
+                .await
+                {
+                    Ok(s) => s,
+                    Err(e) => return Err(Error::Other(format!("a reload failed: {e}"))),
+                };
             }
             _ = free.tick() => while retired_rx.try_recv().is_ok() {},
             _ = tick.tick() => {
