@@ -534,6 +534,63 @@ fn saved_happy(state: &Path, actor: &str, want: f32) {
     }
 }
 
+/// Ana (stream 1, happy 0.4) and bob (stream 2, sad 0.7), keeping their state in a folder of
+/// their own, each stream replayed in a loop: started, once bob's frames come in.
+struct AnaBob {
+    d: Served,
+    ctl: std::net::SocketAddr,
+    state: PathBuf,
+    /// The configuration with ana on this stream.
+    with: Box<dyn Fn(u32) -> String>,
+    _players: Vec<Kill>,
+    _sinks: Vec<UdpSocket>,
+    _dir: tempfile::TempDir,
+}
+
+fn ana_and_bob() -> AnaBob {
+    let a = StageAssets::get();
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("state");
+    std::fs::create_dir_all(&state).unwrap();
+    let sinks = sinks(2);
+    let ports: Vec<u16> = sinks
+        .iter()
+        .map(|s| s.local_addr().unwrap().port())
+        .collect();
+    let folder = state.clone();
+    let with = move |ana_stream: u32| {
+        let two = vec![
+            actor("ana", ana_stream, "happy", 0.4, ports[0]),
+            actor("bob", 2, "sad", 0.7, ports[1]),
+        ];
+        format!(
+            "{}[state]\ndir = {:?}\n",
+            config(a, 1, &two),
+            folder.to_str().unwrap()
+        )
+    };
+    let mut d = Served::start_text(&with(1), &[]);
+    let ctl = common::control_addr(&d);
+    let takes = takes(a);
+    let players: Vec<Kill> = (0..2)
+        .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
+        .collect();
+    d.wait_line(
+        |l| l.starts_with("expressd: actor bob ") && !l.contains(" in 0/s"),
+        Duration::from_secs(5),
+    )
+    .expect("bob's frames come in");
+    AnaBob {
+        d,
+        ctl,
+        state,
+        with: Box::new(with),
+        _players: players,
+        _sinks: sinks,
+        _dir: dir,
+    }
+}
+
 /// The state file is synced to disk, which on a disk busy with other work takes seconds. Here
 /// the write never ends until the test lets it: the state writer's temporary file is a FIFO,
 /// which cannot be opened for writing until someone reads it. Meanwhile frames still come in
@@ -543,32 +600,16 @@ fn saved_happy(state: &Path, actor: &str, want: f32) {
 #[test]
 fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
     let _one = common::serial();
-    let a = StageAssets::get();
-    let dir = tempfile::tempdir().unwrap();
-    let state = dir.path().join("state");
-    std::fs::create_dir_all(&state).unwrap();
-    let sinks = sinks(2);
-    let port = |k: usize| sinks[k].local_addr().unwrap().port();
-    let two = vec![
-        actor("ana", 1, "happy", 0.4, port(0)),
-        actor("bob", 2, "sad", 0.7, port(1)),
-    ];
-    let text = format!(
-        "{}[state]\ndir = {:?}\n",
-        config(a, 1, &two),
-        state.to_str().unwrap()
-    );
-    let mut d = Served::start_text(&text, &[]);
-    let ctl = common::control_addr(&d);
-    let takes = takes(a);
-    let _players: Vec<Kill> = (0..2)
-        .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
-        .collect();
-    d.wait_line(
-        |l| l.starts_with("expressd: actor bob ") && !l.contains(" in 0/s"),
-        Duration::from_secs(5),
-    )
-    .expect("bob's frames come in");
+    // (The bindings keep the players, sinks and folder for the whole test.)
+    let AnaBob {
+        mut d,
+        ctl,
+        state,
+        _players,
+        _sinks,
+        _dir,
+        ..
+    } = ana_and_bob();
     for (round, value) in [(1, 0.25), (2, 0.1)] {
         let fifo = fifo_for(&state, &d, "ana");
         // Ana's intensity changes: within a second the writer opens the FIFO, and stays there.
@@ -616,34 +657,15 @@ fn a_state_write_that_takes_long_holds_up_neither_frames_nor_the_status_line() {
 #[test]
 fn a_reload_waiting_on_a_slow_state_write_holds_up_no_other_actor() {
     let _one = common::serial();
-    let a = StageAssets::get();
-    let dir = tempfile::tempdir().unwrap();
-    let state = dir.path().join("state");
-    std::fs::create_dir_all(&state).unwrap();
-    let sinks = sinks(2);
-    let port = |k: usize| sinks[k].local_addr().unwrap().port();
-    let with = |ana_stream: u32| {
-        let two = vec![
-            actor("ana", ana_stream, "happy", 0.4, port(0)),
-            actor("bob", 2, "sad", 0.7, port(1)),
-        ];
-        format!(
-            "{}[state]\ndir = {:?}\n",
-            config(a, 1, &two),
-            state.to_str().unwrap()
-        )
-    };
-    let mut d = Served::start_text(&with(1), &[]);
-    let ctl = common::control_addr(&d);
-    let takes = takes(a);
-    let _players: Vec<Kill> = (0..2)
-        .map(|k| replay_with(d.input, &takes[k].0, k as u32 + 1, &["--loop"]))
-        .collect();
-    d.wait_line(
-        |l| l.starts_with("expressd: actor bob ") && !l.contains(" in 0/s"),
-        Duration::from_secs(5),
-    )
-    .expect("bob's frames come in");
+    let AnaBob {
+        mut d,
+        ctl,
+        state,
+        with,
+        _players,
+        _sinks,
+        _dir,
+    } = ana_and_bob();
     let fifo = fifo_for(&state, &d, "ana");
     set_intensity(&mut d, ctl, "ana", "happy", 0.3);
     // Ana moves to stream 3: a reload replaces her, and first waits for her state's write.
