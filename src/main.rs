@@ -116,9 +116,16 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(report) => {
             log.finish(&report.err, within);
+            // A stdout closed before the report (`| true`; SIGPIPE ignored by the long-running
+            // commands): the work is done, and the rest of the report has nowhere to go.
+            use std::io::Write;
+            let mut out = std::io::stdout().lock();
             for l in &report.out {
-                println!("{l}");
+                if writeln!(out, "{l}").is_err() {
+                    break;
+                }
             }
+            let _ = out.flush();
             ExitCode::SUCCESS
         }
         Err(e) => {

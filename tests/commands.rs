@@ -60,10 +60,20 @@ fn a_negative_intensity_is_a_value_that_is_refused_by_name() {
     assert!(err.contains("--intensity -0.2 is outside 0..1"), "{err}");
 }
 
-/// A command whose stdout closes before it writes (`| head -1`) ends without a panic.
+/// A command whose stdout closes before it writes (`| head -1`) ends without a panic: the
+/// short commands as other Unix tools do, and the long-running ones (which ignore SIGPIPE, so
+/// a peer that goes away is an error they report) with their work done and exit 0.
 #[test]
 fn a_closed_stdout_is_no_panic() {
     let a = StageAssets::get();
+    let replay = vec![
+        "replay".to_string(),
+        a.take.display().to_string(),
+        "--to".into(),
+        "127.0.0.1:9".into(),
+        "--speed".into(),
+        "20".into(),
+    ];
     for args in [
         vec!["inspect".to_string(), a.take.display().to_string()],
         vec![
@@ -71,6 +81,7 @@ fn a_closed_stdout_is_no_panic() {
             "--json".into(),
             a.model.display().to_string(),
         ],
+        replay.clone(),
     ] {
         let mut child = expressd()
             .args(&args)
@@ -83,6 +94,9 @@ fn a_closed_stdout_is_no_panic() {
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!err.contains("panicked"), "{args:?}: {err}");
         assert_ne!(out.status.code(), Some(101), "{args:?}: {err}");
+        if args == replay {
+            assert!(out.status.success(), "{args:?}: {err}");
+        }
     }
 }
 
