@@ -71,7 +71,10 @@ pub fn run(a: Args) -> expressd::Result<Report> {
         None => None,
     };
     let (sock, at, stop) = listen_until_stopped(&listen)?;
-    tracing::info!("recording {at} to {} (Ctrl-C stops)", output.display());
+    eprintln!(
+        "expressd: recording {at} to {} (Ctrl-C stops)",
+        output.display()
+    );
     let frames = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
     let prompter = cues.map(|c| {
         let (frames, stop) = (frames.clone(), stop.clone());
@@ -154,8 +157,8 @@ fn record_weights(
         )));
     }
     let (sock, at, stop) = listen_until_stopped(&listen)?;
-    tracing::info!(
-        "recording the weights sent to {at} to {} (Ctrl-C stops)",
+    eprintln!(
+        "expressd: recording the weights sent to {at} to {} (Ctrl-C stops)",
         output.display()
     );
     let s = expressd::live::weights_record::record_weights(&sock, &output, format, rate, &stop)?;

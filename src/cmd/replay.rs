@@ -60,8 +60,8 @@ pub fn run(a: Args) -> expressd::Result<Report> {
             let at = listener
                 .local_addr()
                 .map_err(|e| expressd::Error::Other(e.to_string()))?;
-            tracing::info!(
-                "serving {} as Vicon DataStream subject {subject:?} on {at} (waiting for a client)",
+            eprintln!(
+                "expressd: serving {} as Vicon DataStream subject {subject:?} on {at} (waiting for a client)",
                 take.display()
             );
             let opts = expressd::live::vicon_server::ServerOptions {
