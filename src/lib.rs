@@ -24,6 +24,7 @@ pub mod filter;
 pub mod formats;
 pub mod geometry;
 pub mod inspect;
+mod interned;
 pub mod live;
 pub mod model;
 pub mod performer;

@@ -144,22 +144,7 @@ struct Basis {
 }
 
 /// The bases in use: a new solver of a rig already solved for takes the same one.
-static BASES: std::sync::Mutex<Vec<std::sync::Weak<Basis>>> = std::sync::Mutex::new(Vec::new());
-
-fn shared(b: Basis) -> Arc<Basis> {
-    let mut v = BASES.lock().unwrap_or_else(|e| e.into_inner());
-    v.retain(|w| w.strong_count() > 0);
-    if let Some(a) = v
-        .iter()
-        .filter_map(std::sync::Weak::upgrade)
-        .find(|a| **a == b)
-    {
-        return a;
-    }
-    let a = Arc::new(b);
-    v.push(Arc::downgrade(&a));
-    a
-}
+static BASES: crate::interned::Registry<Basis> = crate::interned::Registry::new();
 
 /// `B^T B` as it stands: the shared full product while every marker is visible.
 fn active<'a>(basis: &'a Basis, own: &'a [f64], hidden: usize) -> &'a [f64] {
@@ -223,17 +208,20 @@ impl Solver {
         let inv_hd = (0..n)
             .map(|i| 1.0 / (h_full[i * n + i] + p.lambda + p.mu))
             .collect();
-        let basis = shared(Basis {
-            sp_start,
-            sp_col,
-            sp_val,
-            cs_start,
-            cs_row,
-            cs_val,
-            neutral: rig.neutral.clone(),
-            h_full,
-            order,
-        });
+        let basis = BASES.share(
+            Basis {
+                sp_start,
+                sp_col,
+                sp_val,
+                cs_start,
+                cs_row,
+                cs_val,
+                neutral: rig.neutral.clone(),
+                h_full,
+                order,
+            },
+            |a, b| a == b,
+        );
         Ok(Solver {
             n,
             m,

@@ -82,10 +82,8 @@ pub struct PatchStats {
 pub struct PatchSampler {
     dims: usize,
     p: PatchParams,
-    /// Every take's frames, end to end, and every patch start: read only, and shared by
-    /// every sampler over the same takes ([`intern`]).
-    source: Arc<[f64]>,
-    candidates: Arc<[u32]>,
+    /// Read only, and shared by every sampler over the same takes ([`TABLES`]).
+    t: Arc<Tables>,
     cur: Vec<f64>,
     cur_start: u32,
     first: bool,
@@ -104,30 +102,26 @@ pub struct PatchSampler {
 /// per emotion, seeded apart) hold one copy rather than one each: 10,262 frames an emotion in
 /// the built-in model, 0.33 MB with the candidates, which a thread's actors each scanned from
 /// their own copy every tick. Taken when a sampler is made, never on the synthesis thread.
-type Tables = (Arc<[f64]>, Arc<[u32]>);
+static TABLES: crate::interned::Registry<Tables> = crate::interned::Registry::new();
 
-fn intern(source: Vec<f64>, candidates: Vec<u32>) -> Tables {
-    use std::sync::{Mutex, Weak};
-    type Held = (Weak<[f64]>, Weak<[u32]>);
-    static ALIVE: Mutex<Vec<Held>> = Mutex::new(Vec::new());
-    let mut alive = ALIVE.lock().unwrap_or_else(|e| e.into_inner());
-    alive.retain(|(s, c)| s.strong_count() > 0 && c.strong_count() > 0);
-    for (s, c) in alive.iter() {
-        if let (Some(s), Some(c)) = (s.upgrade(), c.upgrade()) {
-            // Bit for bit: the same takes, the same patch length.
-            let same = s.len() == source.len()
-                && s.iter()
-                    .zip(&source)
-                    .all(|(a, b)| a.to_bits() == b.to_bits())
-                && *c == *candidates;
-            if same {
-                return (s, c);
-            }
-        }
+/// Every take's frames end to end, and every patch start.
+#[derive(Debug)]
+struct Tables {
+    source: Box<[f64]>,
+    candidates: Box<[u32]>,
+}
+
+impl Tables {
+    /// Bit for bit: the same takes, the same patch length.
+    fn same(&self, o: &Tables) -> bool {
+        self.source.len() == o.source.len()
+            && self
+                .source
+                .iter()
+                .zip(&o.source)
+                .all(|(a, b)| a.to_bits() == b.to_bits())
+            && self.candidates == o.candidates
     }
-    let t: Tables = (source.into(), candidates.into());
-    alive.push((Arc::downgrade(&t.0), Arc::downgrade(&t.1)));
-    t
 }
 
 impl PatchSampler {
@@ -162,15 +156,20 @@ impl PatchSampler {
         if candidates.is_empty() {
             return Err(PatchError::TooShort(p.patch));
         }
-        let (source, candidates) = intern(source, candidates);
+        let t = TABLES.share(
+            Tables {
+                source: source.into(),
+                candidates: candidates.into(),
+            },
+            Tables::same,
+        );
         let emit = p.patch - p.boundary;
         let mut s = PatchSampler {
             dims,
             p,
-            source,
-            qualified: Vec::with_capacity(candidates.len()),
-            per_frame: candidates.len().div_ceil(emit),
-            candidates,
+            qualified: Vec::with_capacity(t.candidates.len()),
+            per_frame: t.candidates.len().div_ceil(emit),
+            t,
             cur: vec![0.0; p.patch * dims],
             cur_start: 0,
             first: true,
@@ -182,8 +181,8 @@ impl PatchSampler {
             rng: Xoshiro256PlusPlus::seed_from_u64(seed),
             stats: PatchStats::default(),
         };
-        let k = s.rng.random_range(0..s.candidates.len());
-        let start = s.candidates[k];
+        let k = s.rng.random_range(0..s.t.candidates.len());
+        let start = s.t.candidates[k];
         s.lay_first(start);
         Ok(s)
     }
@@ -200,7 +199,7 @@ impl PatchSampler {
 
     /// Number of candidate patch starts.
     pub fn candidates(&self) -> usize {
-        self.candidates.len()
+        self.t.candidates.len()
     }
 
     /// The source frame the next frame comes from, and whether it lies in a feathered overlap.
@@ -229,7 +228,7 @@ impl PatchSampler {
         let d = self.dims;
         let s = start as usize * d;
         self.cur
-            .copy_from_slice(&self.source[s..s + self.p.patch * d]);
+            .copy_from_slice(&self.t.source[s..s + self.p.patch * d]);
         self.cur_start = start;
         self.first = true;
         self.pos = 0;
@@ -244,17 +243,17 @@ impl PatchSampler {
         let energy: f64 = self.tail.iter().map(|v| v * v).sum();
         self.threshold = self.p.tolerance * self.p.tolerance * energy;
         self.scan = 0;
-        self.best = (f64::INFINITY, self.candidates[0]);
+        self.best = (f64::INFINITY, self.t.candidates[0]);
         self.qualified.clear();
     }
 
     fn search(&mut self, count: usize) {
         let d = self.dims;
         let w = self.p.boundary * d;
-        let end = (self.scan + count).min(self.candidates.len());
+        let end = (self.scan + count).min(self.t.candidates.len());
         for k in self.scan..end {
-            let s = self.candidates[k];
-            let src = &self.source[s as usize * d..s as usize * d + w];
+            let s = self.t.candidates[k];
+            let src = &self.t.source[s as usize * d..s as usize * d + w];
             let mut dist = 0.0;
             for (a, b) in src.iter().zip(&self.tail) {
                 let e = a - b;
@@ -272,7 +271,7 @@ impl PatchSampler {
     }
 
     fn finish_search(&mut self) {
-        let rest = self.candidates.len() - self.scan;
+        let rest = self.t.candidates.len() - self.scan;
         self.search(rest);
     }
 
@@ -293,11 +292,11 @@ impl PatchSampler {
             let a = (j + 1) as f64 / (we + 1) as f64;
             for k in 0..d {
                 self.cur[j * d + k] =
-                    (1.0 - a) * self.tail[j * d + k] + a * self.source[s + j * d + k];
+                    (1.0 - a) * self.tail[j * d + k] + a * self.t.source[s + j * d + k];
             }
         }
         let rest = we * d..self.p.patch * d;
-        self.cur[rest.clone()].copy_from_slice(&self.source[s + rest.start..s + rest.end]);
+        self.cur[rest.clone()].copy_from_slice(&self.t.source[s + rest.start..s + rest.end]);
         self.cur_start = start;
         self.first = false;
         self.pos = 0;
@@ -344,12 +343,12 @@ mod tests {
         let takes = sine_takes();
         let mut a = PatchSampler::new(&takes, 2, PatchParams::default(), 1).unwrap();
         let mut b = PatchSampler::new(&takes, 2, PatchParams::default(), 2).unwrap();
-        assert!(Arc::ptr_eq(&a.source, &b.source) && Arc::ptr_eq(&a.candidates, &b.candidates));
+        assert!(Arc::ptr_eq(&a.t, &b.t));
         // Other takes: tables of their own.
         let mut other = takes.clone();
         other[0][0][0] += 1.0;
         let c = PatchSampler::new(&other, 2, PatchParams::default(), 1).unwrap();
-        assert!(!Arc::ptr_eq(&a.source, &c.source));
+        assert!(!Arc::ptr_eq(&a.t, &c.t));
         // Each its own seed's stream, as a sampler made alone gives it (frames taken in turn).
         let (mut sa, mut sb) = (Vec::new(), Vec::new());
         for _ in 0..500 {
