@@ -565,10 +565,12 @@ impl Keeper {
             let name = &v.cfg.name;
             let was = self.failing.iter().position(|n| n == name);
             match (self.write(v), was) {
-                (Ok(()), None) => {}
-                (Ok(()), Some(i)) => {
-                    self.failing.swap_remove(i);
-                    tracing::info!("actor {name}: its state is kept again");
+                (Ok(()), was) => {
+                    v.stats.state_written.store(g, Ordering::Relaxed);
+                    if let Some(i) = was {
+                        self.failing.swap_remove(i);
+                        tracing::info!("actor {name}: its state is kept again");
+                    }
                 }
                 (Err(e), None) => {
                     self.failing.push(name.clone());
@@ -576,10 +578,8 @@ impl Keeper {
                         "actor {name}: cannot keep its state: {e} (the daemon goes on; tried again each second, and said again once a write works)"
                     );
                 }
+                // Still failing: said already, and left unwritten to be tried again.
                 (Err(_), Some(_)) => {}
-            }
-            if self.failing.iter().all(|n| n != name) {
-                v.stats.state_written.store(g, Ordering::Relaxed);
             }
         }
     }

@@ -538,6 +538,7 @@ pub async fn serve(
     let mut tick = tokio::time::interval(watchdog.unwrap_or(Duration::from_secs(3600)));
     // Actors a reload removed are freed here rather than on their thread.
     let mut free = tokio::time::interval(Duration::from_secs(1));
+    let mut failed = None;
     loop {
         tokio::select! {
             _ = &mut shutdown => break,
@@ -548,15 +549,30 @@ pub async fn serve(
                 // stop, waits for this one.
                 let path = opts.config_path.clone();
                 let mut s = stage;
-                stage = match tokio::task::spawn_blocking(move || {
-                    s.reload(&path);
-                    s
+                let done = tokio::task::spawn_blocking(move || {
+                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                        s.reload(&path)
+                    }));
+                    (s, r.err())
                 })
-                .await
-                {
-                    Ok(s) => s,
+                .await;
+                match done {
+                    Ok((s, None)) => stage = s,
+                    // A fault in the reload: the stage may be half changed, so the daemon
+                    // stops as it does on SIGTERM (every thread joined, the state written)
+                    // and says why; systemd starts it again on the file as it now stands.
+                    Ok((s, Some(p))) => {
+                        stage = s;
+                        let why = p
+                            .downcast_ref::<&str>()
+                            .map(|m| m.to_string())
+                            .or_else(|| p.downcast_ref::<String>().cloned())
+                            .unwrap_or_default();
+                        failed = Some(format!("a reload failed (a fault in expressd: {why}); the daemon stopped"));
+                        break;
+                    }
                     Err(e) => return Err(Error::Other(format!("a reload failed: {e}"))),
-                };
+                }
             }
             _ = free.tick() => while retired_rx.try_recv().is_ok() {},
             _ = tick.tick() => {
@@ -602,6 +618,9 @@ pub async fn serve(
         let _ = r.join();
     }
     stage.writer.finish();
+    if let Some(f) = failed {
+        return Err(Error::Other(f));
+    }
     let roster = roster_rx.borrow().clone();
     let (syn, lat, cpu, age) = (
         stats.synth.snapshot(),
