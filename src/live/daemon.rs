@@ -550,10 +550,8 @@ pub async fn serve(
                 let path = opts.config_path.clone();
                 let mut s = stage;
                 let done = tokio::task::spawn_blocking(move || {
-                    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-                        s.reload(&path)
-                    }));
-                    (s, r.err())
+                    let fault = caught(|| s.reload(&path));
+                    (s, fault)
                 })
                 .await;
                 match done {
@@ -561,14 +559,11 @@ pub async fn serve(
                     // A fault in the reload: the stage may be half changed, so the daemon
                     // stops as it does on SIGTERM (every thread joined, the state written)
                     // and says why; systemd starts it again on the file as it now stands.
-                    Ok((s, Some(p))) => {
+                    Ok((s, Some(why))) => {
                         stage = s;
-                        let why = p
-                            .downcast_ref::<&str>()
-                            .map(|m| m.to_string())
-                            .or_else(|| p.downcast_ref::<String>().cloned())
-                            .unwrap_or_default();
-                        failed = Some(format!("a reload failed (a fault in expressd: {why}); the daemon stopped"));
+                        failed = Some(format!(
+                            "a reload failed (a fault in expressd: {why}); the daemon stopped"
+                        ));
                         break;
                     }
                     Err(e) => return Err(Error::Other(format!("a reload failed: {e}"))),
@@ -679,4 +674,40 @@ pub async fn serve(
             + stats.drop_output_ring.load(Ordering::Relaxed),
         actors,
     })
+}
+
+/// Runs `f`, turning a panic in it into its message (`None` when it returns).
+fn caught(f: impl FnOnce()) -> Option<String> {
+    let p = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).err()?;
+    Some(
+        p.downcast_ref::<&str>()
+            .map(|m| m.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic without a message".to_string()),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::caught;
+
+    #[test]
+    fn a_fault_in_a_reload_is_caught_with_its_message_and_the_value_kept() {
+        let mut stage = vec![1, 2];
+        assert_eq!(caught(|| stage.push(3)), None);
+        let said = caught(|| {
+            stage.push(4);
+            let i = stage.len() + 10;
+            let _ = stage[i];
+        });
+        let said = said.expect("the panic is caught");
+        assert!(said.contains("index out of bounds"), "{said}");
+        // What the closure did before its fault stays (the daemon then stops on it).
+        assert_eq!(stage, [1, 2, 3, 4]);
+        assert_eq!(
+            caught(|| std::panic::panic_any(7u8)).as_deref(),
+            Some("a panic without a message")
+        );
+        assert_eq!(caught(|| panic!("static")).as_deref(), Some("static"));
+    }
 }
