@@ -301,6 +301,8 @@ fn main() {
     );
     let (mut good, mut bad) = (0usize, usize::MAX);
     let mut n = common::env_or("EXPRESSD_SCALE_START", 1usize).clamp(1, max.max(1));
+    // START = MAX: that one trial, sustained or not.
+    let once = n == max;
     loop {
         let o = trial(
             n,
@@ -340,7 +342,8 @@ fn main() {
         } else {
             (good + bad) / 2
         };
-        if next == n
+        if once
+            || next == n
             || next <= good
             || next >= bad
             || (bad != usize::MAX && bad - good <= (good / 8).max(1))
