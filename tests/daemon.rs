@@ -293,6 +293,64 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
     );
 }
 
+/// A target where nothing listens (the engine not started yet, or closed) is named and its
+/// refused datagrams counted as send errors, while the other target's frames go on; when
+/// something listens there again, that is said, and a second outage is named as well.
+#[test]
+fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came_back() {
+    let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let a = assets();
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("m.json");
+    a.model.save(&model).unwrap();
+    let rig = dir.path().join("r.json");
+    a.rig.save(&rig).unwrap();
+    let good = UdpSocket::bind("127.0.0.1:0").unwrap();
+    // A port nothing listens on (bound to learn a free one, then let go).
+    let down = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let text = format!(
+        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{}\", \"127.0.0.1:{down}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 0.0\n",
+        model.to_str().unwrap(),
+        rig.to_str().unwrap(),
+        good.local_addr().unwrap()
+    );
+    let mut d = common::Served::start_text(&text, &[]);
+    let refused = format!("target 127.0.0.1:{down} refuses datagrams");
+    let again = format!("target 127.0.0.1:{down} takes datagrams again");
+    let shapes = a.rig.shapes.len();
+    d.wait_line(|l| l.contains(&refused), Duration::from_secs(5))
+        .unwrap_or_else(|| panic!("the refusing target is named: {}", d.log.join("\n")));
+    let first = common::collect_vmc(&good, Instant::now() + Duration::from_secs(1), shapes);
+    // Something listens there now (reading nothing: the kernel takes the datagrams).
+    let back = UdpSocket::bind(("127.0.0.1", down)).unwrap();
+    d.wait_line(|l| l.contains(&again), Duration::from_secs(5))
+        .unwrap_or_else(|| panic!("its return is said: {}", d.log.join("\n")));
+    back.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+    let mut buf = [0u8; 65_536];
+    assert!(
+        back.recv(&mut buf).is_ok(),
+        "the target has datagrams again"
+    );
+    drop(back);
+    d.wait_line(|l| l.contains(&refused), Duration::from_secs(5))
+        .unwrap_or_else(|| panic!("the second outage is named: {}", d.log.join("\n")));
+    let second = common::collect_vmc(&good, Instant::now() + Duration::from_secs(1), shapes);
+    let log = d.stop();
+    assert!(
+        first.len() >= 50 && second.len() >= 50,
+        "the other target's frames go on: {} and {} in a second",
+        first.len(),
+        second.len()
+    );
+    assert_eq!(log.matches("refuses datagrams").count(), 2, "{log}");
+    assert_eq!(log.matches("takes datagrams again").count(), 1, "{log}");
+    assert!(common::stopped_count(&log, "send errors") > 0, "{log}");
+}
+
 /// The daemon as users run it: a process with a configuration file, SIGHUP mid-stream, input
 /// stopped and restarted, an OSC target closed and reopened, SIGTERM at the end.
 #[test]

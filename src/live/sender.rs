@@ -97,6 +97,52 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
     }
 }
 
+/// A target's socket, and whether it refuses datagrams (nothing listening there, as when
+/// the engine that receives them is not started yet).
+struct Target {
+    sock: std::net::UdpSocket,
+    /// The last refused datagram, while the target is said to refuse them.
+    refused: Option<Instant>,
+}
+
+/// How long a target that refused datagrams takes every one before it is said to take them
+/// again (a target that is down refuses about every other one: each ICMP error is reported
+/// on one send).
+const TAKES_AGAIN_AFTER: Duration = Duration::from_secs(1);
+
+impl Target {
+    fn new(sock: std::net::UdpSocket) -> Self {
+        Target {
+            sock,
+            refused: None,
+        }
+    }
+
+    /// Notes a send to `t`: the first refusal is said, and so is taking datagrams again
+    /// after [`TAKES_AGAIN_AFTER`] without one, so the next refusal is said too.
+    fn sent(&mut self, failed: bool, t: &SocketAddr) {
+        if !failed && self.refused.is_none() {
+            return;
+        }
+        let now = Instant::now();
+        match (failed, self.refused) {
+            (true, None) => {
+                tracing::warn!(
+                    "target {t} refuses datagrams: nothing listens there (counted as send \
+                     errors; output goes on)"
+                );
+                self.refused = Some(now);
+            }
+            (true, Some(_)) => self.refused = Some(now),
+            (false, Some(at)) if now - at >= TAKES_AGAIN_AFTER => {
+                tracing::info!("target {t} takes datagrams again");
+                self.refused = None;
+            }
+            _ => {}
+        }
+    }
+}
+
 /// The sender: frames of every synthesis thread's ring, each actor's to its outputs.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn send_loop(
@@ -109,10 +155,11 @@ pub(crate) fn send_loop(
     mut record: Option<impl Producer<Item = RecFrame>>,
 ) {
     let tick = Duration::from_secs_f64(1.0 / rate_hz);
-    // One socket per target, shared by the actors sending there: a target that is down
-    // answers with ICMP errors, which Linux reports on the sending socket's next send;
-    // separate sockets keep that from the other targets.
-    let mut socks: HashMap<SocketAddr, std::net::UdpSocket> = HashMap::new();
+    // One socket per target, connected to it and shared by the actors sending there: a
+    // connected socket keeps its route (no lookup a datagram), and a target where nothing
+    // listens answers with ICMP errors that Linux reports on that socket's next send (an
+    // unconnected socket never hears of them); separate sockets keep them from the others.
+    let mut socks: HashMap<SocketAddr, Target> = HashMap::new();
     let mut slots: Vec<Option<Slot>> = (0..pipeline::MAX_ACTORS).map(|_| None).collect();
     let mut said_down = super::reject::Once::new();
     // The newest tick each ring has given.
@@ -144,9 +191,13 @@ pub(crate) fn send_loop(
                 if let std::collections::hash_map::Entry::Vacant(e) = socks.entry(t) {
                     let bound =
                         std::net::UdpSocket::bind(if t.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" });
-                    match bound.and_then(|s| s.set_nonblocking(true).map(|_| s)) {
-                        Ok(s) => {
-                            e.insert(s);
+                    match bound.and_then(|s| {
+                        s.set_nonblocking(true)?;
+                        s.connect(t)?;
+                        Ok(s)
+                    }) {
+                        Ok(sock) => {
+                            e.insert(Target::new(sock));
                         }
                         Err(err) => {
                             said_down.say(t, || {
@@ -251,17 +302,16 @@ pub(crate) fn send_loop(
                         }
                     };
                     for t in &o.targets {
-                        let Some(sock) = socks.get(t) else { continue };
+                        let Some(target) = socks.get_mut(t) else {
+                            continue;
+                        };
                         let dgrams = many.iter().map(Vec::as_slice);
                         for d in dgrams.chain((!one.is_empty()).then_some(one)) {
-                            if sock.send_to(d, t).is_err() {
+                            let failed = target.sock.send(d).is_err();
+                            if failed {
                                 stats.send_errors.fetch_add(1, Ordering::Relaxed);
-                                said_down.say(*t, || {
-                                    format!(
-                                        "target {t} refuses datagrams (counted; output goes on)"
-                                    )
-                                });
                             }
+                            target.sent(failed, t);
                         }
                     }
                     if let Wire::Osc(enc) = &o.wire {
@@ -272,8 +322,8 @@ pub(crate) fn send_loop(
                         {
                             let nd = enc.names_datagram();
                             for t in &o.targets {
-                                if let Some(sock) = socks.get(t) {
-                                    let _ = sock.send_to(&nd, t);
+                                if let Some(target) = socks.get(t) {
+                                    let _ = target.sock.send(&nd);
                                 }
                             }
                             o.last_names = Some(Instant::now());
