@@ -291,8 +291,14 @@ fn the_page_and_its_stream_carry_what_the_daemon_does() {
             Duration::from_secs(3),
         )
         .unwrap_or_else(|| panic!("intensity {v} not read back: {}", d.log.join("\n")));
-        let f = ws.recv_type("frame").unwrap();
-        assert_eq!(f["actors"][0]["intensity"].to_string(), v);
+        // Frames sent before the change may still be queued on the socket: the stream shows
+        // the value within a second of the status line.
+        let until = Instant::now() + Duration::from_secs(1);
+        let mut shown = String::new();
+        while shown != v && Instant::now() < until {
+            shown = ws.recv_type("frame").unwrap()["actors"][0]["intensity"].to_string();
+        }
+        assert_eq!(shown, v, "the stream shows intensity {v}");
     }
     ws.send("{\"expression\": \"joyful\"}");
     let r = ws.recv_type("reply").unwrap();
