@@ -258,6 +258,48 @@ mod served {
         assert!(s.frames_out > 100);
     }
 
+    /// `replay --format vicon --loop` goes on serving after a client that reset its
+    /// connection (a daemon stopped with frames unread): the next client gets frames.
+    #[test]
+    fn the_server_serves_the_next_client_after_one_that_reset_its_connection() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.c3d");
+        expressd::formats::write_c3d_file(&path, &take()).unwrap();
+        let (mut server, at) = super::common::vicon_server(&path, &["--loop"]);
+        let addr: std::net::SocketAddr = at.parse().unwrap();
+        for round in 0..3 {
+            let mut s = TcpStream::connect(addr)
+                .unwrap_or_else(|e| panic!("client {round}: {e} (the server is gone)"));
+            s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            let (mut dec, mut buf, mut tmp) = (Decoder::new(), Vec::new(), vec![0u8; 1 << 16]);
+            let (mut frames, mut requested) = (0, false);
+            while frames < 5 {
+                let n = s.read(&mut tmp).unwrap();
+                assert!(n > 0, "client {round}: the server closed the connection");
+                buf.extend_from_slice(&tmp[..n]);
+                while let Ok(Some(len)) = packet_len(&buf) {
+                    let p: Vec<u8> = buf.drain(..len).collect();
+                    if dec.feed(&p).unwrap().is_some() {
+                        frames += 1;
+                    }
+                    if !requested && dec.offered.is_some() {
+                        s.write_all(&client_request(&REQUEST_SET.iter().copied().collect()))
+                            .unwrap();
+                        requested = true;
+                    }
+                }
+            }
+            // Frames keep coming while the client reads none: closing with them unread
+            // resets the connection.
+            std::thread::sleep(Duration::from_millis(100));
+            drop(s);
+        }
+        assert!(
+            server.0.try_wait().unwrap().is_none(),
+            "the server still runs after three clients"
+        );
+    }
+
     #[test]
     fn a_wrong_port_is_named() {
         // Something that is not a Vicon server answers.

@@ -373,9 +373,19 @@ pub fn serve(
     let mut total = 0;
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
-            Ok((s, _)) => {
-                s.set_nonblocking(false)?;
-                total += serve_client(s, take, opts, stop, total)?;
+            Ok((s, peer)) => {
+                match s
+                    .set_nonblocking(false)
+                    .and_then(|_| serve_client(s, take, opts, stop, total))
+                {
+                    Ok(n) => total += n,
+                    // A client that went away mid-stream (its connection reset, as when a
+                    // daemon stops with frames unread) ends only its own stream: the server
+                    // waits for the next one.
+                    Err(e) => {
+                        tracing::warn!("Vicon client {peer}: {e}; waiting for the next client")
+                    }
+                }
                 if !opts.looping && total as usize >= take.frames() {
                     break;
                 }
