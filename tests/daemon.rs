@@ -43,6 +43,14 @@ fn assets() -> &'static Assets {
     })
 }
 
+/// The model and rig saved in `dir`, for a daemon process to load (their paths).
+fn saved(a: &Assets, dir: &std::path::Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let (model, rig) = (dir.join("m.json"), dir.join("r.json"));
+    a.model.save(&model).unwrap();
+    a.rig.save(&rig).unwrap();
+    (model, rig)
+}
+
 fn cfg(out_port: u16) -> Config {
     let mut c = Config::default();
     c.input.bind = "127.0.0.1:0".parse().unwrap();
@@ -301,10 +309,7 @@ fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let dir = tempfile::tempdir().unwrap();
-    let model = dir.path().join("m.json");
-    a.model.save(&model).unwrap();
-    let rig = dir.path().join("r.json");
-    a.rig.save(&rig).unwrap();
+    let (model, rig) = saved(a, dir.path());
     let good = UdpSocket::bind("127.0.0.1:0").unwrap();
     // A port nothing listens on (bound to learn a free one, then let go).
     let down = UdpSocket::bind("127.0.0.1:0")
@@ -358,10 +363,7 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let a = assets();
     let dir = tempfile::tempdir().unwrap();
-    let model = dir.path().join("m.json");
-    a.model.save(&model).unwrap();
-    let rig = dir.path().join("r.json");
-    a.rig.save(&rig).unwrap();
+    let (model, rig) = saved(a, dir.path());
     let take = dir.path().join("t.c3d");
     expressd::formats::write_c3d_file(&take, &a.neutral).unwrap();
     let osc = UdpSocket::bind("127.0.0.1:0").unwrap();
