@@ -324,7 +324,7 @@ fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came
         good.local_addr().unwrap()
     );
     let mut d = common::Served::start_text(&text, &[]);
-    let refused = format!("target 127.0.0.1:{down} refuses datagrams");
+    let refused = format!("target 127.0.0.1:{down} refuses datagrams: nothing listens there");
     let again = format!("target 127.0.0.1:{down} takes datagrams again");
     let shapes = a.rig.shapes.len();
     d.wait_line(|l| l.contains(&refused), Duration::from_secs(5))

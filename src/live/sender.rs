@@ -120,21 +120,25 @@ impl Target {
 
     /// Notes a send to `t`: the first refusal is said, and so is taking datagrams again
     /// after [`TAKES_AGAIN_AFTER`] without one, so the next refusal is said too.
-    fn sent(&mut self, failed: bool, t: &SocketAddr) {
-        if !failed && self.refused.is_none() {
+    fn sent(&mut self, result: &std::io::Result<usize>, t: &SocketAddr) {
+        if result.is_ok() && self.refused.is_none() {
             return;
         }
         let now = Instant::now();
-        match (failed, self.refused) {
-            (true, None) => {
+        match (result, self.refused) {
+            (Err(e), None) => {
+                let why = if e.kind() == std::io::ErrorKind::ConnectionRefused {
+                    "nothing listens there".to_string()
+                } else {
+                    e.to_string()
+                };
                 tracing::warn!(
-                    "target {t} refuses datagrams: nothing listens there (counted as send \
-                     errors; output goes on)"
+                    "target {t} refuses datagrams: {why} (counted as send errors; output goes on)"
                 );
                 self.refused = Some(now);
             }
-            (true, Some(_)) => self.refused = Some(now),
-            (false, Some(at)) if now - at >= TAKES_AGAIN_AFTER => {
+            (Err(_), Some(_)) => self.refused = Some(now),
+            (Ok(_), Some(at)) if now - at >= TAKES_AGAIN_AFTER => {
                 tracing::info!("target {t} takes datagrams again");
                 self.refused = None;
             }
@@ -307,11 +311,11 @@ pub(crate) fn send_loop(
                         };
                         let dgrams = many.iter().map(Vec::as_slice);
                         for d in dgrams.chain((!one.is_empty()).then_some(one)) {
-                            let failed = target.sock.send(d).is_err();
-                            if failed {
+                            let sent = target.sock.send(d);
+                            if sent.is_err() {
                                 stats.send_errors.fetch_add(1, Ordering::Relaxed);
                             }
-                            target.sent(failed, t);
+                            target.sent(&sent, t);
                         }
                     }
                     if let Wire::Osc(enc) = &o.wire {
