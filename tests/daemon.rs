@@ -307,6 +307,13 @@ fn control_changes_intensity_and_a_dead_target_does_not_stop_output() {
 #[test]
 fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came_back() {
     let _one = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    refusing_target(1);
+    // Two synthesis threads, an actor on each: each thread's sender has its own socket to
+    // the target, and an outage is still said once.
+    refusing_target(2);
+}
+
+fn refusing_target(threads: usize) {
     let a = assets();
     let dir = tempfile::tempdir().unwrap();
     let (model, rig) = saved(a, dir.path());
@@ -318,12 +325,46 @@ fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came
         .unwrap()
         .port();
     let text = format!(
-        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{}\", \"127.0.0.1:{down}\"]\nrate_hz = 60.0\n[log]\nstatus_interval_s = 0.0\n",
+        "[input]\nbind = \"127.0.0.1:0\"\n[model]\npath = {:?}\n[rig]\npath = {:?}\n[control]\nlisten = \"\"\n[output]\ntargets = [\"{}\", \"127.0.0.1:{down}\"]\nrate_hz = 60.0\nmax_datagram = {}\n[log]\nstatus_interval_s = 0.0\n[realtime]\nthreads = {threads}\n{}",
         model.to_str().unwrap(),
         rig.to_str().unwrap(),
-        good.local_addr().unwrap()
+        good.local_addr().unwrap(),
+        // Two actors' frames to one target: one bundle each, so they do not interleave.
+        if threads > 1 { 9000 } else { 1472 },
+        if threads > 1 {
+            "[[actor]]\nname = \"ana\"\nstream_id = 1\n[[actor]]\nname = \"bob\"\nstream_id = 2\n"
+        } else {
+            ""
+        }
     );
     let mut d = common::Served::start_text(&text, &[]);
+    // Each thread's sender sends from a socket of its own.
+    good.set_read_timeout(Some(Duration::from_millis(100)))
+        .unwrap();
+    let mut from = std::collections::HashSet::new();
+    let mut buf = [0u8; 65_536];
+    let until = Instant::now() + Duration::from_secs(2);
+    while from.len() < threads && Instant::now() < until {
+        if let Ok((_, src)) = good.recv_from(&mut buf) {
+            from.insert(src);
+        }
+    }
+    assert_eq!(from.len(), threads, "datagrams came from {from:?}");
+    // The senders by name, as `top -H` shows them.
+    let names: Vec<String> = std::fs::read_dir(format!("/proc/{}/task", d.child.id()))
+        .unwrap()
+        .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
+        .map(|n| n.trim().to_string())
+        .filter(|n| n.starts_with("expressd-osc"))
+        .collect();
+    let mut want: Vec<String> = match threads {
+        1 => vec!["expressd-osc".into()],
+        n => (0..n).map(|t| format!("expressd-osc{t}")).collect(),
+    };
+    let mut got = names.clone();
+    got.sort();
+    want.sort();
+    assert_eq!(got, want);
     let refused = format!("target 127.0.0.1:{down} refuses datagrams: nothing listens there");
     let again = format!("target 127.0.0.1:{down} takes datagrams again");
     let shapes = a.rig.shapes.len();
@@ -335,7 +376,6 @@ fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came
     d.wait_line(|l| l.contains(&again), Duration::from_secs(5))
         .unwrap_or_else(|| panic!("its return is said: {}", d.log.join("\n")));
     back.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
-    let mut buf = [0u8; 65_536];
     assert!(
         back.recv(&mut buf).is_ok(),
         "the target has datagrams again"
@@ -351,8 +391,16 @@ fn a_target_where_nothing_listens_is_named_counted_and_named_again_after_it_came
         first.len(),
         second.len()
     );
-    assert_eq!(log.matches("refuses datagrams").count(), 2, "{log}");
-    assert_eq!(log.matches("takes datagrams again").count(), 1, "{log}");
+    assert_eq!(
+        log.matches("refuses datagrams").count(),
+        2,
+        "{threads} thread(s): {log}"
+    );
+    assert_eq!(
+        log.matches("takes datagrams again").count(),
+        1,
+        "{threads} thread(s): {log}"
+    );
     assert!(common::stopped_count(&log, "send errors") > 0, "{log}");
 }
 

@@ -371,13 +371,19 @@ pub async fn serve(
                 .map_err(|e| Error::Other(format!("cannot start the synthesis thread: {e}")))?,
         );
     }
-    // The weights recorder, fed by the sender through a ring of its own.
+    // The weights recorder, fed by each sender through a ring of its own.
     let rec_stop = Arc::new(AtomicBool::new(false));
-    let (rec_prod, recorder) = match &cfg.record.weights {
-        None => (None, None),
+    let (rec_prods, recorder) = match &cfg.record.weights {
+        None => ((0..threads).map(|_| None).collect::<Vec<_>>(), None),
         Some(path) => {
-            let (p, c) = ringbuf::HeapRb::<super::weights_record::RecFrame>::new(4096).split();
-            // It stops once the sender has stopped (and so pushed its last frame).
+            let (prods, conss): (Vec<_>, Vec<_>) = (0..threads)
+                .map(|_| {
+                    let (p, c) =
+                        ringbuf::HeapRb::<super::weights_record::RecFrame>::new(4096).split();
+                    (Some(p), c)
+                })
+                .unzip();
+            // It stops once the senders have stopped (and so pushed their last frames).
             let (stats, stop, roster) = (stats.clone(), rec_stop.clone(), roster_rx.clone());
             let (path, format) = (path.clone(), cfg.record.format);
             let several = cfg.actors.len() > 1;
@@ -386,24 +392,36 @@ pub async fn serve(
                 .name("expressd-record".into())
                 .spawn(move || {
                     super::weights_record::record_loop(
-                        c, path, format, several, roster, wall_start, stats, stop,
+                        conss, path, format, several, roster, wall_start, stats, stop,
                     )
                 })
                 .map_err(|e| Error::Other(format!("cannot start the recorder thread: {e}")))?;
-            (Some(p), Some(t))
+            (prods, Some(t))
         }
     };
-    // The OSC sender thread.
-    let sender = {
+    // The OSC senders, one for each synthesis thread's ring.
+    let refusals = Arc::new(super::sender::Refusals::default());
+    let mut senders = Vec::new();
+    for (t, (ring, rec)) in out_conss.into_iter().zip(rec_prods).enumerate() {
         let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
-        std::thread::Builder::new()
-            .name("expressd-osc".into())
-            .spawn(move || {
-                super::realtime::tight_timer_slack();
-                super::sender::send_loop(out_conss, rate_hz, roster, stats, start, stop, rec_prod)
-            })
-            .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?
-    };
+        let refusals = refusals.clone();
+        let name = if threads == 1 {
+            "expressd-osc".to_string()
+        } else {
+            format!("expressd-osc{t}")
+        };
+        senders.push(
+            std::thread::Builder::new()
+                .name(name)
+                .spawn(move || {
+                    super::realtime::tight_timer_slack();
+                    super::sender::send_loop(
+                        ring, t, rate_hz, roster, stats, refusals, start, stop, rec,
+                    )
+                })
+                .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?,
+        );
+    }
 
     // The serial fader and the MIDI device, each on its own blocking thread.
     let fader_stop = Arc::new(AtomicBool::new(false));
@@ -607,7 +625,9 @@ pub async fn serve(
     for s in synths {
         let _ = s.join();
     }
-    let _ = sender.join();
+    for s in senders {
+        let _ = s.join();
+    }
     rec_stop.store(true, Ordering::Relaxed);
     if let Some(r) = recorder {
         let _ = r.join();

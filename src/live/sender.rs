@@ -1,7 +1,7 @@
-//! The OSC sender thread: takes each tick's weights from the output ring, averages and
-//! decimates them to the output rate, and sends them to every target, one non-blocking socket
-//! each, so a target that is down is counted and never waited for. It wakes a fixed margin
-//! after the deadline of each frame it sends.
+//! The OSC sender threads, one for each synthesis thread: each takes its thread's weights
+//! from that thread's output ring, averages and decimates them to the output rate, and sends
+//! them to every target, one non-blocking socket each, so a target that is down is counted and
+//! never waited for. It wakes a fixed margin after the deadline of each frame it sends.
 
 use super::actors::{ActorView, Roster};
 use super::config::Profile;
@@ -97,13 +97,17 @@ fn slot_for(view: &Arc<ActorView>, rate_hz: f64) -> Slot {
     }
 }
 
-/// A target's socket, and whether it refuses datagrams (nothing listening there, as when
-/// the engine that receives them is not started yet).
+/// A target's socket, and whether this socket has been refused datagrams since the target
+/// was last said to take them.
 struct Target {
     sock: std::net::UdpSocket,
-    /// The last refused datagram, while the target is said to refuse them.
-    refused: Option<Instant>,
+    refused: bool,
 }
+
+/// The targets said to refuse datagrams, and when one last refused (by any sender: each has
+/// its own socket to a target, and an outage is said once for all of them). Taken only while
+/// a target refuses, or for a second after.
+pub(crate) type Refusals = std::sync::Mutex<HashMap<SocketAddr, Instant>>;
 
 /// How long a target that refused datagrams takes every one before it is said to take them
 /// again (a target that is down refuses about every other one: each ICMP error is reported
@@ -114,46 +118,59 @@ impl Target {
     fn new(sock: std::net::UdpSocket) -> Self {
         Target {
             sock,
-            refused: None,
+            refused: false,
         }
     }
 
     /// Notes a send to `t`: the first refusal is said, and so is taking datagrams again
     /// after [`TAKES_AGAIN_AFTER`] without one, so the next refusal is said too.
-    fn sent(&mut self, result: &std::io::Result<usize>, t: &SocketAddr) {
-        if result.is_ok() && self.refused.is_none() {
+    fn sent(&mut self, result: &std::io::Result<usize>, t: &SocketAddr, said: &Refusals) {
+        if result.is_ok() && !self.refused {
             return;
         }
         let now = Instant::now();
-        match (result, self.refused) {
-            (Err(e), None) => {
-                let why = if e.kind() == std::io::ErrorKind::ConnectionRefused {
-                    "nothing listens there".to_string()
-                } else {
-                    e.to_string()
-                };
-                tracing::warn!(
-                    "target {t} refuses datagrams: {why} (counted as send errors; output goes on)"
-                );
-                self.refused = Some(now);
+        let mut said = said.lock().unwrap_or_else(|e| e.into_inner());
+        match result {
+            Err(e) => {
+                self.refused = true;
+                // (An entry that old is an outage nobody saw end: its target went and came.)
+                let last = said.insert(*t, now);
+                if last.is_none_or(|at| now - at >= TAKES_AGAIN_AFTER) {
+                    let why = if e.kind() == std::io::ErrorKind::ConnectionRefused {
+                        "nothing listens there".to_string()
+                    } else {
+                        e.to_string()
+                    };
+                    tracing::warn!(
+                        "target {t} refuses datagrams: {why} (counted as send errors; output goes on)"
+                    );
+                }
             }
-            (Err(_), Some(_)) => self.refused = Some(now),
-            (Ok(_), Some(at)) if now - at >= TAKES_AGAIN_AFTER => {
-                tracing::info!("target {t} takes datagrams again");
-                self.refused = None;
-            }
-            _ => {}
+            Ok(_) => match said.get(t) {
+                // Another sender said it takes them again.
+                None => self.refused = false,
+                Some(&at) if now - at >= TAKES_AGAIN_AFTER => {
+                    tracing::info!("target {t} takes datagrams again");
+                    said.remove(t);
+                    self.refused = false;
+                }
+                Some(_) => {}
+            },
         }
     }
 }
 
-/// The sender: frames of every synthesis thread's ring, each actor's to its outputs.
+/// A sender: the frames of one synthesis thread's ring (thread `thread`'s actors), each
+/// actor's to its outputs. Each synthesis thread has its own, so a stage's datagrams go out
+/// on as many processors as it is computed on.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn send_loop(
-    mut rings: Vec<impl Consumer<Item = OutFrame>>,
+    mut ring: impl Consumer<Item = OutFrame>,
+    thread: usize,
     rate_hz: f64,
     mut roster_rx: tokio::sync::watch::Receiver<Roster>,
     stats: Arc<Stats>,
+    refusals: Arc<Refusals>,
     start: Instant,
     stop: Arc<AtomicBool>,
     mut record: Option<impl Producer<Item = RecFrame>>,
@@ -166,8 +183,8 @@ pub(crate) fn send_loop(
     let mut socks: HashMap<SocketAddr, Target> = HashMap::new();
     let mut slots: Vec<Option<Slot>> = (0..pipeline::MAX_ACTORS).map(|_| None).collect();
     let mut said_down = super::reject::Once::new();
-    // The newest tick each ring has given.
-    let mut last_tick: Vec<Option<u64>> = vec![None; rings.len()];
+    // The newest tick the ring has given.
+    let mut last_tick = [None];
     // The outputs' steps, each once (for when to wake).
     let mut steps = vec![1u64];
     let mut first = true;
@@ -176,7 +193,7 @@ pub(crate) fn send_loop(
             first = false;
             let roster = roster_rx.borrow_and_update().clone();
             for (k, s) in slots.iter_mut().enumerate() {
-                match roster.iter().find(|v| v.slot == k) {
+                match roster.iter().find(|v| v.slot == k && v.thread == thread) {
                     None => *s = None,
                     Some(v) => {
                         if s.as_ref().is_none_or(|s| !Arc::ptr_eq(&s.view, v)) {
@@ -220,10 +237,10 @@ pub(crate) fn send_loop(
             steps.dedup();
         }
         let mut any = false;
-        for (ring, last) in rings.iter_mut().zip(last_tick.iter_mut()) {
+        {
             while let Some(f) = ring.try_pop() {
                 any = true;
-                *last = Some(f.tick);
+                last_tick[0] = Some(f.tick);
                 let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
                     continue;
                 };
@@ -315,7 +332,7 @@ pub(crate) fn send_loop(
                             if sent.is_err() {
                                 stats.send_errors.fetch_add(1, Ordering::Relaxed);
                             }
-                            target.sent(&sent, t);
+                            target.sent(&sent, t, &refusals);
                         }
                     }
                     if let Wire::Osc(enc) = &o.wire {

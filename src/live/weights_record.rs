@@ -178,11 +178,11 @@ fn open(
     })
 }
 
-/// The recorder thread: frames from the sender's ring to each actor's file, until `stop` and
-/// the ring is empty.
+/// The recorder thread: frames from the senders' rings to each actor's file, until `stop` and
+/// the rings are empty.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn record_loop(
-    mut ring: impl Consumer<Item = RecFrame>,
+    mut rings: Vec<impl Consumer<Item = RecFrame>>,
     path: PathBuf,
     format: WeightsFormat,
     several: bool,
@@ -197,7 +197,7 @@ pub(crate) fn record_loop(
     let mut line = String::with_capacity(1024);
     loop {
         let stopping = stop.load(Ordering::Relaxed);
-        while let Some(f) = ring.try_pop() {
+        while let Some(f) = rings.iter_mut().find_map(|r| r.try_pop()) {
             if let std::collections::hash_map::Entry::Vacant(slot) = files.entry(f.actor) {
                 let roster = roster_rx.borrow().clone();
                 let Some(v) = roster.iter().find(|v| v.slot == f.actor as usize) else {
