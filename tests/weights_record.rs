@@ -217,11 +217,19 @@ fn the_live_link_face_layout_has_the_apps_header_and_the_packets_values() {
 
 #[test]
 fn several_actors_record_a_file_each() {
+    // On one synthesis thread, and on two (each thread's sender hands frames over a ring of
+    // its own).
+    for threads in [1, 2] {
+        several_actors_record(threads);
+    }
+}
+
+fn several_actors_record(threads: usize) {
     let a = StageAssets::get();
     let dir = tempfile::tempdir().unwrap();
     let csv = dir.path().join("w.csv");
     let text = format!(
-        "{}[output]\ntargets = [\"127.0.0.1:9\"]\n[record]\nweights = {:?}\n[[actor]]\nname = \"ana\"\nstream_id = 1\n[[actor]]\nname = \"bob\"\nstream_id = 2\n",
+        "{}[output]\ntargets = [\"127.0.0.1:9\"]\n[record]\nweights = {:?}\n[realtime]\nthreads = {threads}\n[[actor]]\nname = \"ana\"\nstream_id = 1\n[[actor]]\nname = \"bob\"\nstream_id = 2\n",
         base(a),
         csv.to_str().unwrap()
     );
@@ -237,10 +245,10 @@ fn several_actors_record_a_file_each() {
     for who in ["ana", "bob"] {
         let body = std::fs::read_to_string(dir.path().join(format!("w-{who}.csv"))).unwrap();
         let rows: Vec<&str> = body.lines().skip(1).collect();
-        assert!(!rows.is_empty(), "{who}: no rows");
+        assert!(!rows.is_empty(), "{threads} thread(s), {who}: no rows");
         assert!(
             rows.iter().all(|r| r.split(',').nth(2) == Some(who)),
-            "{who}"
+            "{threads} thread(s), {who}"
         );
     }
     assert!(!csv.exists());
