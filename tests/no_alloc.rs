@@ -340,6 +340,7 @@ fn synthesis_thread_loop_allocates_nothing_from_start_to_stop() {
             changes: chg_rx,
             retired: retired_tx,
             output: out_prod,
+            early_ns: Arc::default(),
         };
         let stats = Arc::new(expressd::live::stats::Stats::default());
         let stop = Arc::new(AtomicBool::new(false));

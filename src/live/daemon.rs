@@ -266,6 +266,8 @@ pub async fn serve(
     let mut changes = Vec::new();
     let (retired_tx, retired_rx) = crossbeam_channel::bounded::<Box<Actor>>(MAX_ACTORS);
     let mut workers = Vec::new();
+    // Each thread's lead before its deadlines, for its sender.
+    let mut leads = Vec::new();
     let mut per_thread: Vec<Vec<Box<Actor>>> = (0..threads).map(|_| Vec::new()).collect();
     for a in actors {
         per_thread[a.slot % threads].push(a);
@@ -279,6 +281,8 @@ pub async fn serve(
         out_conss.push(out_cons);
         commands.push(ctl_tx);
         changes.push(chg_tx);
+        let early_ns = Arc::new(std::sync::atomic::AtomicU64::new(0));
+        leads.push(early_ns.clone());
         workers.push((
             t,
             pipeline::Cast::new(mine),
@@ -288,6 +292,7 @@ pub async fn serve(
                 changes: chg_rx,
                 retired: retired_tx.clone(),
                 output: out_prod,
+                early_ns,
             },
         ));
     }
@@ -402,7 +407,8 @@ pub async fn serve(
     // The OSC senders, one for each synthesis thread's ring.
     let refusals = Arc::new(super::sender::Refusals::default());
     let mut senders = Vec::new();
-    for (t, (ring, rec)) in out_conss.into_iter().zip(rec_prods).enumerate() {
+    let ends = out_conss.into_iter().zip(rec_prods).zip(leads);
+    for (t, ((ring, rec), lead)) in ends.enumerate() {
         let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
         let refusals = refusals.clone();
         let name = if threads == 1 {
@@ -416,7 +422,7 @@ pub async fn serve(
                 .spawn(move || {
                     super::realtime::tight_timer_slack();
                     super::sender::send_loop(
-                        ring, t, rate_hz, roster, stats, refusals, start, stop, rec,
+                        ring, t, lead, rate_hz, roster, stats, refusals, start, stop, rec,
                     )
                 })
                 .map_err(|e| Error::Other(format!("cannot start the OSC thread: {e}")))?,

@@ -22,7 +22,7 @@ use crate::rig::solve::{Solver, SolverParams};
 use crate::rig::Rig;
 use crate::synthesis::{Engine, PatchParams};
 use ringbuf::traits::{Consumer, Producer};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -877,6 +877,9 @@ pub struct Links<I, O> {
     pub retired: crossbeam_channel::Sender<Box<Actor>>,
     /// Output frames (tagged).
     pub output: O,
+    /// How long before a deadline the thread wakes to compute the actors whose frames are in,
+    /// nanoseconds (0: at the deadline, as with few actors); its sender wakes as early.
+    pub early_ns: Arc<AtomicU64>,
 }
 
 /// A synthesis thread's actors, by slot. Every slot exists from the start, so taking an
@@ -1184,7 +1187,7 @@ pub fn run(
         } else {
             Duration::ZERO
         };
-        stats
+        links
             .early_ns
             .store(lead.as_nanos() as u64, Ordering::Relaxed);
         next = last + 1;
@@ -1378,6 +1381,7 @@ mod tests {
                 changes,
                 retired,
                 output,
+                early_ns: Arc::default(),
             },
             _ctl: ctl,
             _chg: chg,

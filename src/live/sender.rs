@@ -167,6 +167,7 @@ impl Target {
 pub(crate) fn send_loop(
     mut ring: impl Consumer<Item = OutFrame>,
     thread: usize,
+    early_ns: Arc<std::sync::atomic::AtomicU64>,
     rate_hz: f64,
     mut roster_rx: tokio::sync::watch::Receiver<Roster>,
     stats: Arc<Stats>,
@@ -184,7 +185,7 @@ pub(crate) fn send_loop(
     let mut slots: Vec<Option<Slot>> = (0..pipeline::MAX_ACTORS).map(|_| None).collect();
     let mut said_down = super::reject::Once::new();
     // The newest tick the ring has given.
-    let mut last_tick = [None];
+    let mut last_tick = None;
     // The outputs' steps, each once (for when to wake).
     let mut steps = vec![1u64];
     let mut first = true;
@@ -240,7 +241,7 @@ pub(crate) fn send_loop(
         {
             while let Some(f) = ring.try_pop() {
                 any = true;
-                last_tick[0] = Some(f.tick);
+                last_tick = Some(f.tick);
                 let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
                     continue;
                 };
@@ -392,17 +393,17 @@ pub(crate) fn send_loop(
         // A synthesis thread still in the middle of a tick (its first actors' frames read, not
         // yet its last ones'): look again shortly, not at the next tick, or those actors' frames
         // would go out a whole output period late.
-        let actors = slots.iter().flatten().map(|s| (s.last, s.view.thread));
+        let actors = slots.iter().flatten().map(|s| s.last);
         // A thread of many actors computes them from before the deadline: be there to send
         // each as it comes, not all of them after the last.
-        let early = Duration::from_nanos(stats.early_ns.load(Ordering::Relaxed));
+        let early = Duration::from_nanos(early_ns.load(Ordering::Relaxed));
         let due = next_wake(
             Instant::now(),
             start,
             tick,
             &steps,
             actors,
-            &last_tick,
+            last_tick,
             early,
         );
         if due > Instant::now() {
@@ -414,35 +415,31 @@ pub(crate) fn send_loop(
 }
 
 /// When the sender looks for frames next, at `now`: `SEND_MARGIN` after the deadline of the
-/// next tick it sends, or in `SEND_POLL` while there is nothing yet or while a synthesis thread
-/// is in the middle of a tick (`actors`: each actor's newest tick read and its thread; one of
-/// them behind the newest tick read from its thread's ring `last_tick`). A thread of many
-/// actors computes them from `early` before the deadline (and some a tick ahead): the wake-up
-/// comes that much sooner, and one in the middle of a tick waits for that actor's next sent
-/// tick's early time.
+/// next tick it sends, or in `SEND_POLL` while there is nothing yet or while its synthesis
+/// thread is in the middle of a tick (`actors`: each actor's newest tick read; one of them
+/// behind the newest tick read from the ring, `last`). A thread of many actors computes them
+/// from `early` before the deadline (and some a tick ahead): the wake-up comes that much
+/// sooner, and one in the middle of a tick waits for that actor's next sent tick's early time.
 fn next_wake(
     now: Instant,
     start: Instant,
     tick: Duration,
     steps: &[u64],
-    actors: impl Iterator<Item = (Option<u64>, usize)>,
-    last_tick: &[Option<u64>],
+    actors: impl Iterator<Item = Option<u64>>,
+    last: Option<u64>,
     early: Duration,
 ) -> Instant {
-    let n = last_tick.len().max(1);
     let at = |k: u64| start + tick.mul_f64(k as f64);
-    // The first sent tick that an actor behind its thread's newest tick still owes.
+    // The first sent tick that an actor behind the ring's newest tick still owes.
     let owed = actors
-        .filter_map(
-            |(a, thread)| match (a, last_tick.get(thread % n).copied().flatten()) {
-                (Some(a), Some(b)) if a < b => Some(next_sent(a, steps)),
-                _ => None,
-            },
-        )
+        .filter_map(|a| match (a, last) {
+            (Some(a), Some(b)) if a < b => Some(next_sent(a, steps)),
+            _ => None,
+        })
         .min();
-    match (last_tick.iter().flatten().min(), owed) {
+    match (last, owed) {
         (Some(_), Some(o)) => (now + SEND_POLL).max(at(o).checked_sub(early).unwrap_or(now)),
-        (Some(&last), None) => {
+        (Some(last), None) => {
             let due = at(next_sent(last, steps)) + SEND_MARGIN;
             due.checked_sub(early).unwrap_or(due)
         }
@@ -475,80 +472,29 @@ mod tests {
         let start = Instant::now();
         let tick = Duration::from_secs_f64(1.0 / 120.0);
         let now = start + tick.mul_f64(10.2);
-        let at_11 = start + tick.mul_f64(11.0) + SEND_MARGIN;
+        let wake = |steps: &[u64], actors: &[Option<u64>], last, early| {
+            next_wake(now, start, tick, steps, actors.iter().copied(), last, early)
+        };
         // Every actor's tick-10 frame read: wake for tick 11.
-        let done = [(Some(10), 0), (Some(10), 0), (Some(10), 1)];
-        let rings = [Some(10), Some(10)];
+        let at_11 = start + tick.mul_f64(11.0) + SEND_MARGIN;
+        let done = [Some(10), Some(10), Some(10)];
+        assert_eq!(wake(&[1], &done, Some(10), Duration::ZERO), at_11);
+        // The thread has written tick 10 for its first actor, not yet for its second: look
+        // again in SEND_POLL (waking at tick 11 would send that actor's frame a period late).
+        let midway = [Some(10), Some(9), Some(10)];
         assert_eq!(
-            next_wake(
-                now,
-                start,
-                tick,
-                &[1],
-                done.into_iter(),
-                &rings,
-                Duration::ZERO
-            ),
-            at_11
-        );
-        // Thread 0 has written tick 10 for its first actor, not yet for its second: look again
-        // in SEND_POLL (waking at tick 11 would send that actor's frame a period late).
-        let midway = [(Some(10), 0), (Some(9), 0), (Some(10), 1)];
-        assert_eq!(
-            next_wake(
-                now,
-                start,
-                tick,
-                &[1],
-                midway.into_iter(),
-                &rings,
-                Duration::ZERO
-            ),
+            wake(&[1], &midway, Some(10), Duration::ZERO),
             now + SEND_POLL
         );
         // A thread of many actors (2 ms early) has computed tick 11 ahead for one actor, not
         // for the other: wait for tick 11's early time, not for SEND_POLL again and again.
         let early = Duration::from_millis(2);
-        let ahead = [(Some(11), 0), (Some(10), 0)];
         assert_eq!(
-            next_wake(
-                now,
-                start,
-                tick,
-                &[2],
-                ahead.into_iter(),
-                &[Some(11)],
-                early
-            ),
+            wake(&[2], &[Some(11), Some(10)], Some(11), early),
             start + tick.mul_f64(11.0) - early
         );
-        // An actor whose thread is behind the other thread is not midway: wait for the tick.
-        let behind = [(Some(10), 0), (Some(9), 1)];
-        assert_eq!(
-            next_wake(
-                now,
-                start,
-                tick,
-                &[1],
-                behind.into_iter(),
-                &[Some(10), Some(9)],
-                Duration::ZERO
-            ),
-            start + tick.mul_f64(10.0) + SEND_MARGIN
-        );
         // Nothing read yet.
-        assert_eq!(
-            next_wake(
-                now,
-                start,
-                tick,
-                &[1],
-                [(None, 0)].into_iter(),
-                &[None],
-                Duration::ZERO
-            ),
-            now + SEND_POLL
-        );
+        assert_eq!(wake(&[1], &[None], None, Duration::ZERO), now + SEND_POLL);
     }
 
     #[test]

@@ -115,9 +115,6 @@ pub struct Stats {
     pub ticks: AtomicU64,
     /// Ticks skipped because the thread was stalled.
     pub overruns: AtomicU64,
-    /// How long before a deadline a synthesis thread of many actors wakes to compute the
-    /// actors whose frames are in, nanoseconds (0: at the deadline); the sender wakes as early.
-    pub early_ns: AtomicU64,
     /// OSC frames sent (to all targets).
     pub frames_out: AtomicU64,
     /// Datagrams a target refused (target down).
