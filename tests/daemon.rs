@@ -350,17 +350,20 @@ fn refusing_target(threads: usize) {
         }
     }
     assert_eq!(from.len(), threads, "datagrams came from {from:?}");
-    // The senders by name, as `top -H` shows them.
+    // The senders and synthesis threads by name, as `top -H` shows them.
     let names: Vec<String> = std::fs::read_dir(format!("/proc/{}/task", d.child.id()))
         .unwrap()
         .filter_map(|t| std::fs::read_to_string(t.ok()?.path().join("comm")).ok())
         .map(|n| n.trim().to_string())
-        .filter(|n| n.starts_with("expressd-osc"))
+        .filter(|n| n.starts_with("expressd-osc") || n.starts_with("expressd-synth"))
         .collect();
-    let mut want: Vec<String> = match threads {
-        1 => vec!["expressd-osc".into()],
-        n => (0..n).map(|t| format!("expressd-osc{t}")).collect(),
-    };
+    let mut want: Vec<String> = ["expressd-osc", "expressd-synth"]
+        .iter()
+        .flat_map(|base| match threads {
+            1 => vec![base.to_string()],
+            n => (0..n).map(|t| format!("{base}{t}")).collect(),
+        })
+        .collect();
     let mut got = names.clone();
     got.sort();
     want.sort();

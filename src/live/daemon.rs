@@ -236,6 +236,15 @@ pub struct ActorSummary {
     pub expression: String,
 }
 
+/// A per-thread name: `base` alone with one thread, else `base` and the thread's number.
+fn thread_name(base: &str, t: usize, threads: usize) -> String {
+    if threads == 1 {
+        base.to_string()
+    } else {
+        format!("{base}{t}")
+    }
+}
+
 /// Runs the daemon until `shutdown` completes.
 pub async fn serve(
     cfg: Config,
@@ -353,11 +362,7 @@ pub async fn serve(
         let (stats, stop) = (stats.clone(), stop.clone());
         // With several threads, the pinned processor is the first of as many in a row.
         let cpu = cfg.realtime.synth_cpu.map(|c| c + t as u32);
-        let name = if threads == 1 {
-            "expressd-synth".to_string()
-        } else {
-            format!("expressd-synth{t}")
-        };
+        let name = thread_name("expressd-synth", t, threads);
         synths.push(
             std::thread::Builder::new()
                 .name(name)
@@ -411,11 +416,7 @@ pub async fn serve(
     for (t, ((ring, rec), lead)) in ends.enumerate() {
         let (stats, stop, roster) = (stats.clone(), stop.clone(), roster_rx.clone());
         let refusals = refusals.clone();
-        let name = if threads == 1 {
-            "expressd-osc".to_string()
-        } else {
-            format!("expressd-osc{t}")
-        };
+        let name = thread_name("expressd-osc", t, threads);
         senders.push(
             std::thread::Builder::new()
                 .name(name)

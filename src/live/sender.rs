@@ -15,7 +15,7 @@ use super::weights_record::RecFrame;
 use ringbuf::traits::{Consumer, Producer};
 use std::collections::HashMap;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -167,7 +167,7 @@ impl Target {
 pub(crate) fn send_loop(
     mut ring: impl Consumer<Item = OutFrame>,
     thread: usize,
-    early_ns: Arc<std::sync::atomic::AtomicU64>,
+    early_ns: Arc<AtomicU64>,
     rate_hz: f64,
     mut roster_rx: tokio::sync::watch::Receiver<Roster>,
     stats: Arc<Stats>,
@@ -238,148 +238,146 @@ pub(crate) fn send_loop(
             steps.dedup();
         }
         let mut any = false;
-        {
-            while let Some(f) = ring.try_pop() {
-                any = true;
-                last_tick = Some(f.tick);
-                let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
+        while let Some(f) = ring.try_pop() {
+            any = true;
+            last_tick = Some(f.tick);
+            let Some(slot) = slots.get_mut(f.actor as usize).and_then(Option::as_mut) else {
+                continue;
+            };
+            slot.last = Some(f.tick);
+            let mut sent = false;
+            for (j, o) in slot.outs.iter_mut().enumerate() {
+                // Lower output rates average the frames in between (a causal low-pass),
+                // then decimate.
+                for k in 0..f.n {
+                    o.acc[k] += f.weights[k];
+                }
+                o.count += 1;
+                if f.tick % o.step != o.step - 1 {
                     continue;
+                }
+                let n = f.n;
+                for v in o.acc[..n].iter_mut() {
+                    *v /= o.count as f32;
+                }
+                for s in o.stages.iter_mut() {
+                    s.apply(&mut o.acc[..n]);
+                }
+                let weights: &[f32] = if o.map.is_identity() {
+                    &o.acc[..n]
+                } else {
+                    o.map.apply(&o.acc[..n], &mut o.named);
+                    &o.named
                 };
-                slot.last = Some(f.tick);
-                let mut sent = false;
-                for (j, o) in slot.outs.iter_mut().enumerate() {
-                    // Lower output rates average the frames in between (a causal low-pass),
-                    // then decimate.
-                    for k in 0..f.n {
-                        o.acc[k] += f.weights[k];
-                    }
-                    o.count += 1;
-                    if f.tick % o.step != o.step - 1 {
-                        continue;
-                    }
-                    let n = f.n;
-                    for v in o.acc[..n].iter_mut() {
-                        *v /= o.count as f32;
-                    }
-                    for s in o.stages.iter_mut() {
-                        s.apply(&mut o.acc[..n]);
-                    }
-                    let weights: &[f32] = if o.map.is_identity() {
-                        &o.acc[..n]
-                    } else {
-                        o.map.apply(&o.acc[..n], &mut o.named);
-                        &o.named
-                    };
-                    // The first output's weights, for the monitor.
-                    if j == 0 {
-                        slot.view.stats.publish_weights(&o.acc[..n]);
-                    }
-                    // The first output's frames, as sent, to `[record] weights`.
-                    if let (0, Some(r)) = (j, record.as_mut()) {
-                        let mut rf = RecFrame {
-                            actor: f.actor,
-                            t_s: f.t_s,
-                            rate_hz: o.per_second as f32,
-                            n: weights.len().min(pipeline::MAX_SHAPES),
-                            values: [0.0; pipeline::MAX_SHAPES],
-                            head: if f.state == State::Neutral {
-                                None
-                            } else {
-                                f.head.map(|h| [h[3], h[4], h[5], h[6]])
-                            },
-                            timecode: (f.timecode, f.timecode_rate),
-                        };
-                        rf.values[..rf.n].copy_from_slice(&weights[..rf.n]);
-                        if r.try_push(rf).is_err() {
-                            stats.record_dropped.fetch_add(1, Ordering::Relaxed);
-                        }
-                    }
-                    let info = FrameInfo {
-                        weights,
-                        time_s: f.t_s as f32,
+                // The first output's weights, for the monitor.
+                if j == 0 {
+                    slot.view.stats.publish_weights(&o.acc[..n]);
+                }
+                // The first output's frames, as sent, to `[record] weights`.
+                if let (0, Some(r)) = (j, record.as_mut()) {
+                    let mut rf = RecFrame {
+                        actor: f.actor,
+                        t_s: f.t_s,
+                        rate_hz: o.per_second as f32,
+                        n: weights.len().min(pipeline::MAX_SHAPES),
+                        values: [0.0; pipeline::MAX_SHAPES],
                         head: if f.state == State::Neutral {
                             None
                         } else {
-                            f.head
+                            f.head.map(|h| [h[3], h[4], h[5], h[6]])
                         },
-                        stream_id: slot.stream_id,
-                        frame_number: f.tick as u32,
-                        capture_time_us: f.capture_us,
+                        timecode: (f.timecode, f.timecode_rate),
                     };
-                    // OSC's datagrams, or Live Link Face's one.
-                    let (many, one): (&[Vec<u8>], &[u8]) = match &mut o.wire {
-                        Wire::Osc(enc) => {
-                            let ok = (f.tick / o.step) % o.per_second == 0;
-                            (enc.encode_with(&info, ok), &[])
-                        }
-                        Wire::LiveLink(enc) => {
-                            let head = info.head.map(|h| [h[3], h[4], h[5], h[6]]);
-                            // The source timecode of the instant shown, else the tick.
-                            let p = if f.timecode.is_finite() {
-                                enc.encode_at(f.timecode, f.timecode_rate, &o.acc[..n], head)
-                            } else {
-                                enc.encode((f.tick / o.step) as u32, &o.acc[..n], head)
-                            };
-                            (&[], p)
-                        }
-                    };
-                    for t in &o.targets {
-                        let Some(target) = socks.get_mut(t) else {
-                            continue;
+                    rf.values[..rf.n].copy_from_slice(&weights[..rf.n]);
+                    if r.try_push(rf).is_err() {
+                        stats.record_dropped.fetch_add(1, Ordering::Relaxed);
+                    }
+                }
+                let info = FrameInfo {
+                    weights,
+                    time_s: f.t_s as f32,
+                    head: if f.state == State::Neutral {
+                        None
+                    } else {
+                        f.head
+                    },
+                    stream_id: slot.stream_id,
+                    frame_number: f.tick as u32,
+                    capture_time_us: f.capture_us,
+                };
+                // OSC's datagrams, or Live Link Face's one.
+                let (many, one): (&[Vec<u8>], &[u8]) = match &mut o.wire {
+                    Wire::Osc(enc) => {
+                        let ok = (f.tick / o.step) % o.per_second == 0;
+                        (enc.encode_with(&info, ok), &[])
+                    }
+                    Wire::LiveLink(enc) => {
+                        let head = info.head.map(|h| [h[3], h[4], h[5], h[6]]);
+                        // The source timecode of the instant shown, else the tick.
+                        let p = if f.timecode.is_finite() {
+                            enc.encode_at(f.timecode, f.timecode_rate, &o.acc[..n], head)
+                        } else {
+                            enc.encode((f.tick / o.step) as u32, &o.acc[..n], head)
                         };
-                        let dgrams = many.iter().map(Vec::as_slice);
-                        for d in dgrams.chain((!one.is_empty()).then_some(one)) {
-                            let sent = target.sock.send(d);
-                            if sent.is_err() {
-                                stats.send_errors.fetch_add(1, Ordering::Relaxed);
-                            }
-                            target.sent(&sent, t, &refusals);
+                        (&[], p)
+                    }
+                };
+                for t in &o.targets {
+                    let Some(target) = socks.get_mut(t) else {
+                        continue;
+                    };
+                    let dgrams = many.iter().map(Vec::as_slice);
+                    for d in dgrams.chain((!one.is_empty()).then_some(one)) {
+                        let sent = target.sock.send(d);
+                        if sent.is_err() {
+                            stats.send_errors.fetch_add(1, Ordering::Relaxed);
                         }
+                        target.sent(&sent, t, &refusals);
                     }
-                    if let Wire::Osc(enc) = &o.wire {
-                        if !enc.is_vmc()
-                            && !enc.names().is_empty()
-                            && o.last_names
-                                .is_none_or(|at| at.elapsed() >= Duration::from_secs(1))
-                        {
-                            let nd = enc.names_datagram();
-                            for t in &o.targets {
-                                if let Some(target) = socks.get(t) {
-                                    let _ = target.sock.send(&nd);
-                                }
+                }
+                if let Wire::Osc(enc) = &o.wire {
+                    if !enc.is_vmc()
+                        && !enc.names().is_empty()
+                        && o.last_names
+                            .is_none_or(|at| at.elapsed() >= Duration::from_secs(1))
+                    {
+                        let nd = enc.names_datagram();
+                        for t in &o.targets {
+                            if let Some(target) = socks.get(t) {
+                                let _ = target.sock.send(&nd);
                             }
-                            o.last_names = Some(Instant::now());
                         }
-                    }
-                    o.acc[..n].fill(0.0);
-                    o.count = 0;
-                    sent = true;
-                }
-                if !sent {
-                    continue;
-                }
-                // One clock reading for both figures of this frame.
-                let sent_s = start.elapsed().as_secs_f64();
-                let st = &slot.view.stats;
-                if f.recv_s.is_finite() {
-                    // Receive-to-send time beyond the frame's resampling delay.
-                    let lat = ((sent_s - f.recv_s - f.delay_s).max(0.0) * 1e9) as u64;
-                    stats.latency.record(lat);
-                    st.latency.record(lat);
-                    if f.transit_s.is_finite() {
-                        // Capture to send of the instant shown: the network's share, then
-                        // ours (the delay included).
-                        let shown = f.t_s - f.delay_s;
-                        let age = ((sent_s - shown + f.transit_s).max(0.0) * 1e9) as u64;
-                        stats.capture_age.record(age);
-                        st.capture_age.record(age);
+                        o.last_names = Some(Instant::now());
                     }
                 }
-                stats.frames_out.fetch_add(1, Ordering::Relaxed);
-                st.frames_out.fetch_add(1, Ordering::Relaxed);
-                if sent_s - f.t_s > stats::SENT_LATE.as_secs_f64() {
-                    stats.sent_late.fetch_add(1, Ordering::Relaxed);
+                o.acc[..n].fill(0.0);
+                o.count = 0;
+                sent = true;
+            }
+            if !sent {
+                continue;
+            }
+            // One clock reading for both figures of this frame.
+            let sent_s = start.elapsed().as_secs_f64();
+            let st = &slot.view.stats;
+            if f.recv_s.is_finite() {
+                // Receive-to-send time beyond the frame's resampling delay.
+                let lat = ((sent_s - f.recv_s - f.delay_s).max(0.0) * 1e9) as u64;
+                stats.latency.record(lat);
+                st.latency.record(lat);
+                if f.transit_s.is_finite() {
+                    // Capture to send of the instant shown: the network's share, then
+                    // ours (the delay included).
+                    let shown = f.t_s - f.delay_s;
+                    let age = ((sent_s - shown + f.transit_s).max(0.0) * 1e9) as u64;
+                    stats.capture_age.record(age);
+                    st.capture_age.record(age);
                 }
+            }
+            stats.frames_out.fetch_add(1, Ordering::Relaxed);
+            st.frames_out.fetch_add(1, Ordering::Relaxed);
+            if sent_s - f.t_s > stats::SENT_LATE.as_secs_f64() {
+                stats.sent_late.fetch_add(1, Ordering::Relaxed);
             }
         }
         if stop.load(Ordering::Relaxed) && !any {
