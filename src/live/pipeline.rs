@@ -817,10 +817,14 @@ pub fn sent_from(k: u64, step: u64) -> u64 {
     k + (step - 1 - k % step) % step
 }
 
-/// Two ticks' typical work below this (one wake-up's at the default 60 Hz output) is done at
+/// Two ticks' work below this (one wake-up's at the default 60 Hz output) is done at
 /// the deadline: it is over before the sender looks for the frames (0.3 ms after the deadline),
 /// and waking early would mean a second wake-up for an actor whose frame is not in yet.
 pub const EARLY_FROM: Duration = Duration::from_micros(250);
+
+/// Wake-ups in a row whose work says a thread has many actors (or no longer has) before it
+/// acts so: a sixth of a second at the default 60 Hz output, a twelfth at 120 Hz.
+const MANY_AFTER: u32 = 10;
 
 /// How often a thread of many actors looks again whether the sender has taken its frames,
 /// before it computes the next tick's ready actors.
@@ -979,8 +983,9 @@ impl Cast {
     /// Computes, oldest first, each actor's ticks up to `last` from the first it has not
     /// computed. Before `last`'s deadline (`early`), an actor whose frames for `last` may still
     /// come leaves that tick for a later look. How many actors computed `last`, how many left
-    /// it, and the soonest the frames those wait for can all have come (seconds since start).
-    /// `cost` gathers each tick's wall and thread time, recorded once a tick is done.
+    /// it, the soonest the frames those wait for can all have come (seconds since start), and
+    /// the thread time the call's ticks took (ns). `cost` gathers each tick's wall and thread
+    /// time, recorded once a tick is done.
     fn compute<I, O: Producer<Item = OutFrame>>(
         &mut self,
         (next, last, rate_hz): (u64, u64, f64),
@@ -989,9 +994,10 @@ impl Cast {
         links: &mut Links<I, O>,
         stats: &Stats,
         cost: &mut (u64, u64),
-    ) -> (usize, usize, f64) {
+    ) -> (usize, usize, f64, u64) {
         let Cast { table, order, done } = self;
         let (mut computed, mut left, mut wait_for) = (0, 0, f64::NEG_INFINITY);
+        let mut cpu = 0;
         for tick in next..=last {
             let (t0, c0) = (Instant::now(), thread_cpu_ns());
             // Actors that computed this tick in this call.
@@ -1039,6 +1045,7 @@ impl Cast {
             let (t1, c1) = (Instant::now(), thread_cpu_ns());
             cost.0 += (t1 - t0).as_nanos() as u64;
             cost.1 += c1.saturating_sub(c0);
+            cpu += c1.saturating_sub(c0);
             // A tick is recorded once, by the call that completes it (a tick whose actors were
             // computed over several wake-ups is recorded as their sum).
             if now_done && (tick < last || left == 0) {
@@ -1048,7 +1055,7 @@ impl Cast {
                 *cost = (0, 0);
             }
         }
-        (computed, left, wait_for)
+        (computed, left, wait_for, cpu)
     }
 }
 
@@ -1069,9 +1076,13 @@ impl Cast {
 /// half a period), and computes each actor whose frames for the deadline's instant are all in
 /// ([`Core::ready`]), the others at the deadline. The sender wakes as early and sends each
 /// frame as it comes, so a stage's actors go out from the deadline's instant, less the lead,
-/// rather than its last actors a whole pass after it. Two ticks' work under [`EARLY_FROM`] is
-/// done in batches at the deadline, and so are the next 15 ticks after an early wake-up for
-/// which no actor's frames were in (it would only have added a wake-up).
+/// rather than its last actors a whole pass after it. Two ticks' work (the thread's own time)
+/// under [`EARLY_FROM`] is done in batches at the deadline, and so are the next 15 ticks after
+/// an early wake-up for which no actor's frames were in (it would only have added a wake-up).
+/// The thread turns from one way to the other after [`MANY_AFTER`] wake-ups in a row that say
+/// so: the moving average it had before let one actor's pass, slowed by a loaded machine,
+/// turn it to waking early (test runs saw 99 and 151 wake-ups a second where 60 and 120 were
+/// due).
 pub fn run(
     wait: Wait,
     rate_hz: f64,
@@ -1090,15 +1101,16 @@ pub fn run(
     cast.done.fill(next);
     // The largest recent work of one tick (fading), and how early to wake before a deadline.
     let (mut peak, mut lead) = (Duration::ZERO, Duration::ZERO);
-    // A tick's typical work (a moving average): whether the thread has many actors (one
-    // actor's slow tick, after a sleep left its caches cold, does not make it so).
-    let mut typical = 0.0f64;
+    // Whether the thread has many actors: it changes after MANY_AFTER wake-ups in a row whose
+    // work said the other (one actor's slow ticks, after a sleep left its caches cold or
+    // while the machine is loaded, do not make it so).
+    let (mut many, mut streak) = (false, 0u32);
     // Wake-ups left before waking early again.
     let mut quiet = 0u32;
     // A tick's figures as they gather over its wake-ups: wall and thread time recorded once
     // it is done, and the work and actors computed for it ahead, at the previous deadline.
     let mut cost = (0, 0);
-    let (mut ahead_took, mut ahead_computed) = (Duration::ZERO, 0);
+    let (mut ahead_took, mut ahead_computed, mut ahead_cpu) = (Duration::ZERO, 0, 0);
     while !stop.load(Ordering::Relaxed) {
         // This wake-up's last tick: the first that some output sends.
         let last = cast
@@ -1130,7 +1142,7 @@ pub fn run(
                 .fetch_add(last - next + behind, Ordering::Relaxed);
             next = last + behind;
             cast.done.fill(next);
-            (cost, ahead_took, ahead_computed) = ((0, 0), Duration::ZERO, 0);
+            (cost, ahead_took, ahead_computed, ahead_cpu) = ((0, 0), Duration::ZERO, 0, 0);
             continue;
         }
         let woke = Instant::now();
@@ -1139,9 +1151,10 @@ pub fn run(
         }
         let span = (next, last, rate_hz);
         let before = woke < deadline && quiet == 0;
-        let (computed, mut left, wait_for) =
+        let (computed, mut left, wait_for, mut cpu) =
             cast.compute(span, before, &mut out, &mut links, &stats, &mut cost);
         let mut computed = computed + std::mem::take(&mut ahead_computed);
+        cpu += std::mem::take(&mut ahead_cpu);
         let mut took = woke.elapsed() + std::mem::take(&mut ahead_took);
         // The actors left wait for frames that cannot come before they are captured: when
         // that is well before the deadline, look again just after it (a frame that bridges
@@ -1157,8 +1170,8 @@ pub fn run(
             if cast.intake(&mut links, &stats, next) {
                 pacer.input_arrived(again);
             }
-            let (c, l, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
-            (computed, left) = (computed + c, l);
+            let (c, l, _, u) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
+            (computed, left, cpu) = (computed + c, l, cpu + u);
             took += again.elapsed();
         }
         // An early wake-up for which no actor was ready only added one: none for the next
@@ -1176,13 +1189,24 @@ pub fn run(
             if cast.intake(&mut links, &stats, next) {
                 pacer.input_arrived(again);
             }
-            cast.compute(span, false, &mut out, &mut links, &stats, &mut cost);
+            cpu += cast
+                .compute(span, false, &mut out, &mut links, &stats, &mut cost)
+                .3;
             took += again.elapsed();
         }
         let per_tick = took / (last + 1 - next) as u32;
         peak = peak.mul_f64(0.99).max(per_tick);
-        typical += (per_tick.as_secs_f64() - typical) * 0.05;
-        lead = if typical * 2.0 > EARLY_FROM.as_secs_f64() {
+        // Work is the thread's own time: the time others had the processors is not its.
+        let work = Duration::from_nanos(cpu / (last + 1 - next));
+        streak = if (work * 2 > EARLY_FROM) != many {
+            streak + 1
+        } else {
+            0
+        };
+        if streak >= MANY_AFTER {
+            (many, streak) = (!many, 0);
+        }
+        lead = if many {
             peak.mul_f64(1.25).min(period / 2)
         } else {
             Duration::ZERO
@@ -1222,8 +1246,8 @@ pub fn run(
                 pacer.input_arrived(t0);
             }
             let span = (next, next, rate_hz);
-            let (done, _, _) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
-            (ahead_took, ahead_computed) = (t0.elapsed(), done);
+            let (done, _, _, u) = cast.compute(span, true, &mut out, &mut links, &stats, &mut cost);
+            (ahead_took, ahead_computed, ahead_cpu) = (t0.elapsed(), done, u);
         }
     }
 }
@@ -1631,7 +1655,7 @@ mod tests {
             cast.intake(&mut links, &stats, tick);
             cast.compute((tick, tick, 120.0), true, o, &mut links, &stats, &mut cost)
         };
-        let (computed, left, wait_for) = look(&mut cast, &mut o);
+        let (computed, left, wait_for, _) = look(&mut cast, &mut o);
         assert_eq!((computed, left), (1, 1));
         let first = out_rx.try_pop().expect("actor 1 computed");
         assert_eq!(first.actor, 1);
@@ -1641,7 +1665,7 @@ mod tests {
             "the bridging frame can come at {wait_for} s"
         );
         send(0, 30, &mut f);
-        let (computed, left, _) = look(&mut cast, &mut o);
+        let (computed, left, _, _) = look(&mut cast, &mut o);
         assert_eq!((computed, left), (1, 0));
         let got = out_rx.try_pop().expect("actor 0 computed");
         assert_eq!(got.actor, 0);
