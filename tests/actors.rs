@@ -236,10 +236,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         }
         let mut four = three.clone();
         four.push(actor("dee", 4, "happy", 1.0, port(3)));
-        std::fs::write(&d.config, config(a, 2, &four)).unwrap();
-        d.drain();
-        d.signal("HUP");
-        let hup = d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10));
+        let hup = d.reload(&config(a, 2, &four));
         (
             readers
                 .into_iter()
@@ -249,8 +246,7 @@ fn three_actors_on_one_port_each_get_their_own_stream_and_a_fourth_joins_on_sigh
         )
     });
     drop(players);
-    let hup = hup_seen.expect("the reload is said");
-    assert!(hup.contains("actor dee added"), "{hup}");
+    assert!(hup_seen.contains("actor dee added"), "{hup_seen}");
     // Each actor's output follows its own take's motion (the offline solve at intensity 0)
     // far better than the others' (the expression is added on top).
     let jaw = a.shape("jawOpen");
@@ -947,12 +943,7 @@ fn an_actor_removed_on_sighup_keeps_its_last_state() {
     for (round, value) in [(1, 0.77f32), (2, 0.31)] {
         if round == 2 {
             // Bob comes back, restored from what he had when he left.
-            std::fs::write(&d.config, text(&both)).unwrap();
-            d.drain();
-            d.signal("HUP");
-            let l = d
-                .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-                .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+            let l = d.reload(&text(&both));
             assert!(l.contains("actor bob added"), "{l}");
             d.wait_line(
                 |l| l.starts_with("expressd: actor bob ") && l.ends_with("angry 0.77"),
@@ -984,12 +975,7 @@ fn an_actor_removed_on_sighup_keeps_its_last_state() {
             );
             std::thread::sleep(Duration::from_millis(5));
         }
-        std::fs::write(&d.config, text(&both[..1])).unwrap();
-        d.drain();
-        d.signal("HUP");
-        let l = d
-            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-            .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+        let l = d.reload(&text(&both[..1]));
         assert!(l.contains("actor bob removed"), "{l}");
         let saved: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(&bob_file).unwrap()).unwrap();
@@ -1064,9 +1050,7 @@ fn natnet_assets_pick_their_actors() {
                 send(&takes[1].0, "Bob", d.input),
             ]
         } else {
-            d.signal("HUP");
-            d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-                .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+            d.hup();
             [
                 send(&takes[1].0, "Bob", d.input),
                 send(&takes[0].0, "Ana", d.input),
@@ -1241,12 +1225,7 @@ fn actors_with_ports_of_their_own_take_every_frame_sent_there() {
     // A reload that adds dee on a port of its own; ana's port stays where it was.
     let mut four = three.clone();
     four.push(own("dee", 3));
-    std::fs::write(&d.config, config(a, 1, &four)).unwrap();
-    d.drain();
-    d.signal("HUP");
-    let hup = d
-        .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-        .unwrap_or_else(|| panic!("{}", d.log.join("\n")));
+    let hup = d.reload(&config(a, 1, &four));
     assert!(hup.contains("actor dee added"), "{hup}");
     // (The input side may name dee's port before the reload's line: the reload runs on a
     // thread of its own.)

@@ -453,11 +453,7 @@ fn the_daemon_process_reloads_on_sighup_and_survives_pauses_and_a_vanishing_targ
     let mut p = play();
     let happy = collect_vmc(&osc, Instant::now() + Duration::from_millis(1200));
     // SIGHUP mid-stream with a new emotion.
-    std::fs::write(&daemon.config, cfg_text("angry")).unwrap();
-    daemon.signal("HUP");
-    assert!(daemon
-        .wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-        .is_some());
+    daemon.reload(&cfg_text("angry"));
     let angry = collect_vmc(&osc, Instant::now() + Duration::from_millis(1000));
     p.wait().unwrap();
     // Input stops: output goes on (held, then neutral); then input restarts.

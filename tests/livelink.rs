@@ -471,13 +471,7 @@ for k in range(180):
     // Two reloads of the same stage keep both actors as they are (the glad actor's expression
     // goes on where it was, checked below).
     for _ in 0..2 {
-        d.signal("HUP");
-        assert!(
-            d.wait_line(|l| l.contains("reloaded"), Duration::from_secs(10))
-                .is_some(),
-            "no reload: {}",
-            d.log.join("\n")
-        );
+        d.hup();
     }
     // The phones start again: the second stream is taken as the first was.
     let (calm2, glad2) = send();

@@ -338,12 +338,7 @@ fn the_shared_output_response_changes_on_every_sighup() {
     }
     assert!(frames(&osc).iter().all(|&v| v == 0.5));
     for (k, pin) in [Some(0.25), None, Some(0.5)].into_iter().enumerate() {
-        std::fs::write(&d.config, text(pin)).unwrap();
-        d.drain();
-        d.signal("HUP");
-        let l = d
-            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(5))
-            .unwrap_or_else(|| panic!("SIGHUP {} not said: {}", k + 1, d.log.join("\n")));
+        let l = d.reload(&text(pin));
         assert!(l.contains("outputs"), "SIGHUP {}: {l}", k + 1);
         let jaws = frames(&osc);
         match pin {

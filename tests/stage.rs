@@ -283,12 +283,7 @@ fn every_sighup_reloads_and_systemd_hears_each_state() {
     .into_iter()
     .enumerate()
     {
-        std::fs::write(&d.config, text(emotion, rate)).unwrap();
-        d.drain();
-        d.signal("HUP");
-        let said = d
-            .wait_line(|l| l.contains("reloaded"), Duration::from_secs(3))
-            .unwrap_or_else(|| panic!("SIGHUP {} not reloaded: {}", k + 1, d.log.join("\n")));
+        let said = d.reload(&text(emotion, rate));
         assert!(said.contains(&format!("expression {emotion}")), "{said}");
         if k == 1 || k == 2 {
             let restart = d

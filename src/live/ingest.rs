@@ -497,9 +497,7 @@ pub(crate) fn spawn<R: Producer<Item = InFrame> + Send + 'static>(
             let make = move || Mkf1Input {
                 labels: maps.labels.clone(),
                 descs: HashMap::new(),
-                claims: HashMap::new(),
-                first: None,
-                first_stream: None,
+                claims: Claims::default(),
                 actors: (0..MAX_ACTORS).map(|_| None).collect(),
                 many: false,
                 xyz: vec![0.0; MAX_MARKERS * 3],
@@ -741,6 +739,72 @@ fn rig_index(labels: &[String], rig: &[String]) -> Vec<Option<usize>> {
 }
 
 /// An actor on MKF1 input: its rig, and its stream's marker set with each label's rig index.
+/// Which actor takes each stream (or subject) of an input: the ones actors claim by id or
+/// name, and the first one heard that none claims, for the actor that names none.
+#[derive(Default)]
+struct Claims<K> {
+    /// Key -> the slot of the actor that claims it.
+    claims: HashMap<K, usize>,
+    /// The actor that takes the first key heard, and that key once heard.
+    first: Option<usize>,
+    first_key: Option<K>,
+}
+
+impl<K: Eq + std::hash::Hash + Clone> Claims<K> {
+    /// Takes the roster's claims: each actor's key, or none for the first heard. The first
+    /// key heard stays its actor's while that actor is still the one and no actor claims it.
+    fn set(&mut self, actors: impl Iterator<Item = (Option<K>, usize)>) {
+        self.claims.clear();
+        let first = self.first.take();
+        for (key, slot) in actors {
+            match key {
+                Some(k) => {
+                    self.claims.insert(k, slot);
+                }
+                None => self.first = Some(slot),
+            }
+        }
+        if self.first != first
+            || self
+                .first_key
+                .as_ref()
+                .is_some_and(|k| self.claims.contains_key(k))
+        {
+            self.first_key = None;
+        }
+    }
+
+    /// The slot of the actor that takes `key`, and whether `key` has just become the first
+    /// heard.
+    fn slot_of<Q>(&mut self, key: &Q) -> Option<(usize, bool)>
+    where
+        K: std::borrow::Borrow<Q>,
+        Q: Eq + std::hash::Hash + ToOwned<Owned = K> + ?Sized,
+    {
+        if let Some(&s) = self.claims.get(key) {
+            return Some((s, false));
+        }
+        let first = self.first?;
+        match &self.first_key {
+            None => {
+                self.first_key = Some(key.to_owned());
+                Some((first, true))
+            }
+            Some(k) if k.borrow() == key => Some((first, false)),
+            Some(_) => None,
+        }
+    }
+
+    /// Every key heard or claimed, with its actor's slot.
+    fn pairs(&self) -> impl Iterator<Item = (&K, usize)> {
+        let first = self.first.zip(self.first_key.as_ref());
+        self.claims
+            .iter()
+            .map(|(k, &s)| (k, s))
+            .chain(first.map(|(s, k)| (k, s)))
+    }
+}
+
 struct Mkf1Actor {
     name: String,
     rig: Vec<String>,
@@ -753,12 +817,8 @@ struct Mkf1Input {
     labels: Option<Vec<String>>,
     /// Each stream's latest description: marker set id and labels.
     descs: HashMap<u32, (u32, Vec<String>)>,
-    /// Stream id -> the slot of the actor that claims it.
-    claims: HashMap<u32, usize>,
-    /// The actor that takes the first stream heard (`stream_id = -1`), if one does.
-    first: Option<usize>,
-    /// That stream, once heard.
-    first_stream: Option<u32>,
+    /// The actor of each stream id (`stream_id = -1`: the first heard).
+    claims: Claims<u32>,
     actors: Vec<Option<Mkf1Actor>>,
     /// More than one actor (messages then name the actor).
     many: bool,
@@ -767,22 +827,18 @@ struct Mkf1Input {
 
 impl Mkf1Input {
     fn slot_of(&mut self, stream: u32) -> Option<usize> {
-        if let Some(&s) = self.claims.get(&stream) {
-            return Some(s);
+        let (slot, first) = self.claims.slot_of(&stream)?;
+        if first {
+            self.map_stream(stream, slot);
         }
-        let first = self.first?;
-        match self.first_stream {
-            None => {
-                self.first_stream = Some(stream);
-                if let Some(m) = self.map_for(stream, first) {
-                    if let Some(a) = self.actors[first].as_mut() {
-                        a.map = Some(m);
-                    }
-                }
-                Some(first)
-            }
-            Some(s) if s == stream => Some(first),
-            Some(_) => None,
+        Some(slot)
+    }
+
+    /// Gives `slot`'s actor the marker set of `stream` as now known (none if not).
+    fn map_stream(&mut self, stream: u32, slot: usize) {
+        let m = self.map_for(stream, slot);
+        if let Some(a) = self.actors[slot].as_mut() {
+            a.map = m;
         }
     }
 
@@ -799,51 +855,24 @@ impl Mkf1Input {
 
 impl Decode for Mkf1Input {
     fn roster(&mut self, roster: &[Arc<ActorView>]) {
-        self.claims.clear();
-        let first = self.first;
-        self.first = None;
         self.many = roster.len() > 1;
         self.actors.iter_mut().for_each(|a| *a = None);
         for v in roster {
-            match v.cfg.stream_id {
-                Some(id) => {
-                    self.claims.insert(id, v.slot);
-                }
-                None => self.first = Some(v.slot),
-            }
             self.actors[v.slot] = Some(Mkf1Actor {
                 name: v.name().to_string(),
                 rig: v.markers.clone(),
                 map: None,
             });
         }
-        if self.first != first
-            || self
-                .first_stream
-                .is_some_and(|s| self.claims.contains_key(&s))
-        {
-            self.first_stream = None;
-        }
-        let streams: Vec<(u32, usize)> = self
-            .claims
-            .iter()
-            .map(|(&s, &slot)| (s, slot))
-            .chain(self.first.zip(self.first_stream).map(|(slot, s)| (s, slot)))
-            .collect();
+        self.claims
+            .set(roster.iter().map(|v| (v.cfg.stream_id, v.slot)));
+        let streams: Vec<(u32, usize)> = self.claims.pairs().map(|(&k, s)| (k, s)).collect();
         for (stream, slot) in streams {
-            let m = self.map_for(stream, slot);
-            if let Some(a) = self.actors[slot].as_mut() {
-                a.map = m;
-            }
+            self.map_stream(stream, slot);
         }
         if self.labels.is_some() {
-            for slot in 0..self.actors.len() {
-                if self.actors[slot].is_some() {
-                    let m = self.map_for(0, slot);
-                    if let Some(a) = self.actors[slot].as_mut() {
-                        a.map = m;
-                    }
-                }
+            for v in roster {
+                self.map_stream(0, v.slot);
             }
         }
     }
@@ -871,10 +900,7 @@ impl Decode for Mkf1Input {
                 return Ok(());
             };
             if changed {
-                let m = self.map_for(desc.stream_id, slot);
-                if let Some(a) = self.actors[slot].as_mut() {
-                    a.map = m;
-                }
+                self.map_stream(desc.stream_id, slot);
             }
             if let Some(a) = self.actors[slot].as_ref() {
                 let known = rig_index(&desc.labels, &a.rig)
@@ -1155,52 +1181,18 @@ fn finish(
 /// order and timed by arrival.
 #[derive(Default)]
 struct LiveLinkInput {
-    /// Subject name -> the slot of the actor that claims it.
-    claims: HashMap<String, usize>,
-    /// The actor that takes the first subject heard (no `livelink_subject`), and that subject.
-    first: Option<usize>,
-    first_subject: Option<String>,
+    /// The actor of each subject (no `livelink_subject`: the first heard).
+    claims: Claims<String>,
     /// Frames numbered so far, per slot.
     count: HashMap<usize, u32>,
 }
 
-impl LiveLinkInput {
-    fn slot_of(&mut self, subject: &str) -> Option<usize> {
-        if let Some(&s) = self.claims.get(subject) {
-            return Some(s);
-        }
-        let first = self.first?;
-        match &self.first_subject {
-            None => {
-                self.first_subject = Some(subject.to_string());
-                Some(first)
-            }
-            Some(s) if s == subject => Some(first),
-            Some(_) => None,
-        }
-    }
-}
-
 impl Decode for LiveLinkInput {
     fn roster(&mut self, roster: &[Arc<ActorView>]) {
-        self.claims.clear();
-        let first = self.first.take();
-        for v in roster {
-            match &v.cfg.livelink_subject {
-                Some(s) => {
-                    self.claims.insert(s.clone(), v.slot);
-                }
-                None => self.first = Some(v.slot),
-            }
-        }
-        if self.first != first
-            || self
-                .first_subject
-                .as_ref()
-                .is_some_and(|s| self.claims.contains_key(s))
-        {
-            self.first_subject = None;
-        }
+        let subjects = roster
+            .iter()
+            .map(|v| (v.cfg.livelink_subject.clone(), v.slot));
+        self.claims.set(subjects);
         self.count
             .retain(|slot, _| roster.iter().any(|v| v.slot == *slot));
     }
@@ -1216,7 +1208,7 @@ impl Decode for LiveLinkInput {
         use super::livelink;
         let p = livelink::decode(d)
             .map_err(|(r, what)| (r, format!("a Live Link Face packet: {what}")))?;
-        let Some(slot) = self.slot_of(p.subject) else {
+        let Some((slot, _)) = self.claims.slot_of(p.subject) else {
             stats.unclaimed.fetch_add(1, Ordering::Relaxed);
             once.say(Note::Unclaimed, || {
                 format!(
@@ -1602,8 +1594,32 @@ fn map_lines(
 
 #[cfg(test)]
 mod tests {
-    use super::next_datagram;
+    use super::{next_datagram, Claims};
     use std::time::Duration;
+
+    #[test]
+    fn the_first_stream_heard_is_the_unnamed_actors_until_the_roster_moves_it() {
+        let mut c = Claims::<String>::default();
+        // Slot 0 claims "ana"; slot 1 takes the first other subject heard.
+        c.set([(Some("ana".to_string()), 0), (None, 1)].into_iter());
+        assert_eq!(c.slot_of("ana"), Some((0, false)));
+        assert_eq!(c.slot_of("x"), Some((1, true)));
+        assert_eq!(c.slot_of("x"), Some((1, false)));
+        assert_eq!(c.slot_of("y"), None);
+        // The same roster again keeps "x" with slot 1.
+        c.set([(Some("ana".to_string()), 0), (None, 1)].into_iter());
+        assert_eq!(c.slot_of("y"), None);
+        // An actor that claims "x" takes it, and the next subject heard is slot 1's.
+        c.set([(Some("x".to_string()), 2), (None, 1)].into_iter());
+        assert_eq!(c.slot_of("x"), Some((2, false)));
+        assert_eq!(c.slot_of("y"), Some((1, true)));
+        // Another actor becoming the unnamed one starts again from the next heard.
+        c.set([(None, 3)].into_iter());
+        assert_eq!(c.slot_of("z"), Some((3, true)));
+        let mut pairs: Vec<_> = c.pairs().map(|(k, s)| (k.clone(), s)).collect();
+        pairs.sort();
+        assert_eq!(pairs, [("z".to_string(), 3)]);
+    }
 
     #[test]
     fn a_stopping_input_reads_what_is_already_queued_and_then_ends() {

@@ -336,6 +336,23 @@ impl Served {
         self.cursor = self.log.len();
     }
 
+    /// Writes `text` as the daemon's configuration and reloads it ([`Served::hup`]).
+    pub fn reload(&mut self, text: &str) -> String {
+        std::fs::write(&self.config, text).unwrap();
+        self.hup()
+    }
+
+    /// SIGHUP, and the reload's line (within 10 s; without one the test fails with the log).
+    pub fn hup(&mut self) -> String {
+        self.drain();
+        self.signal("HUP");
+        self.wait_line(
+            |l| l.contains("reloaded"),
+            std::time::Duration::from_secs(10),
+        )
+        .unwrap_or_else(|| panic!("SIGHUP: no reload said: {}", self.log.join("\n")))
+    }
+
     /// Sends a signal to the daemon.
     pub fn signal(&self, sig: &str) {
         let ok = std::process::Command::new("kill")
