@@ -1080,9 +1080,9 @@ impl Cast {
 /// under [`EARLY_FROM`] is done in batches at the deadline, and so are the next 15 ticks after
 /// an early wake-up for which no actor's frames were in (it would only have added a wake-up).
 /// The thread turns from one way to the other after [`MANY_AFTER`] wake-ups in a row that say
-/// so: the moving average it had before let one actor's pass, slowed by a loaded machine,
-/// turn it to waking early (test runs saw 99 and 151 wake-ups a second where 60 and 120 were
-/// due).
+/// so. The moving average of wall time it had before could let one actor's passes, slowed by
+/// a loaded machine, turn it to waking early (the likely cause of two CI runs whose one-actor
+/// thread woke 99 and 151 times a second where 60 and 120 were due).
 pub fn run(
     wait: Wait,
     rate_hz: f64,
