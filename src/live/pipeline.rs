@@ -826,6 +826,29 @@ pub const EARLY_FROM: Duration = Duration::from_micros(250);
 /// acts so: a sixth of a second at the default 60 Hz output, a twelfth at 120 Hz.
 const MANY_AFTER: u32 = 10;
 
+/// Whether a synthesis thread has many actors, from each wake-up's work per tick (its own
+/// time): it turns after [`MANY_AFTER`] wake-ups in a row that say the other.
+#[derive(Debug, Default)]
+struct Many {
+    many: bool,
+    streak: u32,
+}
+
+impl Many {
+    /// One wake-up's work per tick; whether the thread has many actors now.
+    fn observe(&mut self, work: Duration) -> bool {
+        self.streak = if (work * 2 > EARLY_FROM) != self.many {
+            self.streak + 1
+        } else {
+            0
+        };
+        if self.streak >= MANY_AFTER {
+            (self.many, self.streak) = (!self.many, 0);
+        }
+        self.many
+    }
+}
+
 /// How often a thread of many actors looks again whether the sender has taken its frames,
 /// before it computes the next tick's ready actors.
 const GIVE_WAY_POLL: Duration = Duration::from_micros(100);
@@ -1101,10 +1124,9 @@ pub fn run(
     cast.done.fill(next);
     // The largest recent work of one tick (fading), and how early to wake before a deadline.
     let (mut peak, mut lead) = (Duration::ZERO, Duration::ZERO);
-    // Whether the thread has many actors: it changes after MANY_AFTER wake-ups in a row whose
-    // work said the other (one actor's slow ticks, after a sleep left its caches cold or
-    // while the machine is loaded, do not make it so).
-    let (mut many, mut streak) = (false, 0u32);
+    // Whether the thread has many actors (one actor's slow ticks, after a sleep left its
+    // caches cold or while the machine is loaded, do not make it so).
+    let mut many = Many::default();
     // Wake-ups left before waking early again.
     let mut quiet = 0u32;
     // A tick's figures as they gather over its wake-ups: wall and thread time recorded once
@@ -1198,15 +1220,7 @@ pub fn run(
         peak = peak.mul_f64(0.99).max(per_tick);
         // Work is the thread's own time: the time others had the processors is not its.
         let work = Duration::from_nanos(cpu / (last + 1 - next));
-        streak = if (work * 2 > EARLY_FROM) != many {
-            streak + 1
-        } else {
-            0
-        };
-        if streak >= MANY_AFTER {
-            (many, streak) = (!many, 0);
-        }
-        lead = if many {
+        lead = if many.observe(work) {
             peak.mul_f64(1.25).min(period / 2)
         } else {
             Duration::ZERO
@@ -1255,6 +1269,31 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_thread_turns_to_many_actors_only_after_a_run_of_heavy_wake_ups_and_back_likewise() {
+        let (light, heavy) = (Duration::from_micros(50), Duration::from_micros(400));
+        let mut m = Many::default();
+        // Nine heavy wake-ups (a loaded machine's spell), then a light one: still few.
+        for _ in 0..MANY_AFTER - 1 {
+            assert!(!m.observe(heavy));
+        }
+        assert!(!m.observe(light));
+        // The run starts again: the tenth heavy one in a row turns it.
+        for _ in 0..MANY_AFTER - 1 {
+            assert!(!m.observe(heavy));
+        }
+        assert!(m.observe(heavy));
+        // Back the same way: nine light ones and a heavy one keep it; ten light ones turn it.
+        for _ in 0..MANY_AFTER - 1 {
+            assert!(m.observe(light));
+        }
+        assert!(m.observe(heavy));
+        for _ in 0..MANY_AFTER - 1 {
+            assert!(m.observe(light));
+        }
+        assert!(!m.observe(light));
+    }
 
     #[test]
     fn the_pacer_returns_at_its_deadline_both_ways() {
